@@ -1,0 +1,7 @@
+# calib: the calibration mathematics. Pure Eigen, no I/O, no devices.
+add_library(compass_calib
+  src/attitude.cpp
+)
+add_library(compass::calib ALIAS compass_calib)
+target_include_directories(compass_calib PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
+target_link_libraries(compass_calib PUBLIC Eigen3::Eigen PRIVATE compass_warnings)

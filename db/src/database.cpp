@@ -1,0 +1,2 @@
+// The run store is being built (issue 4).
+namespace compass::db {}

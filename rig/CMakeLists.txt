@@ -1,0 +1,32 @@
+# rig: the station controller and the command-line app; the only component that knows all others.
+
+# Software version and git revision, recorded with every run.
+execute_process(COMMAND git rev-parse --short=12 HEAD
+  WORKING_DIRECTORY ${PROJECT_SOURCE_DIR}
+  OUTPUT_VARIABLE COMPASS_GIT_REVISION OUTPUT_STRIP_TRAILING_WHITESPACE
+  ERROR_QUIET RESULT_VARIABLE git_result)
+if(NOT git_result EQUAL 0 OR COMPASS_GIT_REVISION STREQUAL "")
+  set(COMPASS_GIT_REVISION "unknown")
+endif()
+configure_file(src/version.hpp.in ${CMAKE_CURRENT_BINARY_DIR}/generated/compass/rig/version.hpp @ONLY)
+
+add_library(compass_rig
+  src/cli/commands.cpp
+  src/cli/calibrate_command.cpp
+  src/cli/sim_command.cpp
+  src/cli/run_command.cpp
+  src/cli/demo_command.cpp
+  src/cli/ports_command.cpp
+  src/cli/replay_command.cpp
+  src/cli/export_command.cpp
+)
+add_library(compass::rig ALIAS compass_rig)
+target_include_directories(compass_rig
+  PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include ${CMAKE_CURRENT_BINARY_DIR}/generated
+  PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
+target_link_libraries(compass_rig
+  PUBLIC compass::calib compass::drivers compass::db CLI11::CLI11
+  PRIVATE tomlplusplus::tomlplusplus nlohmann_json::nlohmann_json fmt::fmt compass_warnings)
+
+add_executable(compass-rig app/main.cpp)
+target_link_libraries(compass-rig PRIVATE compass::rig compass_warnings)

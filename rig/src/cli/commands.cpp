@@ -1,0 +1,35 @@
+#include <exception>
+#include <iostream>
+
+#include "cli/commands.hpp"
+#include "compass/rig/cli.hpp"
+#include "compass/rig/version.hpp"
+
+namespace compass::rig {
+
+int run_cli(int argc, char** argv) {
+  CLI::App app{"compass-rig: calibrate and certify magnetic compass units on a turntable rig"};
+  app.set_version_flag("--version", std::string(kVersion) + " (" + kGitRevision + ")");
+  app.require_subcommand(1);
+
+  int exit_code = 0;
+  cli::add_calibrate_command(app, exit_code);
+  cli::add_sim_command(app, exit_code);
+  cli::add_run_command(app, exit_code);
+  cli::add_demo_command(app, exit_code);
+  cli::add_ports_command(app, exit_code);
+  cli::add_replay_command(app, exit_code);
+  cli::add_export_command(app, exit_code);
+
+  try {
+    app.parse(argc, argv);
+  } catch (const CLI::ParseError& e) {
+    return app.exit(e);
+  } catch (const std::exception& e) {
+    std::cerr << "compass-rig: " << e.what() << '\n';
+    return 1;
+  }
+  return exit_code;
+}
+
+}  // namespace compass::rig

@@ -1,0 +1,26 @@
+// Registration of each subcommand on the top-level app (one file per subcommand).
+#pragma once
+
+#include <stdexcept>
+#include <string>
+
+#include <CLI/CLI.hpp>
+
+namespace compass::rig::cli {
+
+/// A failure the user can act on; main prints what() as the one-line reason.
+class UsageError : public std::runtime_error {
+ public:
+  using std::runtime_error::runtime_error;
+};
+
+/// Each add_* installs a subcommand whose callback sets `exit_code` (0 on success) or throws.
+void add_calibrate_command(CLI::App& app, int& exit_code);
+void add_sim_command(CLI::App& app, int& exit_code);
+void add_run_command(CLI::App& app, int& exit_code);
+void add_demo_command(CLI::App& app, int& exit_code);
+void add_ports_command(CLI::App& app, int& exit_code);
+void add_replay_command(CLI::App& app, int& exit_code);
+void add_export_command(CLI::App& app, int& exit_code);
+
+}  // namespace compass::rig::cli
