@@ -1,0 +1,333 @@
+// Accelerometer calibration routes and direction coverage (accel.hpp).
+#include "compass/calib/accel.hpp"
+
+#include <algorithm>
+#include <cmath>
+#include <vector>
+
+#include <Eigen/Cholesky>
+#include <Eigen/Eigenvalues>
+#include <Eigen/LU>
+#include <Eigen/QR>
+#include <Eigen/SVD>
+
+#include "compass/calib/attitude.hpp"
+#include "compass/calib/ellipsoid.hpp"
+
+namespace compass::calib {
+
+namespace {
+
+constexpr std::size_t kMinAccelSamples = 10;
+
+bool all_finite(std::span<const Eigen::Vector3d> v) {
+  return std::all_of(v.begin(), v.end(), [](const Eigen::Vector3d& x) { return x.allFinite(); });
+}
+
+// Fills the unobserved columns of an upper triangular C: the diagonal with the mean observed
+// diagonal scale (the columns carry the units of the data), the rest of the column with zero.
+void fill_unobserved(Eigen::Matrix3d& c, const std::array<bool, 3>& observed) {
+  double sum = 0.0;
+  int count = 0;
+  for (int j = 0; j < 3; ++j) {
+    if (observed[j]) {
+      sum += c(j, j);
+      ++count;
+    }
+  }
+  const double fill = count > 0 ? sum / count : 1.0;
+  for (int j = 0; j < 3; ++j) {
+    if (observed[j]) continue;
+    c.col(j).setZero();
+    c(j, j) = fill;
+  }
+}
+
+Eigen::Matrix3d upper_inverse(const Eigen::Matrix3d& c) {
+  Eigen::Matrix3d u = c.triangularView<Eigen::Upper>().solve(Eigen::Matrix3d::Identity());
+  u.triangularView<Eigen::StrictlyLower>().setZero();
+  return u;
+}
+
+// Direct ellipse-specific conic fit (Fitzgibbon et al. 1999, in the block form of Halir &
+// Flusser 1998) of 2-D points: a x^2 + b y^2 + 2h xy + 2p x + 2q y + d = 0 with ab - h^2 = 1.
+// Out: centre and the 2x2 matrix E with (x - c)^T E (x - c) = 1.
+struct Ellipse2 {
+  bool ok = false;
+  Eigen::Vector2d center = Eigen::Vector2d::Zero();
+  Eigen::Matrix2d E = Eigen::Matrix2d::Zero();
+  double condition_number = 0.0;
+};
+
+Ellipse2 fit_ellipse_2d(const std::vector<Eigen::Vector2d>& points) {
+  Ellipse2 out;
+  if (points.size() < 6) return out;
+  Eigen::Vector2d mean = Eigen::Vector2d::Zero();
+  for (const auto& p : points) mean += p;
+  mean /= static_cast<double>(points.size());
+  double spread = 0.0;
+  for (const auto& p : points) spread += (p - mean).squaredNorm();
+  const double s = std::sqrt(spread / static_cast<double>(points.size()));
+  if (!(s > 0.0)) return out;
+  using Vector6d = Eigen::Matrix<double, 6, 1>;
+  Eigen::Matrix<double, 6, 6> scatter = Eigen::Matrix<double, 6, 6>::Zero();
+  for (const auto& p : points) {
+    const Eigen::Vector2d y = (p - mean) / s;
+    Vector6d row;
+    row << y.x() * y.x(), y.y() * y.y(), 2.0 * y.x() * y.y(), 2.0 * y.x(), 2.0 * y.y(), 1.0;
+    scatter.noalias() += row * row.transpose();
+  }
+  const Eigen::Matrix3d s11 = scatter.topLeftCorner<3, 3>();
+  const Eigen::Matrix3d s12 = scatter.topRightCorner<3, 3>();
+  const Eigen::Matrix3d s22 = scatter.bottomRightCorner<3, 3>();
+  const Eigen::FullPivLU<Eigen::Matrix3d> s22_lu(s22);
+  if (!s22_lu.isInvertible() || s22_lu.rcond() < 1e-14) return out;
+  const Eigen::Matrix3d t = s22_lu.solve(s12.transpose());
+  Eigen::Matrix3d c_inv;
+  c_inv << 0.0, 2.0, 0.0, 2.0, 0.0, 0.0, 0.0, 0.0, -1.0;
+  Eigen::Matrix3d c;
+  c << 0.0, 0.5, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0, -1.0;
+  const Eigen::EigenSolver<Eigen::Matrix3d> eig(c_inv * (s11 - s12 * t));
+  if (eig.info() != Eigen::Success) return out;
+  int best = -1;
+  double best_value = 0.0;
+  for (int i = 0; i < 3; ++i) {
+    if (std::abs(eig.eigenvalues()(i).imag()) > 1e-9 * (1.0 + std::abs(eig.eigenvalues()(i).real()))) continue;
+    Eigen::Vector3d v = eig.eigenvectors().col(i).real();
+    if (!(v.norm() > 0.0)) continue;
+    v.normalize();
+    const double value = v.dot(c * v);
+    if (value > best_value) {
+      best_value = value;
+      best = i;
+    }
+  }
+  if (best < 0) return out;
+  const Eigen::Vector3d v1 = eig.eigenvectors().col(best).real();
+  const Eigen::Vector3d v2 = -t * v1;
+  Eigen::Matrix2d a2;
+  a2 << v1(0), v1(2), v1(2), v1(1);
+  const Eigen::Vector2d u(v2(0), v2(1));
+  if (std::abs(a2.determinant()) < 1e-300) return out;
+  const Eigen::Vector2d center_y = -a2.inverse() * u;
+  const double k0 = center_y.dot(a2 * center_y) - v2(2);
+  if (!std::isfinite(k0) || k0 == 0.0) return out;
+  Eigen::Matrix2d e = a2 / (k0 * s * s);
+  e = 0.5 * (e + e.transpose());
+  const Eigen::SelfAdjointEigenSolver<Eigen::Matrix2d> e_eig(e);
+  if (!(e_eig.eigenvalues()(0) > 0.0) || !e.allFinite()) return out;
+  out.ok = true;
+  out.center = mean + s * center_y;
+  out.E = e;
+  out.condition_number = e_eig.eigenvalues()(1) / e_eig.eigenvalues()(0);
+  return out;
+}
+
+}  // namespace
+
+DirectionCoverage direction_coverage(std::span<const Eigen::Vector3d> vectors) {
+  DirectionCoverage coverage;
+  std::array<Eigen::Vector3d, 26> bins;
+  int b = 0;
+  for (int i = -1; i <= 1; ++i) {
+    for (int j = -1; j <= 1; ++j) {
+      for (int k = -1; k <= 1; ++k) {
+        if (i == 0 && j == 0 && k == 0) continue;
+        bins[static_cast<std::size_t>(b++)] = Eigen::Vector3d(i, j, k).normalized();
+      }
+    }
+  }
+  std::array<bool, 26> hit{};
+  Eigen::Matrix3d t = Eigen::Matrix3d::Zero();
+  std::size_t count = 0;
+  for (const auto& v : vectors) {
+    const double norm = v.norm();
+    if (!(norm > 0.0) || !std::isfinite(norm)) continue;
+    const Eigen::Vector3d u = v / norm;
+    t.noalias() += u * u.transpose();
+    ++count;
+    std::size_t best = 0;
+    double best_dot = -2.0;
+    for (std::size_t i = 0; i < bins.size(); ++i) {
+      const double d = bins[i].dot(u);
+      if (d > best_dot) {
+        best_dot = d;
+        best = i;
+      }
+    }
+    hit[best] = true;
+  }
+  if (count == 0) return coverage;
+  t /= static_cast<double>(count);
+  const Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> eig(t);
+  coverage.isotropy = std::clamp(3.0 * eig.eigenvalues()(0), 0.0, 1.0);
+  coverage.weakest_direction = eig.eigenvectors().col(0);
+  coverage.axis_excitation = 3.0 * t.diagonal();
+  coverage.bin_fraction = static_cast<double>(std::count(hit.begin(), hit.end(), true)) / 26.0;
+  return coverage;
+}
+
+AccelFit fit_accel_ellipsoid(std::span<const Eigen::Vector3d> accel_raw_mps2, double gravity_mps2) {
+  AccelFit out;
+  if (!(gravity_mps2 > 0.0) || !std::isfinite(gravity_mps2)) return out;
+  const EllipsoidFit fit = fit_ellipsoid(accel_raw_mps2);
+  out.status = fit.status;
+  if (fit.status != FitStatus::ok) return out;
+  out.matrix = gravity_mps2 * calibration_matrix_cholesky(fit.A);
+  out.offset_mps2 = fit.center;
+  out.columns_observed = {true, true, true};
+  out.residual_rms = fit.residual_rms;
+  out.condition_number = fit.condition_number;
+  return out;
+}
+
+AccelFit fit_accel_against_truth(std::span<const Sample> samples, double gravity_mps2) {
+  AccelFit out;
+  if (!(gravity_mps2 > 0.0) || !std::isfinite(gravity_mps2)) return out;
+  if (samples.size() < kMinAccelSamples) {
+    out.status = FitStatus::too_few_samples;
+    return out;
+  }
+  const std::size_t n = samples.size();
+  std::vector<Eigen::Vector3d> truth(n);
+  for (std::size_t i = 0; i < n; ++i) {
+    const Sample& s = samples[i];
+    if (!s.truth || !s.accel_raw_mps2.allFinite() || !std::isfinite(s.truth->heading_deg) ||
+        !std::isfinite(s.truth->pitch_deg) || !std::isfinite(s.truth->roll_deg)) {
+      return out;  // invalid_input
+    }
+    truth[i] = body_R_ned(*s.truth) * Eigen::Vector3d(0.0, 0.0, -gravity_mps2);
+  }
+  const DirectionCoverage coverage = direction_coverage(truth);
+  for (int j = 0; j < 3; ++j) out.columns_observed[j] = coverage.axis_excitation(j) >= kMinAxisExcitation;
+  if (std::count(out.columns_observed.begin(), out.columns_observed.end(), true) < 2) {
+    out.status = FitStatus::degenerate_coverage;
+    return out;
+  }
+  // Row k: a_raw_k = sum_{j >= k, j observed} C_kj a_true_j + b_k.
+  Eigen::Matrix3d c = Eigen::Matrix3d::Zero();
+  double worst_condition = 0.0;
+  for (int k = 0; k < 3; ++k) {
+    std::vector<int> cols;
+    for (int j = k; j < 3; ++j) {
+      if (out.columns_observed[static_cast<std::size_t>(j)]) cols.push_back(j);
+    }
+    const int p = static_cast<int>(cols.size()) + 1;
+    Eigen::MatrixXd design(static_cast<Eigen::Index>(n), p);
+    Eigen::VectorXd rhs(static_cast<Eigen::Index>(n));
+    for (std::size_t i = 0; i < n; ++i) {
+      const auto r = static_cast<Eigen::Index>(i);
+      for (int c_i = 0; c_i < p - 1; ++c_i) design(r, c_i) = truth[i](cols[static_cast<std::size_t>(c_i)]);
+      design(r, p - 1) = 1.0;
+      rhs(r) = samples[i].accel_raw_mps2(k);
+    }
+    const Eigen::JacobiSVD<Eigen::MatrixXd> svd(design, Eigen::ComputeThinU | Eigen::ComputeThinV);
+    const auto& sv = svd.singularValues();
+    if (!(sv(sv.size() - 1) > 1e-9 * sv(0))) {
+      out.status = FitStatus::degenerate_coverage;
+      return out;
+    }
+    worst_condition = std::max(worst_condition, sv(0) / sv(sv.size() - 1));
+    const Eigen::VectorXd x = svd.solve(rhs);
+    for (int c_i = 0; c_i < p - 1; ++c_i) c(k, cols[static_cast<std::size_t>(c_i)]) = x(c_i);
+    out.offset_mps2(k) = x(p - 1);
+  }
+  fill_unobserved(c, out.columns_observed);
+  if (!(c.diagonal().minCoeff() > 0.0)) {
+    out.status = FitStatus::not_positive_definite;
+    return out;
+  }
+  out.matrix = upper_inverse(c);
+  double sum_sq = 0.0;
+  for (std::size_t i = 0; i < n; ++i) {
+    sum_sq += (out.matrix * (samples[i].accel_raw_mps2 - out.offset_mps2) - truth[i]).squaredNorm();
+  }
+  out.residual_rms = std::sqrt(sum_sq / static_cast<double>(n)) / gravity_mps2;
+  out.condition_number = worst_condition;
+  out.status = FitStatus::ok;
+  return out;
+}
+
+AccelFit fit_accel_planar(std::span<const Eigen::Vector3d> accel_raw_mps2, double gravity_mps2) {
+  AccelFit out;
+  if (!(gravity_mps2 > 0.0) || !std::isfinite(gravity_mps2)) return out;
+  if (accel_raw_mps2.size() < kMinAccelSamples) {
+    out.status = FitStatus::too_few_samples;
+    return out;
+  }
+  if (!all_finite(accel_raw_mps2)) return out;
+  const DirectionCoverage coverage = direction_coverage(accel_raw_mps2);
+  int unexcited = 0;
+  coverage.axis_excitation.minCoeff(&unexcited);
+  std::array<int, 2> e{};
+  int m = 0;
+  for (int j = 0; j < 3; ++j) {
+    if (j != unexcited) e[static_cast<std::size_t>(m++)] = j;
+  }
+  // The two excited axes must both be swept and the third nearly silent.
+  if (coverage.axis_excitation(unexcited) > 0.1 || coverage.axis_excitation(e[0]) < 0.2 ||
+      coverage.axis_excitation(e[1]) < 0.2 || coverage.bin_fraction < 4.0 / 26.0) {
+    out.status = FitStatus::degenerate_coverage;
+    return out;
+  }
+  std::vector<Eigen::Vector2d> plane;
+  plane.reserve(accel_raw_mps2.size());
+  for (const auto& a : accel_raw_mps2) plane.emplace_back(a(e[0]), a(e[1]));
+  const Ellipse2 ellipse = fit_ellipse_2d(plane);
+  if (!ellipse.ok) {
+    out.status = FitStatus::not_positive_definite;
+    return out;
+  }
+  const Eigen::LLT<Eigen::Matrix2d> llt(ellipse.E);
+  if (llt.info() != Eigen::Success) {
+    out.status = FitStatus::not_positive_definite;
+    return out;
+  }
+  const Eigen::Matrix2d u2 = gravity_mps2 * Eigen::Matrix2d(llt.matrixU());
+  const Eigen::Matrix2d c2 = u2.inverse();
+  Eigen::Matrix3d c = Eigen::Matrix3d::Zero();
+  for (int r = 0; r < 2; ++r) {
+    for (int q = 0; q < 2; ++q) c(e[static_cast<std::size_t>(r)], e[static_cast<std::size_t>(q)]) = c2(r, q);
+    out.offset_mps2(e[static_cast<std::size_t>(r)]) = ellipse.center(r);
+  }
+  // Third raw axis: a_raw_u = sum_{j in E, j > u} C_uj a_j + b_u, a_E from the ellipse.
+  std::vector<int> cols;
+  for (int r = 0; r < 2; ++r) {
+    if (e[static_cast<std::size_t>(r)] > unexcited) cols.push_back(r);
+  }
+  const std::size_t n = accel_raw_mps2.size();
+  const int p = static_cast<int>(cols.size()) + 1;
+  Eigen::MatrixXd design(static_cast<Eigen::Index>(n), p);
+  Eigen::VectorXd rhs(static_cast<Eigen::Index>(n));
+  for (std::size_t i = 0; i < n; ++i) {
+    const Eigen::Vector2d a_e = u2 * (plane[i] - ellipse.center);
+    const auto r = static_cast<Eigen::Index>(i);
+    for (int c_i = 0; c_i < p - 1; ++c_i) design(r, c_i) = a_e(cols[static_cast<std::size_t>(c_i)]);
+    design(r, p - 1) = 1.0;
+    rhs(r) = accel_raw_mps2[i](unexcited);
+  }
+  const Eigen::VectorXd x = design.colPivHouseholderQr().solve(rhs);
+  for (int c_i = 0; c_i < p - 1; ++c_i) {
+    c(unexcited, e[static_cast<std::size_t>(cols[static_cast<std::size_t>(c_i)])]) = x(c_i);
+  }
+  out.offset_mps2(unexcited) = x(p - 1);
+  out.columns_observed = {true, true, true};
+  out.columns_observed[static_cast<std::size_t>(unexcited)] = false;
+  fill_unobserved(c, out.columns_observed);
+  if (!c.allFinite() || !(c.diagonal().minCoeff() > 0.0)) {
+    out.status = FitStatus::not_positive_definite;
+    return out;
+  }
+  out.matrix = upper_inverse(c);
+  double sum_sq = 0.0;
+  for (const auto& a : accel_raw_mps2) {
+    const double r = (out.matrix * (a - out.offset_mps2)).norm() / gravity_mps2 - 1.0;
+    sum_sq += r * r;
+  }
+  out.residual_rms = std::sqrt(sum_sq / static_cast<double>(n));
+  out.condition_number = ellipse.condition_number;
+  out.status = FitStatus::ok;
+  return out;
+}
+
+}  // namespace compass::calib
