@@ -4,10 +4,20 @@
 add_library(compass_drivers
   src/error.cpp
   # --- modbus, turntable, encoder (keep this block together) ---
+  src/modbus/register_codec.cpp
+  src/modbus/modbus_link.cpp
+  src/modbus/modbus_turntable.cpp
   # --- end modbus block ---
   # --- compass unit, serial links (keep this block together) ---
+  src/compass/protocol.cpp
+  src/compass/serial_link.cpp
+  src/compass/serial_compass_unit.cpp
   # --- end compass block ---
   # --- simulators (sim/) ---
+  sim/sim_compass.cpp
+  sim/sim_world.cpp
+  sim/modbus_server.cpp
+  sim/sim_rig.cpp
   # --- end simulators ---
 )
 add_library(compass::drivers ALIAS compass_drivers)

@@ -11,7 +11,9 @@
 
 #include <array>
 #include <chrono>
+#include <cstddef>
 #include <cstdint>
+#include <memory>
 #include <optional>
 #include <string>
 
@@ -44,16 +46,17 @@ struct UnitCalibration {
   std::array<double, 3> accel_offset_mps2{};
 };
 
-/// Sentences dropped since the link was opened, by reason.
+/// Sentences dropped since the unit was created (cumulative over reopens), by reason.
 struct DropCounters {
   std::uint64_t bad_checksum = 0;
   std::uint64_t bad_field_count = 0;
   std::uint64_t non_numeric = 0;
   std::uint64_t malformed = 0;   ///< no '$', no '*', overlong line, binary garbage
   std::uint64_t unexpected = 0;  ///< well-formed but unknown or unsolicited sentence
+  std::uint64_t overflow = 0;    ///< valid samples dropped because the caller fell behind
 
   std::uint64_t total() const noexcept {
-    return bad_checksum + bad_field_count + non_numeric + malformed + unexpected;
+    return bad_checksum + bad_field_count + non_numeric + malformed + unexpected + overflow;
   }
 };
 
@@ -75,6 +78,34 @@ class CompassUnit {
   virtual asio::awaitable<std::error_code> async_reopen() = 0;
 
   virtual DropCounters drop_counters() const noexcept = 0;
+
+  /// The link in use, e.g. "termios /dev/pts/3" (empty while closed); for logs.
+  virtual std::string link_description() const { return {}; }
 };
+
+/// How to reach a unit. `port`: a device path (serial port, pty, or a symlink to one),
+/// "tcp://host:port" (serial device server, raw TCP) or "usb:<USB serial number>"; see
+/// serial_link.hpp for how the transport is chosen.
+struct CompassLinkConfig {
+  std::string port;
+  int baud = 115200;
+  /// How long a command waits for its reply before it is sent again.
+  std::chrono::milliseconds reply_timeout{500};
+  /// Extra attempts after the first when a reply does not come (or its CRC is wrong).
+  int command_retries = 2;
+  /// How long async_reopen keeps trying while the port is absent (e.g. a USB re-enumeration).
+  std::chrono::milliseconds reopen_timeout{3000};
+  /// TCP connect / open deadline of one attempt.
+  std::chrono::milliseconds open_timeout{2000};
+  /// When set, async_identify fails with Errc::identity_mismatch for any other serial.
+  std::string expected_serial;
+  /// Samples kept for the caller; beyond it the oldest are dropped (DropCounters::overflow).
+  std::size_t max_queued_samples = 10000;
+};
+
+/// The sentence-protocol implementation over the link `config.port` selects. The port is
+/// opened by the first operation (Errc::open_failed when it cannot be) and reopened by
+/// async_reopen. `executor` must not run handlers concurrently (one thread or a strand).
+std::unique_ptr<CompassUnit> make_compass_unit(asio::any_io_executor executor, CompassLinkConfig config);
 
 }  // namespace compass::drivers

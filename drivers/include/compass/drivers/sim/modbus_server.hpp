@@ -1,0 +1,107 @@
+// The simulated turntable controller (unit 1) and encoder (unit 2) as a real Modbus TCP server.
+//
+// In: Modbus requests from any number of clients on 127.0.0.1:port. Out: replies built from
+// the SimWorld (status, positions, counts) and register writes passed on to it (setpoints,
+// mailbox command, max rate, heartbeat). Requests for other unit ids get exception 11
+// (gateway target failed to respond). Communication faults (no reply, delayed reply,
+// exception replies, dropped connections) are injected by configuration and at run time.
+// One listener thread accepts; every connection is served on its own thread, so a delayed
+// reply holds up only its own client.
+//
+// Thread safety: start()/stop() from the owning thread; every other member function may be
+// called from any thread at any time.
+#pragma once
+
+#include <atomic>
+#include <chrono>
+#include <cstdint>
+#include <memory>
+#include <string>
+
+#include "compass/drivers/modbus.hpp"
+#include "compass/drivers/sim/sim_world.hpp"
+
+namespace compass::drivers::sim {
+
+/// Which register table a request reads or writes.
+enum class RegisterKind { holding, input, bits };
+
+/// Communication faults. Counts are of requests received (all units, all connections) from the
+/// moment the fault is set; each fault expires by itself once its count is used up.
+struct ModbusFaults {
+  int no_reply_requests = 0;            ///< ignore the next N requests (the client times out)
+  std::chrono::milliseconds no_reply_for{0};  ///< ignore every request for this long (wall)
+  std::chrono::milliseconds reply_delay{0};   ///< answer every request this much later
+  std::uint8_t exception_code = 0;      ///< answer with this Modbus exception ...
+  int exception_requests = 0;           ///< ... for the next N requests (0 with a code: none)
+  int exception_address = -1;           ///< ... or whenever a request touches this register
+  int exception_unit_id = 1;            ///< (the unit whose register `exception_address` is)
+  RegisterKind exception_kind = RegisterKind::holding;  ///< (and its table)
+  int drop_after_requests = -1;         ///< answer N more requests, then close the connection
+                                        ///< on which the next one arrives (-1: never)
+};
+
+struct SimServerConfig {
+  std::string host = "127.0.0.1";
+  std::uint16_t port = 0;       ///< 0 = any free port (see SimModbusServer::port())
+  int turntable_unit_id = 1;
+  int encoder_unit_id = 2;
+  TurntableRegisterMap turntable_registers;
+  EncoderRegisterMap encoder_registers;
+  int max_connections = 16;
+  ModbusFaults faults;
+};
+
+/// What the server has seen since start(), for tests.
+struct ServerCounters {
+  std::uint64_t connections_accepted = 0;
+  std::uint64_t requests = 0;         ///< complete requests received
+  std::uint64_t replies = 0;          ///< normal replies sent
+  std::uint64_t exceptions = 0;       ///< exception replies sent
+  std::uint64_t ignored = 0;          ///< requests left unanswered on purpose
+  std::uint64_t dropped_connections = 0;  ///< connections closed on purpose
+  std::uint64_t writes = 0;           ///< write requests to the turntable (fc 6, 16, 23)
+  std::uint64_t commands = 0;         ///< non-zero writes to the command register
+  std::uint64_t heartbeats = 0;       ///< writes to the heartbeat register
+};
+
+class SimModbusServer {
+ public:
+  SimModbusServer(SimServerConfig config, SimWorld& world);
+  ~SimModbusServer();
+  SimModbusServer(const SimModbusServer&) = delete;
+  SimModbusServer& operator=(const SimModbusServer&) = delete;
+
+  /// Binds and listens; returns once clients can connect. Throws std::runtime_error naming
+  /// the address when the port cannot be bound.
+  void start();
+  /// Closes every connection and joins the threads. Idempotent.
+  void stop();
+
+  /// The bound port (valid after start()).
+  std::uint16_t port() const noexcept;
+  const std::string& host() const noexcept;
+  const SimServerConfig& config() const noexcept;
+
+  // ---- fault knobs ----
+  void set_faults(const ModbusFaults& faults);
+  ModbusFaults faults() const;
+  void set_no_reply(int requests);
+  void set_no_reply_for(std::chrono::milliseconds duration);
+  void set_reply_delay(std::chrono::milliseconds delay);
+  void set_exception(std::uint8_t code, int requests);
+  void set_exception_on_register(int unit_id, int address, std::uint8_t code,
+                                 RegisterKind kind = RegisterKind::holding);
+  void drop_connection_after(int requests);
+  void clear_faults();
+
+  ServerCounters counters() const;
+  /// Connections currently open.
+  int open_connections() const;
+
+ private:
+  struct Impl;
+  std::unique_ptr<Impl> impl_;
+};
+
+}  // namespace compass::drivers::sim

@@ -1,0 +1,461 @@
+// The simulated table and encoder served over Modbus TCP (libmodbus server API).
+#include "compass/drivers/sim/modbus_server.hpp"
+
+#include <arpa/inet.h>
+#include <fcntl.h>
+#include <modbus/modbus.h>
+#include <netinet/in.h>
+#include <poll.h>
+#include <sys/socket.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <cerrno>
+#include <cstring>
+#include <list>
+#include <mutex>
+#include <stdexcept>
+#include <string>
+#include <thread>
+
+#include "compass/drivers/register_codec.hpp"
+
+namespace compass::drivers::sim {
+
+namespace {
+
+using Clock = std::chrono::steady_clock;
+
+struct ModbusFree {
+  void operator()(modbus_t* ctx) const {
+    if (ctx != nullptr) modbus_free(ctx);
+  }
+};
+struct MappingFree {
+  void operator()(modbus_mapping_t* m) const {
+    if (m != nullptr) modbus_mapping_free(m);
+  }
+};
+using ContextPtr = std::unique_ptr<modbus_t, ModbusFree>;
+using MappingPtr = std::unique_ptr<modbus_mapping_t, MappingFree>;
+
+int max_end(std::initializer_list<std::pair<std::uint16_t, int>> fields) {
+  int end = 0;
+  for (const auto& [address, width] : fields) end = std::max(end, address + width);
+  return end;
+}
+
+void put32(std::uint16_t* regs, std::uint16_t address, std::uint32_t value, WordOrder order) {
+  const auto words = encode_u32(value, order);
+  regs[address] = words[0];
+  regs[address + 1] = words[1];
+}
+
+/// The register range a write request changes (fc 6, 16, 23); count 0 for anything else.
+struct WriteRange {
+  int address = 0;
+  int count = 0;
+  RegisterKind kind = RegisterKind::holding;
+};
+
+WriteRange write_range(const std::uint8_t* query, int header, int length) {
+  const auto u16 = [&](int offset) {
+    return offset + 1 < length ? (query[offset] << 8) | query[offset + 1] : 0;
+  };
+  switch (query[header]) {
+    case MODBUS_FC_WRITE_SINGLE_REGISTER: return {u16(header + 1), 1};
+    case MODBUS_FC_WRITE_MULTIPLE_REGISTERS: return {u16(header + 1), u16(header + 3)};
+    case MODBUS_FC_WRITE_AND_READ_REGISTERS: return {u16(header + 5), u16(header + 7)};
+    default: return {};
+  }
+}
+
+/// The register range any request touches (reads and writes).
+WriteRange touched_range(const std::uint8_t* query, int header, int length) {
+  const auto u16 = [&](int offset) {
+    return offset + 1 < length ? (query[offset] << 8) | query[offset + 1] : 0;
+  };
+  switch (query[header]) {
+    case MODBUS_FC_READ_HOLDING_REGISTERS:
+    case MODBUS_FC_WRITE_MULTIPLE_REGISTERS:
+      return {u16(header + 1), u16(header + 3)};
+    case MODBUS_FC_READ_INPUT_REGISTERS:
+      return {u16(header + 1), u16(header + 3), RegisterKind::input};
+    case MODBUS_FC_READ_COILS:
+    case MODBUS_FC_READ_DISCRETE_INPUTS:
+    case MODBUS_FC_WRITE_MULTIPLE_COILS:
+      return {u16(header + 1), u16(header + 3), RegisterKind::bits};
+    case MODBUS_FC_WRITE_SINGLE_REGISTER:
+      return {u16(header + 1), 1};
+    case MODBUS_FC_WRITE_SINGLE_COIL:
+      return {u16(header + 1), 1, RegisterKind::bits};
+    case MODBUS_FC_WRITE_AND_READ_REGISTERS: {
+      // either block counts
+      const int ra = u16(header + 1);
+      const int rc = u16(header + 3);
+      const int wa = u16(header + 5);
+      const int wc = u16(header + 7);
+      const int lo = std::min(ra, wa);
+      return {lo, std::max(ra + rc, wa + wc) - lo};
+    }
+    default: return {};
+  }
+}
+
+}  // namespace
+
+struct SimModbusServer::Impl {
+  Impl(SimServerConfig c, SimWorld& w) : config(std::move(c)), world(w) {}
+
+  SimServerConfig config;
+  SimWorld& world;
+  ContextPtr listen_ctx;
+  int listen_fd = -1;
+  int wake[2] = {-1, -1};
+  std::uint16_t bound_port = 0;
+  std::thread listener;
+
+  struct Connection {
+    std::thread thread;
+    std::atomic<bool> finished{false};
+  };
+
+  mutable std::mutex mutex;  // everything below
+  ModbusFaults faults;
+  Clock::time_point no_reply_until{};
+  ServerCounters counters;
+  MappingPtr table_map;
+  MappingPtr encoder_map;
+  std::list<std::unique_ptr<Connection>> connections;
+  int open = 0;
+
+  void set_faults_locked(const ModbusFaults& f) {
+    faults = f;
+    no_reply_until = f.no_reply_for.count() > 0 ? Clock::now() + f.no_reply_for : Clock::time_point{};
+  }
+
+  bool stopping() const {
+    pollfd p{wake[0], POLLIN, 0};
+    return ::poll(&p, 1, 0) > 0;
+  }
+
+  /// Waits up to `delay` (wall); false when the server is stopping.
+  bool wait_for(std::chrono::milliseconds delay) const {
+    pollfd p{wake[0], POLLIN, 0};
+    return ::poll(&p, 1, static_cast<int>(delay.count())) == 0;
+  }
+
+  void sync_table_inputs() {
+    const TurntableRegisterMap& r = config.turntable_registers;
+    const TableStatus t = world.table_status();
+    std::uint16_t bits = 0;
+    if (t.homed) bits |= table_status_bit::homed;
+    if (t.moving) bits |= table_status_bit::moving;
+    if (t.in_position) bits |= table_status_bit::in_position;
+    if (t.fault) bits |= table_status_bit::fault;
+    if (t.estop) bits |= table_status_bit::estop;
+    if (t.heartbeat_lost) bits |= table_status_bit::heartbeat_lost;
+    std::uint16_t* in = table_map->tab_input_registers;
+    in[r.status] = bits;
+    in[r.fault_code] = static_cast<std::uint16_t>(t.fault_code);
+    in[r.command_counter] = t.command_counter;
+    const double u = r.angle_units_per_deg;
+    put32(in, r.heading, static_cast<std::uint32_t>(angle_to_raw(t.motor.heading_deg, u)), r.word_order);
+    put32(in, r.pitch, static_cast<std::uint32_t>(angle_to_raw(t.motor.pitch_deg, u)), r.word_order);
+    put32(in, r.roll, static_cast<std::uint32_t>(angle_to_raw(t.motor.roll_deg, u)), r.word_order);
+    table_map->tab_registers[r.command] = world.pending_command();
+  }
+
+  void sync_encoder_inputs() {
+    const EncoderRegisterMap& r = config.encoder_registers;
+    const EncoderCounts e = world.encoder_counts();
+    std::uint16_t* in = encoder_map->tab_input_registers;
+    put32(in, r.heading, e.heading, r.word_order);
+    put32(in, r.pitch, e.pitch, r.word_order);
+    put32(in, r.roll, e.roll, r.word_order);
+    std::uint16_t bits = 0;
+    if (e.valid) bits |= encoder_status_bit::valid;
+    if (e.overspeed) bits |= encoder_status_bit::overspeed;
+    if (e.battery_low) bits |= encoder_status_bit::battery_low;
+    in[r.status] = bits;
+  }
+
+  void apply_table_writes(WriteRange w) {
+    const TurntableRegisterMap& r = config.turntable_registers;
+    if (w.count <= 0 || w.address + w.count > table_map->nb_registers) return;  // refused by modbus_reply
+    ++counters.writes;
+    const std::uint16_t* hold = table_map->tab_registers;
+    const auto written = [&](int address) { return address >= w.address && address < w.address + w.count; };
+    if (written(r.max_rate)) world.set_max_rate(raw_to_rate(hold[r.max_rate], r.rate_units_per_deg_per_s));
+    if (written(r.heartbeat)) {
+      ++counters.heartbeats;
+      world.write_heartbeat(hold[r.heartbeat]);
+    }
+    if (written(r.command) && hold[r.command] != 0) {
+      ++counters.commands;
+      RawSetpoints sp;
+      sp.heading = decode_i32(hold + r.heading_setpoint, r.word_order);
+      sp.pitch = decode_i32(hold + r.pitch_setpoint, r.word_order);
+      sp.roll = decode_i32(hold + r.roll_setpoint, r.word_order);
+      sp.units_per_deg = r.angle_units_per_deg;
+      world.post_command(hold[r.command], sp);
+    }
+  }
+
+  enum class Outcome { keep, close };
+
+  Outcome handle(modbus_t* ctx, const std::uint8_t* query, int length) {
+    const int header = modbus_get_header_length(ctx);
+    if (length <= header) return Outcome::keep;
+    const int unit = query[header - 1];
+    std::chrono::milliseconds delay{0};
+    {
+      std::lock_guard lock(mutex);
+      ++counters.requests;
+      if (faults.drop_after_requests == 0) {
+        faults.drop_after_requests = -1;
+        ++counters.dropped_connections;
+        return Outcome::close;
+      }
+      if (faults.drop_after_requests > 0) --faults.drop_after_requests;
+      if (faults.no_reply_requests > 0) {
+        --faults.no_reply_requests;
+        ++counters.ignored;
+        return Outcome::keep;
+      }
+      if (Clock::now() < no_reply_until) {
+        ++counters.ignored;
+        return Outcome::keep;
+      }
+      delay = faults.reply_delay;
+    }
+    if (delay.count() > 0 && !wait_for(delay)) return Outcome::close;
+
+    std::lock_guard lock(mutex);
+    const bool is_table = unit == config.turntable_unit_id;
+    const bool is_encoder = unit == config.encoder_unit_id;
+    int exception = 0;
+    if (!is_table && !is_encoder) {
+      exception = MODBUS_EXCEPTION_GATEWAY_TARGET;
+    } else if (faults.exception_code != 0 && faults.exception_requests > 0) {
+      --faults.exception_requests;
+      exception = faults.exception_code;
+    } else if (faults.exception_code != 0 && faults.exception_address >= 0 && unit == faults.exception_unit_id) {
+      const WriteRange t = touched_range(query, header, length);
+      if (t.kind == faults.exception_kind && faults.exception_address >= t.address &&
+          faults.exception_address < t.address + t.count) {
+        exception = faults.exception_code;
+      }
+    }
+    if (exception != 0) {
+      ++counters.exceptions;
+      if (modbus_reply_exception(ctx, query, static_cast<unsigned>(exception)) < 0) return Outcome::close;
+      return Outcome::keep;
+    }
+    if (is_table) {
+      sync_table_inputs();
+    } else {
+      sync_encoder_inputs();
+    }
+    if (modbus_reply(ctx, query, length, is_table ? table_map.get() : encoder_map.get()) < 0) return Outcome::close;
+    ++counters.replies;
+    if (is_table) apply_table_writes(write_range(query, header, length));
+    return Outcome::keep;
+  }
+
+  void serve(int fd, Connection* self) {
+    ContextPtr ctx(modbus_new_tcp("127.0.0.1", bound_port));
+    if (ctx) {
+      modbus_set_socket(ctx.get(), fd);
+      std::uint8_t query[MODBUS_TCP_MAX_ADU_LENGTH];
+      for (;;) {
+        pollfd p[2] = {{fd, POLLIN, 0}, {wake[0], POLLIN, 0}};
+        if (::poll(p, 2, -1) < 0) {
+          if (errno == EINTR) continue;
+          break;
+        }
+        if (p[1].revents != 0) break;
+        const int rc = modbus_receive(ctx.get(), query);
+        if (rc < 0) break;  // closed by the peer or garbled framing
+        if (rc == 0) continue;
+        if (handle(ctx.get(), query, rc) == Outcome::close) break;
+      }
+    }
+    ::shutdown(fd, SHUT_RDWR);
+    ::close(fd);
+    {
+      std::lock_guard lock(mutex);
+      --open;
+    }
+    self->finished = true;
+  }
+
+  void reap_finished() {
+    std::lock_guard lock(mutex);
+    for (auto it = connections.begin(); it != connections.end();) {
+      if ((*it)->finished) {
+        (*it)->thread.join();
+        it = connections.erase(it);
+      } else {
+        ++it;
+      }
+    }
+  }
+
+  void accept_loop() {
+    for (;;) {
+      pollfd p[2] = {{listen_fd, POLLIN, 0}, {wake[0], POLLIN, 0}};
+      if (::poll(p, 2, 1000) < 0) {
+        if (errno == EINTR) continue;
+        return;
+      }
+      if (p[1].revents != 0) return;
+      reap_finished();
+      if ((p[0].revents & POLLIN) == 0) continue;
+      const int fd = ::accept4(listen_fd, nullptr, nullptr, SOCK_CLOEXEC);
+      if (fd < 0) continue;
+      std::lock_guard lock(mutex);
+      if (open >= config.max_connections) {
+        ::close(fd);
+        continue;
+      }
+      ++open;
+      ++counters.connections_accepted;
+      auto c = std::make_unique<Connection>();
+      Connection* raw = c.get();
+      c->thread = std::thread([this, fd, raw] { serve(fd, raw); });
+      connections.push_back(std::move(c));
+    }
+  }
+};
+
+SimModbusServer::SimModbusServer(SimServerConfig config, SimWorld& world)
+    : impl_(std::make_unique<Impl>(std::move(config), world)) {
+  const SimServerConfig& c = impl_->config;
+  if (c.turntable_unit_id < 0 || c.turntable_unit_id > 247 || c.encoder_unit_id < 0 || c.encoder_unit_id > 247 ||
+      c.turntable_unit_id == c.encoder_unit_id)
+    throw std::invalid_argument("sim server: unit ids must be distinct and in 0..247");
+  impl_->set_faults_locked(c.faults);
+}
+
+SimModbusServer::~SimModbusServer() { stop(); }
+
+void SimModbusServer::start() {
+  Impl& m = *impl_;
+  if (m.listener.joinable()) return;
+  const TurntableRegisterMap& t = m.config.turntable_registers;
+  const EncoderRegisterMap& e = m.config.encoder_registers;
+  const int holding = max_end({{t.heading_setpoint, 2}, {t.pitch_setpoint, 2}, {t.roll_setpoint, 2},
+                               {t.max_rate, 1}, {t.command, 1}, {t.heartbeat, 1}});
+  const int table_inputs = max_end({{t.status, 1}, {t.fault_code, 1}, {t.command_counter, 1}, {t.heading, 2},
+                                    {t.pitch, 2}, {t.roll, 2}});
+  const int encoder_inputs = max_end({{e.heading, 2}, {e.pitch, 2}, {e.roll, 2}, {e.status, 1}});
+  m.table_map.reset(modbus_mapping_new_start_address(0, 0, 0, 0, 0, holding, 0, table_inputs));
+  m.encoder_map.reset(modbus_mapping_new_start_address(0, 0, 0, 0, 0, 0, 0, encoder_inputs));
+  if (!m.table_map || !m.encoder_map) throw std::runtime_error("sim server: cannot allocate the register maps");
+
+  const std::string where = m.config.host + ":" + std::to_string(m.config.port);
+  m.listen_ctx.reset(modbus_new_tcp(m.config.host.c_str(), m.config.port));
+  if (!m.listen_ctx) throw std::runtime_error("sim server: bad listen address " + where);
+  m.listen_fd = modbus_tcp_listen(m.listen_ctx.get(), 16);
+  if (m.listen_fd < 0) {
+    const std::string reason = modbus_strerror(errno);
+    m.listen_ctx.reset();
+    throw std::runtime_error("sim server: cannot listen on " + where + ": " + reason);
+  }
+  sockaddr_in addr{};
+  socklen_t len = sizeof addr;
+  ::getsockname(m.listen_fd, reinterpret_cast<sockaddr*>(&addr), &len);
+  m.bound_port = ntohs(addr.sin_port);
+  if (::pipe2(m.wake, O_CLOEXEC) != 0) {
+    ::close(m.listen_fd);
+    m.listen_fd = -1;
+    throw std::runtime_error("sim server: cannot create its wake-up pipe");
+  }
+  m.listener = std::thread([&m] { m.accept_loop(); });
+}
+
+void SimModbusServer::stop() {
+  Impl& m = *impl_;
+  if (!m.listener.joinable()) return;
+  const char byte = 1;
+  [[maybe_unused]] const auto n = ::write(m.wake[1], &byte, 1);
+  m.listener.join();
+  std::list<std::unique_ptr<Impl::Connection>> connections;
+  {
+    std::lock_guard lock(m.mutex);
+    connections.swap(m.connections);
+  }
+  for (auto& c : connections) c->thread.join();
+  ::close(m.listen_fd);
+  m.listen_fd = -1;
+  m.listen_ctx.reset();
+  ::close(m.wake[0]);
+  ::close(m.wake[1]);
+  m.wake[0] = m.wake[1] = -1;
+}
+
+std::uint16_t SimModbusServer::port() const noexcept { return impl_->bound_port; }
+const std::string& SimModbusServer::host() const noexcept { return impl_->config.host; }
+const SimServerConfig& SimModbusServer::config() const noexcept { return impl_->config; }
+
+void SimModbusServer::set_faults(const ModbusFaults& faults) {
+  std::lock_guard lock(impl_->mutex);
+  impl_->set_faults_locked(faults);
+}
+
+ModbusFaults SimModbusServer::faults() const {
+  std::lock_guard lock(impl_->mutex);
+  return impl_->faults;
+}
+
+void SimModbusServer::set_no_reply(int requests) {
+  std::lock_guard lock(impl_->mutex);
+  impl_->faults.no_reply_requests = std::max(0, requests);
+}
+
+void SimModbusServer::set_no_reply_for(std::chrono::milliseconds duration) {
+  std::lock_guard lock(impl_->mutex);
+  impl_->faults.no_reply_for = duration;
+  impl_->no_reply_until = Clock::now() + duration;
+}
+
+void SimModbusServer::set_reply_delay(std::chrono::milliseconds delay) {
+  std::lock_guard lock(impl_->mutex);
+  impl_->faults.reply_delay = delay;
+}
+
+void SimModbusServer::set_exception(std::uint8_t code, int requests) {
+  std::lock_guard lock(impl_->mutex);
+  impl_->faults.exception_code = code;
+  impl_->faults.exception_requests = std::max(0, requests);
+  impl_->faults.exception_address = -1;
+}
+
+void SimModbusServer::set_exception_on_register(int unit_id, int address, std::uint8_t code, RegisterKind kind) {
+  std::lock_guard lock(impl_->mutex);
+  impl_->faults.exception_kind = kind;
+  impl_->faults.exception_code = code;
+  impl_->faults.exception_requests = 0;
+  impl_->faults.exception_unit_id = unit_id;
+  impl_->faults.exception_address = address;
+}
+
+void SimModbusServer::drop_connection_after(int requests) {
+  std::lock_guard lock(impl_->mutex);
+  impl_->faults.drop_after_requests = requests;
+}
+
+void SimModbusServer::clear_faults() { set_faults(ModbusFaults{}); }
+
+ServerCounters SimModbusServer::counters() const {
+  std::lock_guard lock(impl_->mutex);
+  return impl_->counters;
+}
+
+int SimModbusServer::open_connections() const {
+  std::lock_guard lock(impl_->mutex);
+  return impl_->open;
+}
+
+}  // namespace compass::drivers::sim
