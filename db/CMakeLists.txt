@@ -1,7 +1,15 @@
 # db: the run store. Owns the SQLite schema and every SQL statement; <sqlite3.h> stays private.
 add_library(compass_db
-  src/database.cpp
+  src/error.cpp
+  src/sqlite_handle.cpp
+  src/schema.cpp
+  src/sha256.cpp
+  src/run_store.cpp
 )
 add_library(compass::db ALIAS compass_db)
 target_include_directories(compass_db PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 target_link_libraries(compass_db PRIVATE SQLite::SQLite3 OpenSSL::Crypto compass_warnings)
+
+if(COMPASS_BUILD_BENCHMARKS AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/bench/db_benchmark.cpp)
+  add_subdirectory(bench)
+endif()

@@ -1,0 +1,301 @@
+// The run store: every reading the rig takes, in one SQLite file, so that a unit's certificate
+// can always be traced back to its raw data.
+//
+// Flow: the station controller opens a store, upserts its station and the unit under test,
+// begins a run (config text, software version, north offset and limit recorded with it), then
+// records each position together with all of its samples in ONE transaction (a position is
+// either complete or absent, and (run, phase, index) is unique, so a resumed run never holds a
+// position twice), records events as they happen, stores calibrations and certificates and
+// finally marks the run's state. export, replay, report and verify read the same records back.
+//
+// Durability: WAL journal with synchronous=FULL; every write call returns only after its
+// transaction is on disk. A crash, power cut or SIGKILL loses at most the write in flight.
+//
+// Safety of foreign files: open() inspects a file read-only before anything writes to it; a file
+// that is not a run store, is damaged or was written by a newer schema is refused with a DbError
+// naming the file, and left byte-for-byte unchanged. A missing or empty file is created.
+//
+// Thread-safety: a RunStore may be shared between threads; every call (and a Transaction, for
+// its whole lifetime) holds the store's internal lock. Two processes may open the same file;
+// writers then serialize on SQLite's lock (busy timeout 5 s).
+//
+// Units and frames: angles in degrees (encoder frame: heading from the encoder zero, see
+// Run::north_offset_deg), magnetometer in microtesla, accelerometer specific force in m/s^2,
+// both raw in the unit's body frame FRD; times in milliseconds (UTC epoch unless named
+// otherwise) and nanoseconds for host monotonic clocks.
+#pragma once
+
+#include <array>
+#include <cstdint>
+#include <filesystem>
+#include <memory>
+#include <optional>
+#include <string>
+#include <string_view>
+#include <vector>
+
+#include "compass/db/error.hpp"
+
+namespace compass::db {
+
+using RunId = std::int64_t;
+using PositionId = std::int64_t;
+using CalibrationId = std::int64_t;
+using CertificateId = std::int64_t;
+using EventId = std::int64_t;
+
+/// Current schema version (PRAGMA user_version) this build writes; older stores are migrated.
+inline constexpr int kSchemaVersion = 1;
+/// PRAGMA application_id of a compass-rig run store ("CMPS").
+inline constexpr std::int32_t kApplicationId = 0x434D5053;
+
+enum class RunState { running, interrupted, completed, failed, aborted };
+enum class Phase { calibration, verification };
+enum class Source { run, replay };
+enum class EventLevel { debug, info, warning, error };
+enum class Verdict { pass, fail };
+
+/// Stable lower-case names ("running", "calibration", "replay", "warning", "pass") as stored.
+const char* to_string(RunState state) noexcept;
+const char* to_string(Phase phase) noexcept;
+const char* to_string(Source source) noexcept;
+const char* to_string(EventLevel level) noexcept;
+const char* to_string(Verdict verdict) noexcept;
+/// Inverse of to_string; throws DbError(invalid_argument) on an unknown name.
+RunState run_state_from_string(std::string_view name);
+Phase phase_from_string(std::string_view name);
+Source source_from_string(std::string_view name);
+EventLevel event_level_from_string(std::string_view name);
+Verdict verdict_from_string(std::string_view name);
+
+/// A final state (completed, failed, aborted) never changes again.
+constexpr bool is_final(RunState state) noexcept {
+  return state == RunState::completed || state == RunState::failed || state == RunState::aborted;
+}
+
+/// Milliseconds since the UTC epoch, now.
+std::int64_t now_utc_ms();
+
+struct Station {
+  std::string station_id;  ///< e.g. "line1-st1"; unique
+  std::string description;
+};
+
+struct Unit {
+  std::string serial;  ///< unique
+  std::string model;
+  std::string firmware;
+  std::int64_t first_seen_utc_ms = 0;  ///< filled in by the store
+  std::int64_t last_seen_utc_ms = 0;   ///< filled in by the store
+};
+
+/// What the controller knows when a run begins.
+struct NewRun {
+  std::string unit_serial;  ///< must have been upserted
+  std::string station_id;   ///< must have been upserted
+  std::string software_version;
+  std::string git_revision;
+  std::string config_text;    ///< the effective configuration (TOML); its SHA-256 is stored
+  std::string operator_name;  ///< empty: none given
+  std::string method;         ///< calibration method requested ("" = default)
+  double north_offset_deg = 0.0;       ///< magnetic heading of the encoder's heading zero
+  double max_heading_error_deg = 0.5;  ///< certification limit
+  std::int64_t started_utc_ms = 0;     ///< 0: now
+};
+
+struct Run {
+  RunId id = 0;
+  std::string unit_serial;
+  std::string station_id;
+  RunState state = RunState::running;
+  std::string state_detail;  ///< why it failed/was aborted, "" otherwise
+  std::int64_t started_utc_ms = 0;
+  std::optional<std::int64_t> ended_utc_ms;  ///< set when the state becomes final
+  std::string software_version;
+  std::string git_revision;
+  std::string config_text;
+  std::string config_sha256;  ///< lower-case hex SHA-256 of config_text
+  std::string operator_name;
+  std::string method;
+  double north_offset_deg = 0.0;
+  double max_heading_error_deg = 0.5;
+};
+
+/// One reading of the unit under test, raw.
+struct Sample {
+  std::int64_t sequence = 0;           ///< the unit's sentence sequence number
+  std::int64_t device_time_ms = 0;     ///< the unit's own clock
+  std::int64_t host_monotonic_ns = 0;  ///< host steady clock when the sentence arrived
+  std::array<double, 3> mag_raw_uT{};      ///< body FRD, microtesla
+  std::array<double, 3> accel_raw_mps2{};  ///< body FRD specific force, m/s^2
+  double temperature_degC = 0.0;
+  std::optional<double> unit_heading_deg;  ///< heading the unit computed itself, if it has a cal
+};
+
+/// One turntable position and every sample taken there. Stored atomically with its samples.
+struct Position {
+  PositionId id = 0;  ///< filled in by the store
+  Phase phase = Phase::calibration;
+  std::int32_t index = 0;  ///< index in its phase's schedule, from 0
+  double commanded_heading_deg = 0.0;
+  double commanded_pitch_deg = 0.0;
+  double commanded_roll_deg = 0.0;
+  double truth_heading_deg = 0.0;  ///< encoder (truth), from the encoder's zero, [0, 360)
+  double truth_pitch_deg = 0.0;    ///< encoder, (-180, 180]
+  double truth_roll_deg = 0.0;     ///< encoder, (-180, 180]
+  double settle_time_ms = 0.0;     ///< time from the move command to in-position and settled
+  std::int64_t recorded_utc_ms = 0;  ///< 0: now
+  std::vector<Sample> samples;       ///< in the order they were received
+};
+
+/// Last committed position of each phase of a run: where a resumed run continues.
+struct ResumePoint {
+  RunId run_id = 0;
+  std::optional<std::int32_t> last_calibration_index;   ///< highest committed index, if any
+  std::optional<std::int32_t> last_verification_index;  ///< highest committed index, if any
+  std::vector<std::int32_t> calibration_indices;   ///< every committed index, ascending
+  std::vector<std::int32_t> verification_indices;  ///< every committed index, ascending
+};
+
+/// A fitted calibration: m_cal = mag_matrix * (m_raw - mag_offset_uT), likewise for accel.
+/// Matrices row-major. calibration_json is the full document (Calibration JSON of interfaces.md)
+/// as the producer wrote it; the store keeps it verbatim.
+struct Calibration {
+  CalibrationId id = 0;  ///< filled in by the store
+  RunId run_id = 0;
+  std::string method;
+  std::string fit_status = "ok";  ///< calib::to_string(FitStatus)
+  std::array<double, 9> mag_matrix{1, 0, 0, 0, 1, 0, 0, 0, 1};
+  std::array<double, 3> mag_offset_uT{};
+  std::array<double, 9> accel_matrix{1, 0, 0, 0, 1, 0, 0, 0, 1};
+  std::array<double, 3> accel_offset_mps2{};
+  std::optional<double> lambda;  ///< Tikhonov regularisation weight, if the method has one
+  std::string quality_json = "{}";
+  std::string calibration_json;
+  Source source = Source::run;
+  std::int64_t created_utc_ms = 0;  ///< 0: now
+};
+
+/// A unit's verdict on its verification positions, and the hash of the raw data it rests on.
+struct Certificate {
+  CertificateId id = 0;  ///< filled in by the store
+  RunId run_id = 0;
+  CalibrationId calibration_id = 0;
+  Verdict verdict = Verdict::fail;
+  double limit_deg = 0.0;
+  double peak_error_deg = 0.0;  ///< max |heading error| over the verification samples
+  double rms_error_deg = 0.0;
+  double mean_error_deg = 0.0;  ///< signed mean
+  std::string samples_sha256;   ///< RunStore::samples_sha256(run_id) when it was issued
+  std::string detail_json = "{}";
+  Source source = Source::run;
+  std::int64_t created_utc_ms = 0;  ///< 0: now
+};
+
+struct Event {
+  EventId id = 0;                ///< filled in by the store
+  std::optional<RunId> run_id;   ///< none: a station-level event
+  std::int64_t time_utc_ms = 0;  ///< 0: now
+  EventLevel level = EventLevel::info;
+  std::string kind;  ///< "fault", "retry", "reconnect", "operator", "dropped_sentences", ...
+  std::string detail;
+};
+
+class RunStore;
+
+/// RAII transaction over a store: rolls back on destruction unless commit() was called.
+/// Nested use (a Transaction while another is open, or a write call inside one) becomes a
+/// savepoint of the outer transaction; only the outermost commit() makes anything durable.
+class Transaction {
+ public:
+  explicit Transaction(RunStore& store);
+  ~Transaction();
+  Transaction(const Transaction&) = delete;
+  Transaction& operator=(const Transaction&) = delete;
+  void commit();
+
+ private:
+  RunStore& store_;
+  bool done_ = false;
+  bool outermost_ = false;
+  std::int64_t savepoint_ = 0;
+};
+
+class RunStore {
+ public:
+  enum class Mode { read_write, read_only };
+
+  /// Opens (creating it if missing or empty, in read_write mode) the store at `path`.
+  /// Throws DbError (not_a_database, foreign_database, schema_too_new, damaged, sqlite), naming
+  /// the file, without having modified it.
+  static RunStore open(const std::filesystem::path& path, Mode mode = Mode::read_write);
+  /// A private in-memory store (tests).
+  static RunStore open_memory();
+
+  RunStore(RunStore&&) noexcept;
+  RunStore& operator=(RunStore&&) noexcept;
+  ~RunStore();
+
+  const std::filesystem::path& path() const noexcept;  ///< ":memory:" for open_memory()
+  int schema_version() const;
+
+  // ---- writers (each one durable transaction, or part of an open Transaction) ----
+  void upsert_station(const Station& station);
+  /// Inserts the unit or updates model/firmware and last_seen.
+  void upsert_unit(const Unit& unit);
+  RunId begin_run(const NewRun& run);
+  /// Stores the position row and all its samples atomically; throws
+  /// DbError(duplicate_position) if (run, phase, index) exists, DbError(invalid_state) if the
+  /// run is not `running`. Returns the position id.
+  PositionId record_position(RunId run, const Position& position);
+  EventId record_event(const Event& event);
+  CalibrationId store_calibration(const Calibration& calibration);
+  CertificateId store_certificate(const Certificate& certificate);
+  /// running -> any; interrupted -> running (resume) or a final state; final states never
+  /// change (DbError invalid_state). A final state sets ended_utc_ms.
+  void set_run_state(RunId run, RunState state, std::string_view detail = {});
+  /// Marks every `running` run of the unit (all units if serial empty) `interrupted`: call at
+  /// start-up, when no other process is recording for it. Returns how many were marked.
+  int mark_running_interrupted(std::string_view unit_serial = {});
+
+  // ---- readers ----
+  std::optional<Station> station(std::string_view station_id) const;
+  std::optional<Unit> unit(std::string_view serial) const;
+  std::vector<Unit> units() const;  ///< by serial
+  std::optional<Run> run(RunId id) const;
+  /// Runs of one unit (all units if serial empty), oldest first.
+  std::vector<Run> runs(std::string_view unit_serial = {}) const;
+  /// Most recent run of the unit in `state` (any state if none given).
+  std::optional<Run> latest_run(std::string_view unit_serial,
+                                std::optional<RunState> state = std::nullopt) const;
+  /// Most recent run of the unit that is `running` or `interrupted` (for --resume).
+  std::optional<Run> find_unfinished_run(std::string_view unit_serial) const;
+  ResumePoint resume_point(RunId run) const;
+  /// Positions of a run (one phase or both), ordered by phase (calibration first) then index,
+  /// each with its samples in received order.
+  std::vector<Position> positions(RunId run, std::optional<Phase> phase = std::nullopt) const;
+  std::size_t sample_count(RunId run) const;
+  std::vector<Calibration> calibrations(RunId run) const;  ///< oldest first
+  std::optional<Calibration> calibration(CalibrationId id) const;
+  std::vector<Certificate> certificates(RunId run) const;  ///< oldest first
+  std::vector<Event> events(std::optional<RunId> run = std::nullopt) const;  ///< oldest first
+
+  /// SHA-256 (lower-case hex) of the run's raw samples in the canonical serialization of
+  /// docs/database.md: every position of both phases in (phase, index) order, every sample in
+  /// received order, one line of %.17g fields each.
+  std::string samples_sha256(RunId run) const;
+  /// The canonical serialization itself (what samples_sha256 hashes).
+  static std::string canonical_samples_text(const std::vector<Position>& positions);
+  static std::string sha256_hex(std::string_view bytes);
+
+  /// PRAGMA integrity_check; returns "ok" or the first problems reported.
+  std::string integrity_check() const;
+
+ private:
+  struct Impl;
+  explicit RunStore(std::unique_ptr<Impl> impl);
+  std::unique_ptr<Impl> impl_;
+  friend class Transaction;
+};
+
+}  // namespace compass::db

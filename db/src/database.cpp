@@ -1,2 +1,0 @@
-// The run store is being built (issue 4).
-namespace compass::db {}

@@ -1,0 +1,177 @@
+// Schema history. Version 0 is an empty database; each migration i takes version i to i + 1 and
+// runs inside the opener's transaction, so a store is never left half-migrated.
+#include "schema.hpp"
+
+#include <functional>
+#include <string>
+
+#include "compass/db/run_store.hpp"
+
+namespace compass::db::detail {
+
+const std::vector<std::string>& calibration_coefficient_columns() {
+  static const std::vector<std::string> columns = [] {
+    std::vector<std::string> c;
+    for (const char* sensor : {"mag", "accel"}) {
+      for (int r = 0; r < 3; ++r)
+        for (int k = 0; k < 3; ++k) c.push_back(std::string(sensor) + "_m" + std::to_string(r) + std::to_string(k));
+      const char* unit = std::string(sensor) == "mag" ? "uT" : "mps2";
+      for (const char* axis : {"x", "y", "z"}) c.push_back(std::string(sensor) + "_offset_" + axis + "_" + unit);
+    }
+    return c;
+  }();
+  return columns;
+}
+
+const std::vector<std::string>& required_tables() {
+  static const std::vector<std::string> tables = {"stations",     "units",        "runs",  "positions",
+                                                  "samples",      "calibrations", "certificates",
+                                                  "events"};
+  return tables;
+}
+
+namespace {
+
+std::string schema_v1() {
+  std::string coefficients;
+  for (const auto& c : calibration_coefficient_columns()) coefficients += "  " + c + " REAL NOT NULL,\n";
+  return R"sql(
+CREATE TABLE stations (
+  id INTEGER PRIMARY KEY,
+  station_id TEXT NOT NULL UNIQUE,
+  description TEXT NOT NULL DEFAULT '',
+  created_utc_ms INTEGER NOT NULL
+);
+CREATE TABLE units (
+  id INTEGER PRIMARY KEY,
+  serial TEXT NOT NULL UNIQUE CHECK (length(serial) > 0),
+  model TEXT NOT NULL DEFAULT '',
+  firmware TEXT NOT NULL DEFAULT '',
+  first_seen_utc_ms INTEGER NOT NULL,
+  last_seen_utc_ms INTEGER NOT NULL
+);
+CREATE TABLE runs (
+  id INTEGER PRIMARY KEY,
+  unit_id INTEGER NOT NULL REFERENCES units(id),
+  station_id INTEGER NOT NULL REFERENCES stations(id),
+  state TEXT NOT NULL CHECK (state IN ('running','interrupted','completed','failed','aborted')),
+  state_detail TEXT NOT NULL DEFAULT '',
+  started_utc_ms INTEGER NOT NULL,
+  ended_utc_ms INTEGER,
+  software_version TEXT NOT NULL,
+  git_revision TEXT NOT NULL,
+  config_text TEXT NOT NULL,
+  config_sha256 TEXT NOT NULL,
+  operator_name TEXT,
+  method TEXT NOT NULL DEFAULT '',
+  north_offset_deg REAL NOT NULL,
+  max_heading_error_deg REAL NOT NULL
+);
+CREATE INDEX runs_by_unit ON runs(unit_id, id);
+CREATE TABLE positions (
+  id INTEGER PRIMARY KEY,
+  run_id INTEGER NOT NULL REFERENCES runs(id),
+  phase TEXT NOT NULL CHECK (phase IN ('calibration','verification')),
+  idx INTEGER NOT NULL CHECK (idx >= 0),
+  commanded_heading_deg REAL NOT NULL,
+  commanded_pitch_deg REAL NOT NULL,
+  commanded_roll_deg REAL NOT NULL,
+  truth_heading_deg REAL NOT NULL,
+  truth_pitch_deg REAL NOT NULL,
+  truth_roll_deg REAL NOT NULL,
+  settle_time_ms REAL NOT NULL,
+  recorded_utc_ms INTEGER NOT NULL,
+  sample_count INTEGER NOT NULL,
+  UNIQUE (run_id, phase, idx)
+);
+CREATE TABLE samples (
+  position_id INTEGER NOT NULL REFERENCES positions(id),
+  ordinal INTEGER NOT NULL,
+  sequence INTEGER NOT NULL,
+  device_time_ms INTEGER NOT NULL,
+  host_monotonic_ns INTEGER NOT NULL,
+  mag_x_uT REAL NOT NULL,
+  mag_y_uT REAL NOT NULL,
+  mag_z_uT REAL NOT NULL,
+  accel_x_mps2 REAL NOT NULL,
+  accel_y_mps2 REAL NOT NULL,
+  accel_z_mps2 REAL NOT NULL,
+  temperature_degC REAL NOT NULL,
+  unit_heading_deg REAL,
+  PRIMARY KEY (position_id, ordinal)
+) WITHOUT ROWID;
+CREATE TABLE calibrations (
+  id INTEGER PRIMARY KEY,
+  run_id INTEGER NOT NULL REFERENCES runs(id),
+  method TEXT NOT NULL,
+  fit_status TEXT NOT NULL,
+)sql" + coefficients +
+         R"sql(  lambda REAL,
+  quality_json TEXT NOT NULL,
+  calibration_json TEXT NOT NULL,
+  source TEXT NOT NULL CHECK (source IN ('run','replay')),
+  created_utc_ms INTEGER NOT NULL
+);
+CREATE INDEX calibrations_by_run ON calibrations(run_id, id);
+CREATE TABLE certificates (
+  id INTEGER PRIMARY KEY,
+  run_id INTEGER NOT NULL REFERENCES runs(id),
+  calibration_id INTEGER NOT NULL REFERENCES calibrations(id),
+  verdict TEXT NOT NULL CHECK (verdict IN ('pass','fail')),
+  limit_deg REAL NOT NULL,
+  peak_error_deg REAL NOT NULL,
+  rms_error_deg REAL NOT NULL,
+  mean_error_deg REAL NOT NULL,
+  samples_sha256 TEXT NOT NULL CHECK (length(samples_sha256) = 64),
+  detail_json TEXT NOT NULL,
+  source TEXT NOT NULL CHECK (source IN ('run','replay')),
+  created_utc_ms INTEGER NOT NULL
+);
+CREATE INDEX certificates_by_run ON certificates(run_id, id);
+CREATE TABLE events (
+  id INTEGER PRIMARY KEY,
+  run_id INTEGER REFERENCES runs(id),
+  time_utc_ms INTEGER NOT NULL,
+  level TEXT NOT NULL CHECK (level IN ('debug','info','warning','error')),
+  kind TEXT NOT NULL,
+  detail TEXT NOT NULL DEFAULT ''
+);
+CREATE INDEX events_by_run ON events(run_id, id);
+
+-- Recorded evidence is append-only: nothing updates or deletes a reading, a calibration or a
+-- certificate once written.
+CREATE TRIGGER samples_no_update BEFORE UPDATE ON samples
+  BEGIN SELECT RAISE(ABORT, 'recorded samples are immutable'); END;
+CREATE TRIGGER samples_no_delete BEFORE DELETE ON samples
+  BEGIN SELECT RAISE(ABORT, 'recorded samples are immutable'); END;
+CREATE TRIGGER positions_no_update BEFORE UPDATE ON positions
+  BEGIN SELECT RAISE(ABORT, 'recorded positions are immutable'); END;
+CREATE TRIGGER positions_no_delete BEFORE DELETE ON positions
+  BEGIN SELECT RAISE(ABORT, 'recorded positions are immutable'); END;
+CREATE TRIGGER calibrations_no_update BEFORE UPDATE ON calibrations
+  BEGIN SELECT RAISE(ABORT, 'stored calibrations are immutable'); END;
+CREATE TRIGGER calibrations_no_delete BEFORE DELETE ON calibrations
+  BEGIN SELECT RAISE(ABORT, 'stored calibrations are immutable'); END;
+CREATE TRIGGER certificates_no_update BEFORE UPDATE ON certificates
+  BEGIN SELECT RAISE(ABORT, 'stored certificates are immutable'); END;
+CREATE TRIGGER certificates_no_delete BEFORE DELETE ON certificates
+  BEGIN SELECT RAISE(ABORT, 'stored certificates are immutable'); END;
+)sql";
+}
+
+}  // namespace
+
+void migrate(const Connection& connection, int from_version) {
+  // migrations[i] takes the schema from version i to i + 1.
+  const std::vector<std::function<void(const Connection&)>> migrations = {
+      [](const Connection& c) { c.exec(schema_v1().c_str()); },
+  };
+  static_assert(kSchemaVersion == 1, "add the migration for the new schema version");
+  for (int v = from_version; v < kSchemaVersion; ++v) {
+    migrations.at(static_cast<std::size_t>(v))(connection);
+    connection.exec(("PRAGMA user_version = " + std::to_string(v + 1)).c_str());
+  }
+  connection.exec(("PRAGMA application_id = " + std::to_string(kApplicationId)).c_str());
+}
+
+}  // namespace compass::db::detail

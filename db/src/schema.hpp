@@ -1,0 +1,22 @@
+// Schema of the run store and its migrations (PRAGMA user_version), private to db/.
+#pragma once
+
+#include <string>
+#include <vector>
+
+#include "sqlite_handle.hpp"
+
+namespace compass::db::detail {
+
+/// Column names of the 24 calibration coefficients, in the order of Calibration's arrays:
+/// mag_m00..mag_m22, mag_offset_{x,y,z}_uT, accel_m00..accel_m22, accel_offset_{x,y,z}_mps2.
+const std::vector<std::string>& calibration_coefficient_columns();
+
+/// Tables a store of the current version must hold (checked on open).
+const std::vector<std::string>& required_tables();
+
+/// Brings the schema from `from_version` to kSchemaVersion, each step in the caller's
+/// transaction; sets application_id and user_version.
+void migrate(const Connection& connection, int from_version);
+
+}  // namespace compass::db::detail

@@ -1,0 +1,156 @@
+#include "sqlite_handle.hpp"
+
+#include <string>
+#include <utility>
+
+namespace compass::db::detail {
+
+void throw_sqlite(sqlite3* db, int rc, const std::string& file, std::string_view what,
+                  DbErrorKind kind) {
+  const int extended = db != nullptr ? sqlite3_extended_errcode(db) : rc;
+  const char* msg = db != nullptr ? sqlite3_errmsg(db) : sqlite3_errstr(rc);
+  const int code = (extended & 0xff) == (rc & 0xff) ? extended : rc;
+  if (kind == DbErrorKind::sqlite) {
+    const int primary = code & 0xff;
+    if (primary == SQLITE_NOTADB) kind = DbErrorKind::not_a_database;
+    if (primary == SQLITE_CORRUPT) kind = DbErrorKind::damaged;
+    if (primary == SQLITE_READONLY) kind = DbErrorKind::read_only;
+  }
+  throw DbError(kind,
+                file + ": " + std::string(what) + ": " + (msg ? msg : "unknown error") +
+                    " (sqlite code " + std::to_string(code) + ")",
+                code);
+}
+
+Connection::Connection(const std::string& file, int flags) : file_(file) {
+  const int rc = sqlite3_open_v2(file.c_str(), &db_, flags | SQLITE_OPEN_EXRESCODE, nullptr);
+  if (rc != SQLITE_OK) {
+    std::string msg = db_ ? sqlite3_errmsg(db_) : sqlite3_errstr(rc);
+    sqlite3_close_v2(db_);
+    db_ = nullptr;
+    DbErrorKind kind = DbErrorKind::sqlite;
+    if ((rc & 0xff) == SQLITE_NOTADB) kind = DbErrorKind::not_a_database;
+    throw DbError(kind, file + ": cannot open: " + msg + " (sqlite code " + std::to_string(rc) + ")",
+                  rc);
+  }
+}
+
+Connection::Connection(Connection&& other) noexcept
+    : db_(std::exchange(other.db_, nullptr)), file_(std::move(other.file_)) {}
+
+Connection& Connection::operator=(Connection&& other) noexcept {
+  if (this != &other) {
+    close();
+    db_ = std::exchange(other.db_, nullptr);
+    file_ = std::move(other.file_);
+  }
+  return *this;
+}
+
+Connection::~Connection() { close(); }
+
+void Connection::close() noexcept {
+  if (db_ != nullptr) {
+    sqlite3_close_v2(db_);
+    db_ = nullptr;
+  }
+}
+
+void Connection::exec(const char* sql) const {
+  char* err = nullptr;
+  const int rc = sqlite3_exec(db_, sql, nullptr, nullptr, &err);
+  sqlite3_free(err);
+  if (rc != SQLITE_OK) throw_sqlite(db_, rc, file_, std::string("executing ") + sql);
+}
+
+std::int64_t Connection::query_int(const char* sql) const {
+  Statement s(*this, sql, false);
+  if (!s.step()) throw DbError(DbErrorKind::sqlite, file_ + ": no result from " + sql);
+  return s.column_int(0);
+}
+
+Statement::Statement(const Connection& connection, std::string_view sql, bool persistent)
+    : db_(connection.get()), file_(&connection.file()) {
+  const int rc = sqlite3_prepare_v3(db_, sql.data(), static_cast<int>(sql.size()),
+                                    persistent ? SQLITE_PREPARE_PERSISTENT : 0, &stmt_, nullptr);
+  if (rc != SQLITE_OK) throw_sqlite(db_, rc, *file_, "preparing " + std::string(sql));
+}
+
+Statement::Statement(Statement&& other) noexcept
+    : stmt_(std::exchange(other.stmt_, nullptr)), db_(other.db_), file_(other.file_) {}
+
+Statement& Statement::operator=(Statement&& other) noexcept {
+  if (this != &other) {
+    sqlite3_finalize(stmt_);
+    stmt_ = std::exchange(other.stmt_, nullptr);
+    db_ = other.db_;
+    file_ = other.file_;
+  }
+  return *this;
+}
+
+Statement::~Statement() { sqlite3_finalize(stmt_); }
+
+namespace {
+void check_bind(int rc, sqlite3* db, const std::string* file) {
+  if (rc != SQLITE_OK) throw_sqlite(db, rc, *file, "binding a parameter");
+}
+}  // namespace
+
+void Statement::bind(int index, double value) {
+  check_bind(sqlite3_bind_double(stmt_, index, value), db_, file_);
+}
+void Statement::bind(int index, std::int64_t value) {
+  check_bind(sqlite3_bind_int64(stmt_, index, value), db_, file_);
+}
+void Statement::bind(int index, std::string_view value) {
+  // An empty view may have no data pointer; SQLite would store that as NULL, not ''.
+  check_bind(sqlite3_bind_text64(stmt_, index, value.data() ? value.data() : "", value.size(), SQLITE_TRANSIENT,
+                                 SQLITE_UTF8),
+             db_, file_);
+}
+void Statement::bind(int index, std::optional<double> value) {
+  if (value) bind(index, *value); else bind_null(index);
+}
+void Statement::bind(int index, std::optional<std::int64_t> value) {
+  if (value) bind(index, *value); else bind_null(index);
+}
+void Statement::bind_null(int index) { check_bind(sqlite3_bind_null(stmt_, index), db_, file_); }
+
+bool Statement::step() {
+  const int rc = sqlite3_step(stmt_);
+  if (rc == SQLITE_ROW) return true;
+  if (rc == SQLITE_DONE) return false;
+  throw_sqlite(db_, rc, *file_, std::string("executing ") + sqlite3_sql(stmt_));
+}
+
+void Statement::run() {
+  while (step()) {
+  }
+}
+
+void Statement::reset() noexcept {
+  sqlite3_reset(stmt_);
+  sqlite3_clear_bindings(stmt_);
+}
+
+double Statement::column_double(int col) const { return sqlite3_column_double(stmt_, col); }
+std::int64_t Statement::column_int(int col) const { return sqlite3_column_int64(stmt_, col); }
+std::string Statement::column_text(int col) const {
+  const auto* p = reinterpret_cast<const char*>(sqlite3_column_text(stmt_, col));
+  const int n = sqlite3_column_bytes(stmt_, col);
+  return p ? std::string(p, static_cast<std::size_t>(n)) : std::string();
+}
+bool Statement::column_is_null(int col) const {
+  return sqlite3_column_type(stmt_, col) == SQLITE_NULL;
+}
+std::optional<double> Statement::column_optional_double(int col) const {
+  if (column_is_null(col)) return std::nullopt;
+  return column_double(col);
+}
+std::optional<std::int64_t> Statement::column_optional_int(int col) const {
+  if (column_is_null(col)) return std::nullopt;
+  return column_int(col);
+}
+
+}  // namespace compass::db::detail

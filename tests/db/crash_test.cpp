@@ -1,0 +1,182 @@
+// Crash safety on a real file: a writer process is SIGKILLed at random moments (while creating
+// the store, beginning the run, in the middle of a position's transaction, while completing);
+// afterwards the store must open, pass integrity_check, hold only complete positions with exact
+// values, and a new writer must resume the run and finish it with every position exactly once.
+#include <signal.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <chrono>
+#include <map>
+#include <random>
+#include <thread>
+
+#include <gtest/gtest.h>
+
+#include "compass/db/run_store.hpp"
+#include "test_support.hpp"
+
+namespace compass::db {
+namespace {
+
+constexpr int kCalibrationPositions = 16;
+constexpr int kVerificationPositions = 8;
+constexpr int kSamples = 20;
+const char* const kSerial = "KILL-0001";
+
+struct Writer {
+  pid_t pid = -1;
+  int stdout_fd = -1;  ///< the writer prints "run N" once its run is begun
+};
+
+Writer spawn_writer(const std::filesystem::path& db) {
+  int fds[2];
+  if (::pipe(fds) != 0) return {};
+  const pid_t pid = ::fork();
+  if (pid == 0) {
+    const std::string cal = std::to_string(kCalibrationPositions);
+    const std::string ver = std::to_string(kVerificationPositions);
+    const std::string n = std::to_string(kSamples);
+    ::dup2(fds[1], STDOUT_FILENO);
+    ::close(fds[0]);
+    ::close(fds[1]);
+    ::execl(COMPASS_DB_WRITER, COMPASS_DB_WRITER, db.c_str(), kSerial, cal.c_str(), ver.c_str(),
+            n.c_str(), static_cast<char*>(nullptr));
+    ::_exit(127);
+  }
+  ::close(fds[1]);
+  return {pid, fds[0]};
+}
+
+/// Blocks until the writer prints a line starting with `prefix` ("run " once its run is begun,
+/// "done" once it is completed); false if it exited first.
+bool wait_line(const Writer& w, const std::string& prefix) {
+  std::string line;
+  char c = 0;
+  while (::read(w.stdout_fd, &c, 1) == 1) {
+    if (c != '\n') {
+      line.push_back(c);
+      continue;
+    }
+    if (line.rfind(prefix, 0) == 0) return true;
+    line.clear();
+  }
+  return false;
+}
+
+int wait_exit(const Writer& w) {
+  int status = 0;
+  ::waitpid(w.pid, &status, 0);
+  ::close(w.stdout_fd);
+  return status;
+}
+
+/// Checks the invariants of a store a writer may have died on; returns how many positions it holds.
+std::size_t check_store_after_crash(const std::filesystem::path& db) {
+  auto store = RunStore::open(db);  // must not be refused
+  EXPECT_EQ(store.integrity_check(), "ok");
+  const auto runs = store.runs(kSerial);
+  EXPECT_LE(runs.size(), 1u);
+  std::size_t positions = 0;
+  for (const auto& run : runs) {
+    for (const auto& p : store.positions(run.id)) {
+      ++positions;
+      const auto expected = test::expected_position(p.phase, p.index, kSamples);
+      EXPECT_EQ(p.samples.size(), expected.samples.size()) << "incomplete position " << p.index;
+      EXPECT_EQ(p.truth_heading_deg, expected.truth_heading_deg);
+      for (std::size_t k = 0; k < std::min(p.samples.size(), expected.samples.size()); ++k)
+        EXPECT_TRUE(test::same_sample(p.samples[k], expected.samples[k]));
+    }
+  }
+  return positions;
+}
+
+TEST(RunStoreCrash, SigkilledWriterLeavesAConsistentResumableStore) {
+  test::TempDir dir;
+  // An empty store to start most trials from; every fourth trial starts without a file and is
+  // killed at any moment (creation, open, begin, recording, completion); the others are killed
+  // after a random number of committed positions, inside the next position's transaction.
+  const auto empty_store = dir / "template.db";
+  RunStore::open(empty_store);
+  // Time one undisturbed writer, so kill moments spread over its whole life (from the start,
+  // and from the moment its run is begun).
+  std::filesystem::copy_file(empty_store, dir / "timing.db");
+  const auto t0 = std::chrono::steady_clock::now();
+  const Writer timing = spawn_writer(dir / "timing.db");
+  ASSERT_TRUE(wait_line(timing, "run "));
+  const auto t1 = std::chrono::steady_clock::now();
+  ASSERT_TRUE(wait_line(timing, "done"));
+  const auto t2 = std::chrono::steady_clock::now();
+  ASSERT_EQ(wait_exit(timing), 0);
+  const auto t3 = std::chrono::steady_clock::now();
+  const double life_us = std::chrono::duration<double, std::micro>(t3 - t0).count();
+  const double run_us = std::chrono::duration<double, std::micro>(t2 - t1).count();
+
+  std::mt19937_64 rng(20261213);
+  std::uniform_real_distribution<double> any_moment(0.0, 1.1 * life_us);
+  constexpr int kTotal = kCalibrationPositions + kVerificationPositions;
+  const double commit_us = run_us / kTotal;
+  std::uniform_real_distribution<double> commit_moment(0.0, commit_us);
+  std::uniform_int_distribution<int> committed_before_kill(1, kTotal - 1);
+  constexpr int kTrials = 32;
+  int killed_mid_run = 0;
+  for (int trial = 0; trial < kTrials; ++trial) {
+    SCOPED_TRACE("trial " + std::to_string(trial));
+    const auto db = dir / ("kill-" + std::to_string(trial) + ".db");
+    if (trial % 4 != 0) std::filesystem::copy_file(empty_store, db);
+    const int kills = 1 + trial % 2;  // odd trials also kill the resuming writer
+    bool finished = false;
+    for (int k = 0; k < kills && !finished; ++k) {
+      const Writer w = spawn_writer(db);
+      // Every fourth trial: any moment of the writer's life (creation, open, begin); else a
+      // moment while it records positions.
+      if (trial % 4 == 0) {
+        std::this_thread::sleep_for(std::chrono::microseconds(static_cast<long>(any_moment(rng))));
+      } else if (wait_line(w, "run ")) {
+        // After a random number of committed positions, at a random moment of the next one.
+        const int n = committed_before_kill(rng);
+        bool alive = true;
+        for (int c = 0; c < n && alive; ++c) alive = wait_line(w, "pos ");
+        std::this_thread::sleep_for(std::chrono::microseconds(static_cast<long>(commit_moment(rng))));
+      }
+      ::kill(w.pid, SIGKILL);
+      const int status = wait_exit(w);
+      ASSERT_TRUE((WIFSIGNALED(status) && WTERMSIG(status) == SIGKILL) ||
+                  (WIFEXITED(status) && WEXITSTATUS(status) == 0))
+          << "writer failed on its own, status " << status;
+      finished = WIFEXITED(status);  // the kill came after the writer had completed the run
+      if (!std::filesystem::exists(db)) continue;  // killed before the store was created
+      const std::size_t held = check_store_after_crash(db);
+      const auto latest = RunStore::open(db, RunStore::Mode::read_only).latest_run(kSerial);
+      finished = finished || (latest && latest->state == RunState::completed);
+      if (held > 0 && held < kCalibrationPositions + kVerificationPositions) ++killed_mid_run;
+    }
+    // Resume to the end.
+    if (!finished) {
+      ASSERT_EQ(wait_exit(spawn_writer(db)), 0);
+    }
+    auto store = RunStore::open(db, RunStore::Mode::read_only);
+    EXPECT_EQ(store.integrity_check(), "ok");
+    const auto runs = store.runs(kSerial);
+    ASSERT_EQ(runs.size(), 1u);
+    EXPECT_EQ(runs[0].state, RunState::completed);
+    std::map<std::pair<Phase, int>, int> seen;
+    for (const auto& p : store.positions(runs[0].id)) {
+      ++seen[{p.phase, p.index}];
+      EXPECT_EQ(p.samples.size(), static_cast<std::size_t>(kSamples));
+    }
+    EXPECT_EQ(seen.size(), static_cast<std::size_t>(kCalibrationPositions + kVerificationPositions));
+    for (const auto& [key, count] : seen) EXPECT_EQ(count, 1);
+    for (int i = 0; i < kCalibrationPositions; ++i) EXPECT_EQ((seen[{Phase::calibration, i}]), 1);
+    for (int i = 0; i < kVerificationPositions; ++i) EXPECT_EQ((seen[{Phase::verification, i}]), 1);
+    EXPECT_EQ(store.sample_count(runs[0].id),
+              static_cast<std::size_t>((kCalibrationPositions + kVerificationPositions) * kSamples));
+  }
+  // The kills must actually have hit writers in the middle of their runs.
+  EXPECT_GE(killed_mid_run, kTrials / 3) << "life " << life_us << " us";
+  std::printf("killed %d writers in the middle of a run (writer life %.0f ms)\n", killed_mid_run,
+              life_us / 1000.0);
+}
+
+}  // namespace
+}  // namespace compass::db
