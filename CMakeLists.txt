@@ -22,6 +22,11 @@ endif()
 # Warnings as errors on the project's own code only; third-party headers come in as SYSTEM.
 add_library(compass_warnings INTERFACE)
 target_compile_options(compass_warnings INTERFACE -Wall -Wextra -Wpedantic -Werror)
+if(COMPASS_SANITIZE)
+  # g++ 12 under ASan flags Boost.Asio's awaitable frame allocator as -Wmismatched-new-delete:
+  # a false positive (the frame's operator new/delete pair is Asio's own).
+  target_compile_options(compass_warnings INTERFACE -Wno-mismatched-new-delete)
+endif()
 
 # System packages (Debian 12). scripts/setup.sh installs them.
 find_package(Eigen3 3.4 REQUIRED NO_MODULE)

@@ -11,9 +11,18 @@ endif()
 configure_file(src/version.hpp.in ${CMAKE_CURRENT_BINARY_DIR}/generated/compass/rig/version.hpp @ONLY)
 
 add_library(compass_rig
+  # --- station controller (config, run, progress) ---
+  src/config/toml_reader.cpp
+  src/config/station_config.cpp
+  src/run_output.cpp
+  src/station.cpp
+  src/demo.cpp
+  # --- end station controller ---
+  src/calibration_io.cpp
   src/cli/commands.cpp
   src/cli/calibrate_command.cpp
   src/cli/sim_command.cpp
+  src/sim_config.cpp
   src/cli/run_command.cpp
   src/cli/demo_command.cpp
   src/cli/ports_command.cpp

@@ -8,7 +8,8 @@ cmake_args=(-G Ninja -DCMAKE_BUILD_TYPE=RelWithDebInfo)
 if [ "${1:-}" = "--sanitize" ]; then
   shift
   build_dir="$root/build-asan"
-  cmake_args+=(-DCOMPASS_SANITIZE=ON)
+  # -O1: sanitizer builds compile much faster and still catch what they catch at -O2.
+  cmake_args+=(-DCOMPASS_SANITIZE=ON -DCMAKE_CXX_FLAGS_RELWITHDEBINFO="-O1 -g" -DCOMPASS_BUILD_BENCHMARKS=OFF)
 fi
 if [ ! -f "$build_dir/CMakeCache.txt" ]; then
   cmake -S "$root" -B "$build_dir" "${cmake_args[@]}"

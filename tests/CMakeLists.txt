@@ -11,4 +11,71 @@ endfunction()
 compass_add_test(test_calib
   SOURCES
     calib/attitude_test.cpp
+    calib/accel_test.cpp
+    calib/calibration_test.cpp
+    calib/ellipsoid_test.cpp
+    calib/heading_test.cpp
+    calib/sensor_model_test.cpp
+    calib/cia_test.cpp
+    calib/reference_fit_test.cpp
   LIBS compass::calib)
+
+compass_add_test(test_db
+  SOURCES
+    db/run_store_test.cpp
+    db/open_refusal_test.cpp
+    db/crash_test.cpp
+  LIBS compass::db SQLite::SQLite3)
+# The crash test SIGKILLs this writer process at random moments.
+add_executable(test_db_writer db/db_writer_main.cpp)
+target_link_libraries(test_db_writer PRIVATE compass::db compass_warnings)
+add_dependencies(test_db test_db_writer)
+target_compile_definitions(test_db PRIVATE COMPASS_DB_WRITER="$<TARGET_FILE:test_db_writer>")
+# export and replay end to end (through run_cli, on a store recorded from calib's forward model).
+compass_add_test(test_db_cli
+  SOURCES
+    db/export_replay_test.cpp
+  LIBS compass::rig compass::db compass::calib SQLite::SQLite3 nlohmann_json::nlohmann_json)
+
+compass_add_test(test_drivers_compass
+  SOURCES
+    drivers/compass_protocol_test.cpp
+    drivers/compass_serial_test.cpp
+    drivers/compass_roundtrip_test.cpp
+  LIBS compass::drivers)
+
+compass_add_test(test_drivers_modbus
+  SOURCES
+    drivers/register_codec_test.cpp
+    drivers/modbus_turntable_test.cpp
+    drivers/sim_rig_test.cpp
+    drivers/modbus_rtu_test.cpp
+  LIBS compass::drivers PkgConfig::libmodbus util)
+
+# `compass-rig calibrate` and its file formats (samples CSV, Calibration JSON), through run_cli().
+compass_add_test(test_rig_cli
+  SOURCES
+    rig/calibrate_cli_test.cpp
+  LIBS compass::rig nlohmann_json::nlohmann_json fmt::fmt)
+target_include_directories(test_rig_cli PRIVATE ${PROJECT_SOURCE_DIR}/rig/src)
+
+# The simulator's config file and `compass-rig sim` as a process.
+compass_add_test(test_rig_sim
+  SOURCES
+    rig/sim_config_test.cpp
+  LIBS compass::rig compass::drivers nlohmann_json::nlohmann_json)
+target_include_directories(test_rig_sim PRIVATE ${PROJECT_SOURCE_DIR}/rig/src)
+add_dependencies(test_rig_sim compass-rig)
+target_compile_definitions(test_rig_sim PRIVATE COMPASS_RIG_EXE="$<TARGET_FILE:compass-rig>")
+
+# The station controller: configuration, and whole runs on the simulated rig (in-process and
+# the compass-rig binary as a child process, killed and resumed).
+compass_add_test(test_rig
+  SOURCES
+    rig/config_test.cpp
+    rig/station_e2e_test.cpp
+    rig/cli_process_test.cpp
+  LIBS compass::rig compass::drivers compass::db fmt::fmt)
+target_include_directories(test_rig PRIVATE ${PROJECT_SOURCE_DIR}/rig/src ${PROJECT_SOURCE_DIR}/tests/rig)
+add_dependencies(test_rig compass-rig)
+target_compile_definitions(test_rig PRIVATE COMPASS_RIG_BINARY="$<TARGET_FILE:compass-rig>")

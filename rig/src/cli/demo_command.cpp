@@ -1,13 +1,67 @@
-// Placeholder until the subcommand lands: it reports so instead of pretending to work.
+// `compass-rig demo`: the whole station in one process. Starts the simulated rig (a Modbus TCP
+// server on a free loopback port and a compass unit on a pty), then runs the unit through the
+// real drivers with the built-in defaults, faster than real time, and prints the summary.
+#include <cmath>
+#include <iostream>
+#include <memory>
+
+#include <fmt/format.h>
+
 #include "cli/commands.hpp"
+#include "compass/drivers/sim/sim_rig.hpp"
+#include "compass/rig/demo.hpp"
+#include "compass/rig/station.hpp"
 
 namespace compass::rig::cli {
 
+namespace {
+
+struct DemoArgs {
+  std::string db = "compass-rig-demo.db";
+  std::string unit = "SIM-0001";
+  double time_scale = kDemoTimeScale;
+  bool quiet = false;
+  bool json = false;
+  bool plain = false;
+};
+
+}  // namespace
+
 void add_demo_command(CLI::App& app, int& exit_code) {
-  auto* sub = app.add_subcommand("demo", "(not available yet)");
-  sub->callback([&exit_code] {
-    exit_code = 1;
-    throw UsageError("'demo' is not available in this build yet");
+  auto args = std::make_shared<DemoArgs>();
+  auto* sub = app.add_subcommand(
+      "demo", "Start the simulated rig in-process and run a simulated unit through calibration and certification");
+  sub->add_option("--db", args->db, "run store (SQLite) to record into")->capture_default_str();
+  sub->add_option("--unit", args->unit, "serial number of the simulated unit")->capture_default_str();
+  sub->add_option("--time-scale", args->time_scale, "simulated seconds per wall second")
+      ->check(CLI::Range(1.0, 200.0))
+      ->capture_default_str();
+  auto* quiet = sub->add_flag("--quiet,-q", args->quiet, "print warnings, errors and the summary only");
+  auto* json = sub->add_flag("--json", args->json, "one JSON object per line (events, positions, summary)");
+  sub->add_flag("--plain", args->plain, "plain log lines even on a terminal");
+  quiet->excludes(json);
+  sub->callback([args, &exit_code] {
+    if (args->unit.empty()) throw UsageError("--unit: the serial number must not be empty");
+    drivers::sim::SimRigConfig sim_config = demo_sim_config(args->unit, args->time_scale);
+    drivers::sim::SimRig rig(sim_config);
+    rig.start();
+    StationConfig config = demo_station_config(rig.modbus_port(), rig.compass_pty_path(), args->time_scale);
+    config.db_path = args->db;
+    RunOptions options;
+    options.unit_serial = args->unit;
+    options.output = args->json ? OutputMode::json
+                     : args->quiet ? OutputMode::quiet
+                     : args->plain ? OutputMode::plain
+                                   : OutputMode::automatic;
+    if (options.output != OutputMode::json && options.output != OutputMode::quiet) {
+      std::cout << fmt::format("simulated rig: Modbus on {}:{}, unit {} on {}, time x{:g}\n", rig.modbus_host(),
+                               rig.modbus_port(), args->unit, rig.compass_pty_path(), args->time_scale)
+                << std::flush;
+    }
+    const RunResult result = run_station(config, options);
+    rig.stop();
+    if (!result.message.empty()) std::cerr << "compass-rig: " << result.message << '\n';
+    exit_code = result.exit_code;
   });
 }
 

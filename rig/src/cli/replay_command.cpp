@@ -1,13 +1,356 @@
-// Placeholder until the subcommand lands: it reports so instead of pretending to work.
+// `compass-rig replay`: recomputes calibration and certificate from recorded samples.
+//
+// For one unit (--unit) or every unit of the store, the latest completed run (or --run ID) is
+// read back, fitted with calib::calibrate() (the run's own method, or --method) and certified
+// with calib::certify() against the run's recorded north offset and limit. The results are
+// stored as new rows with source=replay (the originals are never touched), then compared with
+// the run's original certificate: a changed verdict, a peak/RMS error delta beyond
+// --tolerance-deg, a different method, or samples whose SHA-256 no longer matches the one the
+// certificate rests on are printed, one line per run; a summary line ends the output.
+// Runs are processed in batches: read sequentially, fitted in parallel (calib is pure and
+// thread-safe; one worker per core), then stored and compared in order, each batch one
+// transaction: a crash loses at most the current batch, which a new replay recomputes.
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <iostream>
+#include <optional>
+#include <string>
+#include <thread>
+#include <unordered_map>
+#include <vector>
+
+#include <fmt/format.h>
+#include <nlohmann/json.hpp>
+#include <toml++/toml.h>
+
 #include "cli/commands.hpp"
+#include "compass/calib/attitude.hpp"
+#include "compass/calib/calibration.hpp"
+#include "compass/calib/certify.hpp"
+#include "compass/db/run_store.hpp"
 
 namespace compass::rig::cli {
 
+namespace {
+
+struct ReplayOptions {
+  std::string db;
+  std::string unit;
+  std::string method;
+  std::optional<std::int64_t> run;
+  std::int64_t run_id = 0;
+  double tolerance_deg = 1e-6;
+  int batch = 200;
+};
+
+/// Settings of the recorded run that the fit depends on, from its stored configuration text.
+struct RunSettings {
+  std::string method = "automatic";
+  std::optional<double> field_magnitude_uT;
+};
+
+RunSettings settings_of(const db::Run& run) {
+  RunSettings s;
+  if (!run.method.empty()) s.method = run.method;
+  try {
+    const toml::table t = toml::parse(run.config_text);
+    if (auto m = t["calibration"]["method"].value<std::string>()) s.method = *m;
+    if (auto f = t["site"]["field_magnitude_uT"].value<double>()) s.field_magnitude_uT = *f;
+  } catch (const toml::parse_error&) {
+    // A run without parseable configuration text replays with the defaults.
+  }
+  if (s.method == "auto") s.method = "automatic";
+  return s;
+}
+
+std::vector<calib::Sample> samples_of(const std::vector<db::Position>& positions, db::Phase phase,
+                                      double north_offset_deg) {
+  std::vector<calib::Sample> out;
+  for (const auto& p : positions) {
+    if (p.phase != phase) continue;
+    const calib::Attitude truth{calib::wrap_deg_360(p.truth_heading_deg + north_offset_deg), p.truth_pitch_deg,
+                                p.truth_roll_deg};
+    for (const auto& s : p.samples) {
+      calib::Sample c;
+      c.mag_raw_uT = {s.mag_raw_uT[0], s.mag_raw_uT[1], s.mag_raw_uT[2]};
+      c.accel_raw_mps2 = {s.accel_raw_mps2[0], s.accel_raw_mps2[1], s.accel_raw_mps2[2]};
+      c.truth = truth;
+      c.position_index = p.index;
+      out.push_back(c);
+    }
+  }
+  return out;
+}
+
+std::array<double, 9> row_major(const Eigen::Matrix3d& m) {
+  return {m(0, 0), m(0, 1), m(0, 2), m(1, 0), m(1, 1), m(1, 2), m(2, 0), m(2, 1), m(2, 2)};
+}
+std::array<double, 3> vec3(const Eigen::Vector3d& v) { return {v(0), v(1), v(2)}; }
+nlohmann::json matrix_json(const std::array<double, 9>& m) {
+  return nlohmann::json::array({{m[0], m[1], m[2]}, {m[3], m[4], m[5]}, {m[6], m[7], m[8]}});
+}
+
+nlohmann::json quality_json(const calib::Quality& q) {
+  nlohmann::json j{{"samples_total", q.samples_total},
+                   {"samples_used", q.samples_used},
+                   {"samples_rejected", q.samples_rejected},
+                   {"mag_residual_rms", q.mag_residual_rms},
+                   {"field_magnitude_mean_uT", q.field_magnitude_mean_uT},
+                   {"field_magnitude_std_uT", q.field_magnitude_std_uT},
+                   {"dip_mean_deg", q.dip_mean_deg},
+                   {"dip_std_deg", q.dip_std_deg},
+                   {"gravity_mean_mps2", q.gravity_mean_mps2},
+                   {"gravity_std_mps2", q.gravity_std_mps2},
+                   {"accel_residual_rms", q.accel_residual_rms},
+                   {"accel_route", q.accel_route},
+                   {"mag_condition_number", q.mag_condition_number},
+                   {"accel_condition_number", q.accel_condition_number},
+                   {"rotation_condition_number", q.rotation_condition_number},
+                   {"rotation_angle_deg", q.rotation_angle_deg},
+                   {"lambda", q.lambda},
+                   {"iterations", q.iterations}};
+  for (const auto& [name, value] : q.extra) j[name] = value;
+  return j;
+}
+
+/// The run's original certificate (source=run), if any.
+std::optional<db::Certificate> original_certificate(const db::RunStore& store, db::RunId run) {
+  std::optional<db::Certificate> out;
+  for (const auto& c : store.certificates(run))
+    if (c.source == db::Source::run) out = c;
+  return out;
+}
+
+struct Tally {
+  int runs = 0;
+  int units_without_run = 0;
+  int failed = 0;
+  int verdict_changes = 0;
+  int error_changes = 0;
+  int hash_mismatches = 0;
+  int without_original = 0;
+};
+
+/// One run's replay: inputs read from the store, results computed without touching it.
+struct Job {
+  db::Run run;
+  std::vector<db::Position> positions;
+  std::string method_name;
+  calib::CalibrationOutcome outcome;
+  calib::Certificate cert;
+  std::string samples_sha256;
+  std::string error;  ///< why nothing could be computed
+};
+
+/// The pure part (calib and SHA-256 only), safe to run on worker threads.
+void compute(Job& job, const ReplayOptions& o) {
+  const db::Run& run = job.run;
+  const RunSettings settings = settings_of(run);
+  job.method_name = o.method.empty() ? settings.method : o.method;
+  const auto method = calib::parse_method(job.method_name);
+  if (!method) {
+    job.error = fmt::format("unknown calibration method '{}' recorded with the run", job.method_name);
+    return;
+  }
+  calib::CalibrationOptions options;
+  options.field_magnitude_uT = settings.field_magnitude_uT;
+  const auto cal_samples = samples_of(job.positions, db::Phase::calibration, run.north_offset_deg);
+  job.outcome = calib::calibrate(cal_samples, *method, options);
+  if (job.outcome.status != calib::FitStatus::ok) {
+    job.error = fmt::format("calibration ({}) failed: {}: {}", job.method_name,
+                            calib::to_string(job.outcome.status), job.outcome.message);
+    return;
+  }
+  const auto ver_samples = samples_of(job.positions, db::Phase::verification, run.north_offset_deg);
+  // Truth headings already carry the north offset.
+  job.cert = calib::certify(job.outcome.calibration, ver_samples, 0.0, run.max_heading_error_deg);
+  job.samples_sha256 = db::RunStore::sha256_hex(db::RunStore::canonical_samples_text(job.positions));
+}
+
+/// Runs compute() over the jobs on up to `threads` threads.
+void compute_all(std::vector<Job>& jobs, const ReplayOptions& o, unsigned threads) {
+  std::atomic<std::size_t> next{0};
+  auto worker = [&] {
+    for (std::size_t k = next++; k < jobs.size(); k = next++) {
+      try {
+        compute(jobs[k], o);
+      } catch (const std::exception& e) {
+        jobs[k].error = e.what();
+      }
+    }
+  };
+  std::vector<std::thread> pool;
+  for (unsigned t = 1; t < threads; ++t) pool.emplace_back(worker);
+  worker();
+  for (auto& t : pool) t.join();
+}
+
+/// The writing part: stores the replayed rows and prints what differs from the original.
+void store_and_compare(db::RunStore& store, const Job& job, const ReplayOptions& o, Tally& tally) {
+  const db::Run& run = job.run;
+  const std::string& method_name = job.method_name;
+  ++tally.runs;
+  if (!job.error.empty()) {
+    ++tally.failed;
+    std::cout << fmt::format("{} run {}: {}\n", run.unit_serial, run.id, job.error);
+    store.record_event({0, run.id, 0, db::EventLevel::error, "replay", job.error});
+    return;
+  }
+  const auto& outcome = job.outcome;
+  const calib::Calibration& cal = outcome.calibration;
+  const calib::Certificate& cert = job.cert;
+
+  db::Calibration d;
+  d.run_id = run.id;
+  d.method = calib::to_string(cal.method);
+  d.fit_status = calib::to_string(outcome.status);
+  d.mag_matrix = row_major(cal.mag.matrix);
+  d.mag_offset_uT = vec3(cal.mag.offset_uT);
+  d.accel_matrix = row_major(cal.accel.matrix);
+  d.accel_offset_mps2 = vec3(cal.accel.offset_mps2);
+  if (cal.method == calib::Method::cia_linear) d.lambda = cal.quality.lambda;
+  nlohmann::json q = quality_json(cal.quality);
+  q["accel_columns_observed"] = cal.accel.columns_observed;
+  d.quality_json = q.dump();
+  d.calibration_json = nlohmann::json{{"method", d.method},
+                                      {"mag", {{"matrix", matrix_json(d.mag_matrix)}, {"offset", d.mag_offset_uT}}},
+                                      {"accel", {{"matrix", matrix_json(d.accel_matrix)}, {"offset", d.accel_offset_mps2}}},
+                                      {"quality", q},
+                                      {"unit", run.unit_serial},
+                                      {"run_id", run.id}}
+                           .dump(2);
+  d.source = db::Source::replay;
+  d.id = store.store_calibration(d);
+
+  const auto original = original_certificate(store, run.id);
+  db::Certificate c;
+  c.run_id = run.id;
+  c.calibration_id = d.id;
+  c.verdict = cert.pass ? db::Verdict::pass : db::Verdict::fail;
+  c.limit_deg = run.max_heading_error_deg;
+  c.peak_error_deg = cert.errors.peak_abs_deg;
+  c.rms_error_deg = cert.errors.rms_deg;
+  c.mean_error_deg = cert.errors.mean_deg;
+  c.samples_sha256 = job.samples_sha256;
+  c.detail_json = nlohmann::json{{"reason", cert.reason},
+                                 {"method_requested", method_name},
+                                 {"positions", cert.errors.per_position.size()},
+                                 {"samples", cert.errors.count},
+                                 {"excluded_samples", cert.errors.excluded},
+                                 {"sample_peak_abs_deg", cert.errors.sample_peak_abs_deg},
+                                 {"sample_rms_deg", cert.errors.sample_rms_deg},
+                                 {"north_offset_deg", run.north_offset_deg},
+                                 {"replay_of_certificate", original ? nlohmann::json(original->id) : nlohmann::json(nullptr)}}
+                      .dump();
+  c.source = db::Source::replay;
+  store.store_certificate(c);
+
+  auto upper = [](db::Verdict v) { return v == db::Verdict::pass ? "PASS" : "FAIL"; };
+  std::vector<std::string> diffs;
+  if (!original) {
+    ++tally.without_original;
+    diffs.push_back(fmt::format("no original certificate; replay {} peak {:.4f} deg", upper(c.verdict), c.peak_error_deg));
+  } else {
+    if (original->samples_sha256 != c.samples_sha256) {
+      ++tally.hash_mismatches;
+      diffs.push_back(fmt::format("SAMPLES CHANGED since certification (sha256 {} -> {})",
+                                  original->samples_sha256.substr(0, 16), c.samples_sha256.substr(0, 16)));
+    }
+    if (original->verdict != c.verdict) {
+      ++tally.verdict_changes;
+      diffs.push_back(fmt::format("verdict {} -> {}", upper(original->verdict), upper(c.verdict)));
+    }
+    const double dpeak = c.peak_error_deg - original->peak_error_deg;
+    const double drms = c.rms_error_deg - original->rms_error_deg;
+    if (std::abs(dpeak) > o.tolerance_deg || std::abs(drms) > o.tolerance_deg) {
+      ++tally.error_changes;
+      diffs.push_back(fmt::format("peak {:.4f} -> {:.4f} deg ({:+.4f}), rms {:.4f} -> {:.4f} deg ({:+.4f})",
+                                  original->peak_error_deg, c.peak_error_deg, dpeak, original->rms_error_deg,
+                                  c.rms_error_deg, drms));
+    }
+    if (const auto oc = store.calibration(original->calibration_id); oc && oc->method != d.method)
+      diffs.push_back(fmt::format("method {} -> {}", oc->method, d.method));
+  }
+  if (!diffs.empty()) {
+    std::string line = fmt::format("{} run {}:", run.unit_serial, run.id);
+    for (std::size_t k = 0; k < diffs.size(); ++k) line += (k ? "; " : " ") + diffs[k];
+    std::cout << line << '\n';
+  }
+}
+
+void run_replay(const ReplayOptions& o, int& exit_code) {
+  if (!o.method.empty() && !calib::parse_method(o.method))
+    throw UsageError(fmt::format("unknown calibration method '{}' (ellipsoid, cia-linear, cia, reference)", o.method));
+  if (o.run && o.unit.empty()) throw UsageError("--run needs --unit");
+  auto store = db::RunStore::open(o.db);
+  std::vector<db::Run> runs;
+  if (!o.unit.empty()) {
+    if (!store.unit(o.unit)) throw UsageError(fmt::format("unit '{}' is not in {}", o.unit, o.db));
+    std::optional<db::Run> run;
+    if (o.run) {
+      run = store.run(*o.run);
+      if (!run || run->unit_serial != o.unit)
+        throw UsageError(fmt::format("run {} of unit '{}' is not in {}", *o.run, o.unit, o.db));
+    } else {
+      run = store.latest_run(o.unit, db::RunState::completed);
+      if (!run) throw UsageError(fmt::format("unit '{}' has no completed run in {}", o.unit, o.db));
+    }
+    runs.push_back(*run);
+  } else {
+    // runs() is oldest first: the last completed run seen per unit is its latest.
+    std::vector<db::Run> latest;
+    std::unordered_map<std::string, std::size_t> slot;
+    for (auto& r : store.runs()) {
+      if (r.state != db::RunState::completed) continue;
+      const auto [it, inserted] = slot.emplace(r.unit_serial, latest.size());
+      if (inserted) {
+        latest.push_back(std::move(r));
+      } else {
+        latest[it->second] = std::move(r);
+      }
+    }
+    runs = std::move(latest);
+  }
+  const unsigned threads = std::clamp(std::thread::hardware_concurrency(), 1u, 8u);
+  Tally tally;
+  tally.units_without_run = o.unit.empty() ? static_cast<int>(store.units().size() - runs.size()) : 0;
+  for (std::size_t start = 0; start < runs.size(); start += static_cast<std::size_t>(o.batch)) {
+    db::Transaction tx(store);
+    const std::size_t end = std::min(runs.size(), start + static_cast<std::size_t>(o.batch));
+    std::vector<Job> jobs(end - start);
+    for (std::size_t k = start; k < end; ++k) {
+      jobs[k - start].run = runs[k];
+      jobs[k - start].positions = store.positions(runs[k].id);
+    }
+    compute_all(jobs, o, threads);
+    for (const auto& job : jobs) store_and_compare(store, job, o, tally);
+    tx.commit();
+  }
+  std::cout << fmt::format(
+      "replayed {} run(s): {} verdict change(s), {} error change(s) beyond {:g} deg, {} sample hash mismatch(es), "
+      "{} without original certificate, {} failed fit(s); {} unit(s) without a completed run\n",
+      tally.runs, tally.verdict_changes, tally.error_changes, o.tolerance_deg, tally.hash_mismatches,
+      tally.without_original, tally.failed, tally.units_without_run);
+  exit_code = tally.failed > 0 || tally.hash_mismatches > 0 ? 1 : 0;
+  if (exit_code != 0) std::cerr << "compass-rig: replay found failed fits or changed samples (see above)\n";
+}
+
+}  // namespace
+
 void add_replay_command(CLI::App& app, int& exit_code) {
-  auto* sub = app.add_subcommand("replay", "(not available yet)");
-  sub->callback([&exit_code] {
-    exit_code = 1;
-    throw UsageError("'replay' is not available in this build yet");
+  auto opts = std::make_shared<ReplayOptions>();
+  auto* sub = app.add_subcommand(
+      "replay", "Recompute calibration and certificate from recorded samples; store them (source=replay) and show differences");
+  sub->add_option("--db", opts->db, "Run store (SQLite file)")->required();
+  sub->add_option("--unit", opts->unit, "Serial number of one unit (default: every unit)");
+  auto* run_opt = sub->add_option("--run", opts->run_id, "Run id of that unit (default: its latest completed run)");
+  sub->add_option("--method", opts->method, "Calibration method (default: the run's own): ellipsoid, cia-linear, cia, reference");
+  sub->add_option("--tolerance-deg", opts->tolerance_deg, "Report peak/rms error changes larger than this")
+      ->check(CLI::NonNegativeNumber);
+  sub->callback([opts, run_opt, &exit_code] {
+    if (run_opt->count() > 0) opts->run = opts->run_id;
+    run_replay(*opts, exit_code);
   });
 }
 

@@ -1,13 +1,55 @@
-// Placeholder until the subcommand lands: it reports so instead of pretending to work.
+// `compass-rig run`: one unit through calibration and certification on the configured station.
+#include <iostream>
+#include <memory>
+
+#include <fmt/format.h>
+
 #include "cli/commands.hpp"
+#include "compass/rig/station.hpp"
 
 namespace compass::rig::cli {
 
+namespace {
+
+struct RunArgs {
+  std::string config_path;
+  std::string unit;
+  std::string db;
+  bool resume = false;
+  bool quiet = false;
+  bool json = false;
+  bool plain = false;
+};
+
+}  // namespace
+
 void add_run_command(CLI::App& app, int& exit_code) {
-  auto* sub = app.add_subcommand("run", "(not available yet)");
-  sub->callback([&exit_code] {
-    exit_code = 1;
-    throw UsageError("'run' is not available in this build yet");
+  auto args = std::make_shared<RunArgs>();
+  auto* sub = app.add_subcommand(
+      "run",
+      "Drive the station through calibration and verification of one unit, record everything, certify.\n"
+      "Exit codes: 0 PASS, 3 FAIL, 1 error, 4 aborted (fault not cleared; resumable), 130/143 interrupted (resumable).");
+  sub->add_option("--config", args->config_path, "station configuration (TOML)")->required();
+  sub->add_option("--unit", args->unit, "serial number of the unit on the table (checked against the unit)")->required();
+  sub->add_option("--db", args->db, "run store (SQLite); default: [store] db of the configuration");
+  sub->add_flag("--resume", args->resume, "continue the unit's unfinished run from its last committed position");
+  auto* quiet = sub->add_flag("--quiet,-q", args->quiet, "print warnings, errors and the summary only");
+  auto* json = sub->add_flag("--json", args->json, "one JSON object per line (events, positions, summary)");
+  sub->add_flag("--plain", args->plain, "plain log lines even on a terminal");
+  quiet->excludes(json);
+  sub->callback([args, &exit_code] {
+    StationConfig config = load_station_config(args->config_path);
+    if (!args->db.empty()) config.db_path = args->db;
+    RunOptions options;
+    options.unit_serial = args->unit;
+    options.resume = args->resume;
+    options.output = args->json ? OutputMode::json
+                     : args->quiet ? OutputMode::quiet
+                     : args->plain ? OutputMode::plain
+                                   : OutputMode::automatic;
+    const RunResult result = run_station(config, options);
+    if (!result.message.empty()) std::cerr << "compass-rig: " << result.message << '\n';
+    exit_code = result.exit_code;
   });
 }
 

@@ -1,0 +1,127 @@
+// The station configuration: what the rig is connected to, how it moves, what it measures and
+// against which limit it certifies (docs/configuration.md).
+//
+// Flow: a TOML file (or nothing: every key has a default, so `demo` needs no file) is parsed
+// strictly into StationConfig: unknown keys, wrong types and out-of-range values throw
+// config::ConfigError with one line naming the file, the section and the key. The schedules
+// are resolved into position lists (a preset of calib's schedule_preset or a CSV file) and every
+// position is checked against the configured turntable travel before any device is touched.
+// to_toml() writes the effective configuration, which is recorded with every run.
+//
+// Units: angles in degrees, times in milliseconds unless a name says otherwise.
+#pragma once
+
+#include <cstdint>
+#include <filesystem>
+#include <optional>
+#include <string>
+#include <string_view>
+#include <vector>
+
+#include "compass/drivers/turntable.hpp"
+
+namespace compass::rig {
+
+/// How to reach one Modbus device (TCP or RTU).
+struct ModbusLinkConfig {
+  std::string transport = "tcp";  ///< "tcp" or "rtu"
+  std::string host = "127.0.0.1";
+  int port = 1502;
+  std::string device = "/dev/ttyUSB1";  ///< rtu only
+  int baud = 19200;
+  char parity = 'E';  ///< 'N', 'E' or 'O' (rtu only)
+  int data_bits = 8;
+  int stop_bits = 1;
+  int unit_id = 1;
+  bool low_word_first = false;  ///< word order of 32-bit values (default: high word first)
+  int response_timeout_ms = 500;
+  int retries = 5;               ///< per request, after timeouts and busy replies
+  int backoff_initial_ms = 20;   ///< doubled after every retry ...
+  int backoff_max_ms = 1000;     ///< ... up to this
+};
+
+struct TurntableConfig {
+  ModbusLinkConfig link;
+  drivers::Travel travel;                 ///< setpoints outside it are never sent
+  double max_rate_deg_per_s = 20.0;
+  double in_position_window_deg = 0.05;   ///< encoder vs setpoint, every axis
+  int settle_time_ms = 300;               ///< inside the window for this long = settled
+  int settle_timeout_ms = 60000;          ///< from the move command; exceeded = fault
+  int home_timeout_ms = 120000;
+  int poll_period_ms = 50;                ///< status / encoder polling while waiting
+  int heartbeat_period_ms = 250;          ///< <= 500 (the table trips after 2 s)
+  int fault_abort_after_s = 300;          ///< e-stop / fault not cleared within this: abort
+  int reconnect_timeout_s = 60;           ///< a lost link not back within this: abort
+};
+
+struct EncoderConfig {
+  ModbusLinkConfig link;  ///< unit_id 2 by default
+  std::uint32_t counts_per_rev = 1u << 22;
+  double heading_zero_deg = 0.0;  ///< encoder reading at the axis zero
+  double pitch_zero_deg = 0.0;
+  double roll_zero_deg = 0.0;
+};
+
+struct CompassConfig {
+  std::string port = "/dev/ttyUSB0";  ///< device path, pty, symlink or tcp://host:port
+  int baud = 115200;
+  int reply_timeout_ms = 1000;   ///< for command replies
+  int stream_rate_hz = 10;       ///< $CMD,RATE during the run
+  int sample_timeout_ms = 2000;  ///< no sample for this long = silence: reopen the port
+  int reopen_timeout_s = 60;     ///< the port not back within this: abort
+};
+
+/// A schedule: a preset name or a positions CSV (heading_deg,pitch_deg,roll_deg).
+struct ScheduleConfig {
+  std::string preset;                 ///< empty when `file` is used
+  std::filesystem::path file;         ///< resolved relative to the configuration file
+  int samples_per_position = 10;
+  std::vector<drivers::AxisAngles> positions;  ///< resolved (load_station_config fills it)
+};
+
+struct StationConfig {
+  std::string station_id = "line1-st1";
+  std::string station_description;
+  std::string operator_name;
+
+  TurntableConfig turntable;
+  EncoderConfig encoder;
+  CompassConfig compass;
+  ScheduleConfig schedule;  ///< calibration positions
+  ScheduleConfig verify;    ///< certification positions, never the calibration ones
+
+  double max_heading_error_deg = 0.5;
+  double north_offset_deg = 0.0;
+  std::optional<double> field_magnitude_uT;  ///< surveyed site field, if known
+
+  std::string method = "automatic";  ///< calibration method (calib::parse_method names)
+
+  std::filesystem::path db_path = "compass-rig.db";
+  std::filesystem::path report_dir;  ///< empty: no report files
+
+  std::string source_name = "(built-in defaults)";  ///< the file it came from, for messages
+};
+
+/// The built-in defaults (paper46 / level36+tilt30, schedules resolved).
+StationConfig default_station_config();
+
+/// Parses and validates a configuration file. Throws config::ConfigError (one line, naming the
+/// key) for anything wrong, including a schedule position outside the travel.
+StationConfig load_station_config(const std::filesystem::path& path);
+/// Same for text; `source_name` stands for the file in messages, relative schedule files are
+/// resolved against `base_dir`.
+StationConfig parse_station_config(std::string_view text, const std::string& source_name,
+                                   const std::filesystem::path& base_dir = {});
+
+/// Resolves both schedules (presets or files) and checks them against the travel and each
+/// other. Called by the loaders; call it again after changing a config in code.
+void resolve_schedules(StationConfig& config, const std::filesystem::path& base_dir = {});
+
+/// Reads a positions CSV (header heading_deg,pitch_deg,roll_deg; roll optional). Throws
+/// config::ConfigError naming the file and line.
+std::vector<drivers::AxisAngles> read_positions_csv(const std::filesystem::path& path);
+
+/// The effective configuration as TOML (every key), recorded with each run.
+std::string to_toml(const StationConfig& config);
+
+}  // namespace compass::rig

@@ -1,0 +1,233 @@
+#include "config/toml_reader.hpp"
+
+#include <cmath>
+#include <fstream>
+#include <sstream>
+
+#include <fmt/format.h>
+#include <toml++/toml.h>
+
+namespace compass::rig::config {
+
+namespace {
+
+std::string describe(const toml::node& node) {
+  if (auto s = node.as_string()) return toml_quote(s->get());
+  if (auto i = node.as_integer()) return std::to_string(i->get());
+  if (auto f = node.as_floating_point()) return fmt::format("{}", f->get());
+  if (auto b = node.as_boolean()) return b->get() ? "true" : "false";
+  if (node.is_array()) return "an array";
+  if (node.is_table()) return "a table";
+  if (node.is_date() || node.is_time() || node.is_date_time()) return "a date/time";
+  return "a value of another type";
+}
+
+std::string section_label(const std::string& name) { return name.empty() ? std::string{} : "[" + name + "] "; }
+
+}  // namespace
+
+std::string toml_quote(std::string_view text) {
+  std::string out = "\"";
+  for (char c : text) {
+    switch (c) {
+      case '"': out += "\\\""; break;
+      case '\\': out += "\\\\"; break;
+      case '\n': out += "\\n"; break;
+      case '\r': out += "\\r"; break;
+      case '\t': out += "\\t"; break;
+      default:
+        if (static_cast<unsigned char>(c) < 0x20 || c == 0x7f) {
+          out += fmt::format("\\u{:04x}", static_cast<unsigned>(static_cast<unsigned char>(c)));
+        } else {
+          out += c;
+        }
+    }
+  }
+  out += '"';
+  return out;
+}
+
+// ---- TomlSection ----
+
+void TomlSection::fail(std::string_view key, std::string_view what) const {
+  std::string where;
+  if (table_ != nullptr && !key.empty()) {
+    if (const toml::node* node = table_->get(key)) {
+      if (node->source().begin.line > 0) where = fmt::format(" (line {})", node->source().begin.line);
+    }
+  }
+  throw ConfigError(fmt::format("{}: {}{}: {}{}", document_->source_name(), section_label(name_), key, what, where));
+}
+
+const toml::node* TomlSection::find(std::string_view key) {
+  known_.emplace(key);
+  if (table_ == nullptr) return nullptr;
+  return table_->get(key);
+}
+
+bool TomlSection::has(std::string_view key) { return find(key) != nullptr; }
+
+std::string TomlSection::get_string(std::string_view key, std::string_view default_value) {
+  const toml::node* node = find(key);
+  if (node == nullptr) return std::string(default_value);
+  if (auto s = node->as_string()) return s->get();
+  fail(key, "expected a string, got " + describe(*node));
+}
+
+std::optional<std::string> TomlSection::get_optional_string(std::string_view key) {
+  const toml::node* node = find(key);
+  if (node == nullptr) return std::nullopt;
+  if (auto s = node->as_string()) return s->get();
+  fail(key, "expected a string, got " + describe(*node));
+}
+
+std::string TomlSection::get_choice(std::string_view key, std::string_view default_value,
+                                    std::initializer_list<std::string_view> allowed) {
+  std::string value = get_string(key, default_value);
+  for (std::string_view a : allowed) {
+    if (value == a) return value;
+  }
+  std::string list;
+  for (std::string_view a : allowed) {
+    if (!list.empty()) list += ", ";
+    list += toml_quote(a);
+  }
+  fail(key, fmt::format("expected one of {}, got {}", list, toml_quote(value)));
+}
+
+std::int64_t TomlSection::get_int(std::string_view key, std::int64_t default_value, std::int64_t min_value,
+                                  std::int64_t max_value) {
+  const toml::node* node = find(key);
+  if (node == nullptr) return default_value;
+  const std::string expected = fmt::format("expected an integer in {}..{}", min_value, max_value);
+  auto i = node->as_integer();
+  if (!i) fail(key, expected + ", got " + describe(*node));
+  const std::int64_t v = i->get();
+  if (v < min_value || v > max_value) fail(key, expected + ", got " + describe(*node));
+  return v;
+}
+
+double TomlSection::get_double(std::string_view key, double default_value, double min_value, double max_value) {
+  const toml::node* node = find(key);
+  if (node == nullptr) return default_value;
+  const std::string expected = fmt::format("expected a number in {}..{}", min_value, max_value);
+  double v = 0.0;
+  if (auto f = node->as_floating_point()) {
+    v = f->get();
+  } else if (auto i = node->as_integer()) {
+    v = static_cast<double>(i->get());
+  } else {
+    fail(key, expected + ", got " + describe(*node));
+  }
+  if (!std::isfinite(v) || v < min_value || v > max_value) fail(key, expected + ", got " + describe(*node));
+  return v;
+}
+
+bool TomlSection::get_bool(std::string_view key, bool default_value) {
+  const toml::node* node = find(key);
+  if (node == nullptr) return default_value;
+  if (auto b = node->as_boolean()) return b->get();
+  fail(key, "expected true or false, got " + describe(*node));
+}
+
+std::vector<double> TomlSection::get_double_array(std::string_view key, const std::vector<double>& default_value,
+                                                  double min_value, double max_value) {
+  const toml::node* node = find(key);
+  if (node == nullptr) return default_value;
+  const std::string expected = fmt::format("expected an array of numbers in {}..{}", min_value, max_value);
+  const toml::array* array = node->as_array();
+  if (array == nullptr) fail(key, expected + ", got " + describe(*node));
+  std::vector<double> out;
+  for (std::size_t k = 0; k < array->size(); ++k) {
+    const toml::node& element = *array->get(k);
+    double v = 0.0;
+    if (auto f = element.as_floating_point()) {
+      v = f->get();
+    } else if (auto i = element.as_integer()) {
+      v = static_cast<double>(i->get());
+    } else {
+      fail(key, fmt::format("{}, got {} at element {}", expected, describe(element), k));
+    }
+    if (!std::isfinite(v) || v < min_value || v > max_value) {
+      fail(key, fmt::format("{}, got {} at element {}", expected, describe(element), k));
+    }
+    out.push_back(v);
+  }
+  return out;
+}
+
+TomlSection TomlSection::subsection(std::string_view key) {
+  known_subsections_.emplace(key);
+  known_.emplace(key);
+  const std::string child = name_.empty() ? std::string(key) : name_ + "." + std::string(key);
+  if (table_ == nullptr) return TomlSection(document_, child, nullptr);
+  const toml::node* node = table_->get(key);
+  if (node == nullptr) return TomlSection(document_, child, nullptr);
+  if (const toml::table* t = node->as_table()) return TomlSection(document_, child, t);
+  fail(key, "expected a table [" + child + "], got " + describe(*node));
+}
+
+void TomlSection::check_unknown() const {
+  if (table_ == nullptr) return;
+  for (const auto& [key, node] : *table_) {
+    if (known_.find(key.str()) == known_.end()) {
+      std::string where;
+      if (node.source().begin.line > 0) where = fmt::format(" (line {})", node.source().begin.line);
+      throw ConfigError(fmt::format("{}: {}{}: unknown key{}", document_->source_name(), section_label(name_),
+                                    key.str(), where));
+    }
+  }
+}
+
+// ---- TomlDocument ----
+
+TomlDocument::TomlDocument(std::string source_name, std::string text)
+    : source_name_(std::move(source_name)), text_(std::move(text)) {}
+TomlDocument::TomlDocument(TomlDocument&&) noexcept = default;
+TomlDocument& TomlDocument::operator=(TomlDocument&&) noexcept = default;
+TomlDocument::~TomlDocument() = default;
+
+TomlDocument TomlDocument::parse_file(const std::filesystem::path& path) {
+  std::ifstream in(path, std::ios::binary);
+  if (!in) throw ConfigError(fmt::format("{}: cannot open the configuration file", path.string()));
+  std::ostringstream buffer;
+  buffer << in.rdbuf();
+  if (in.bad()) throw ConfigError(fmt::format("{}: cannot read the configuration file", path.string()));
+  return parse_string(buffer.str(), path.string());
+}
+
+TomlDocument TomlDocument::parse_string(std::string_view text, std::string source_name) {
+  TomlDocument doc(std::move(source_name), std::string(text));
+  try {
+    doc.root_ = std::make_unique<toml::table>(toml::parse(doc.text_, doc.source_name_));
+  } catch (const toml::parse_error& e) {
+    std::string description(e.description());
+    for (char& c : description) {
+      if (c == '\n' || c == '\r') c = ' ';
+    }
+    throw ConfigError(fmt::format("{}:{}: TOML syntax error: {}", doc.source_name_, e.source().begin.line, description));
+  }
+  return doc;
+}
+
+TomlSection TomlDocument::section(std::string_view name) {
+  known_.emplace(name);
+  const toml::node* node = root_->get(name);
+  if (node == nullptr) return TomlSection(this, std::string(name), nullptr);
+  if (const toml::table* t = node->as_table()) return TomlSection(this, std::string(name), t);
+  throw ConfigError(fmt::format("{}: {}: expected a section [{}], got {}", source_name_, name, name, describe(*node)));
+}
+
+void TomlDocument::check_unknown() const {
+  for (const auto& [key, node] : *root_) {
+    if (known_.find(key.str()) == known_.end()) {
+      std::string where;
+      if (node.source().begin.line > 0) where = fmt::format(" (line {})", node.source().begin.line);
+      const char* what = node.is_table() ? "unknown section" : "unknown key";
+      throw ConfigError(fmt::format("{}: {}{}{}", source_name_, node.is_table() ? "[" + std::string(key.str()) + "]" : std::string(key.str()),
+                                    std::string(": ") + what, where));
+    }
+  }
+}
+
+}  // namespace compass::rig::config

@@ -1,0 +1,128 @@
+#include "compass/rig/run_output.hpp"
+
+#include <unistd.h>
+
+#include <cstdio>
+#include <ctime>
+#include <iostream>
+
+#include <fmt/format.h>
+#include <nlohmann/json.hpp>
+
+namespace compass::rig {
+
+namespace {
+
+std::string utc_timestamp() {
+  const auto now = std::chrono::system_clock::now();
+  const std::time_t t = std::chrono::system_clock::to_time_t(now);
+  const auto ms = std::chrono::duration_cast<std::chrono::milliseconds>(now.time_since_epoch()).count() % 1000;
+  std::tm tm{};
+  gmtime_r(&t, &tm);
+  char buf[32];
+  std::strftime(buf, sizeof buf, "%Y-%m-%dT%H:%M:%S", &tm);
+  return fmt::format("{}.{:03d}Z", buf, static_cast<int>(ms));
+}
+
+std::string format_eta(double seconds) {
+  if (seconds < 0 || seconds > 1e7) return "--:--";
+  const int s = static_cast<int>(seconds + 0.5);
+  if (s >= 3600) return fmt::format("{}:{:02d}:{:02d}", s / 3600, (s / 60) % 60, s % 60);
+  return fmt::format("{:02d}:{:02d}", s / 60, s % 60);
+}
+
+}  // namespace
+
+RunOutput::RunOutput(OutputMode mode, std::ostream& out) : mode_(mode), out_(out), started_(std::chrono::steady_clock::now()) {
+  if (mode_ == OutputMode::automatic) {
+    mode_ = (&out == &std::cout && ::isatty(STDOUT_FILENO)) ? OutputMode::progress : OutputMode::plain;
+  }
+  last_position_time_ = started_;
+}
+
+RunOutput::~RunOutput() { clear_line(); }
+
+void RunOutput::clear_line() {
+  if (line_drawn_) {
+    out_ << "\r\033[K" << std::flush;
+    line_drawn_ = false;
+  }
+}
+
+void RunOutput::print_line(std::string_view line) {
+  clear_line();
+  out_ << line << '\n';
+  if (mode_ == OutputMode::progress) progress(last_state_);
+  out_ << std::flush;
+}
+
+void RunOutput::event(db::EventLevel level, std::string_view kind, std::string_view detail) {
+  switch (mode_) {
+    case OutputMode::json: {
+      nlohmann::json j{{"type", "event"}, {"time", utc_timestamp()}, {"level", db::to_string(level)},
+                       {"kind", std::string(kind)}, {"detail", std::string(detail)}};
+      out_ << j.dump(-1, ' ', false, nlohmann::json::error_handler_t::replace) << '\n' << std::flush;
+      return;
+    }
+    case OutputMode::quiet:
+      if (level != db::EventLevel::warning && level != db::EventLevel::error) return;
+      break;
+    default:
+      if (level == db::EventLevel::debug) return;
+      break;
+  }
+  print_line(fmt::format("{} {:<7} {}: {}", utc_timestamp(), db::to_string(level), kind, detail));
+}
+
+void RunOutput::position(std::string_view phase, int index, int count, double truth_heading_deg, double truth_pitch_deg,
+                         double truth_roll_deg, std::size_t samples, std::optional<double> heading_error_deg) {
+  const auto now = std::chrono::steady_clock::now();
+  const double dt = std::chrono::duration<double>(now - last_position_time_).count();
+  last_position_time_ = now;
+  ++positions_done_;
+  seconds_per_position_ = positions_done_ == 1 ? dt : 0.8 * seconds_per_position_ + 0.2 * dt;
+
+  if (mode_ == OutputMode::json) {
+    nlohmann::json j{{"type", "position"},   {"time", utc_timestamp()},     {"phase", std::string(phase)},
+                     {"index", index},       {"count", count},             {"truth_heading_deg", truth_heading_deg},
+                     {"truth_pitch_deg", truth_pitch_deg}, {"truth_roll_deg", truth_roll_deg}, {"samples", samples}};
+    if (heading_error_deg) j["heading_error_deg"] = *heading_error_deg;
+    out_ << j.dump() << '\n' << std::flush;
+    return;
+  }
+  if (mode_ != OutputMode::plain) return;
+  std::string line = fmt::format("{} info    position: {} {}/{} heading {:.3f} pitch {:.3f} roll {:.3f}, {} samples",
+                                 utc_timestamp(), phase, index + 1, count, truth_heading_deg, truth_pitch_deg,
+                                 truth_roll_deg, samples);
+  if (heading_error_deg) line += fmt::format(", heading error {:+.3f} deg", *heading_error_deg);
+  print_line(line);
+}
+
+void RunOutput::progress(const ProgressState& state) {
+  last_state_ = state;
+  if (mode_ != OutputMode::progress) return;
+  const auto now = std::chrono::steady_clock::now();
+  if (line_drawn_ && now - last_draw_ < std::chrono::milliseconds(100)) return;
+  last_draw_ = now;
+  std::string line = fmt::format("[{}] {}", format_eta(std::chrono::duration<double>(now - started_).count()), state.phase);
+  if (state.positions > 0) line += fmt::format(" {}/{}", state.position, state.positions);
+  if (!state.activity.empty()) line += " " + state.activity;
+  if (state.remaining_total > 0 && positions_done_ > 0) {
+    line += " ETA " + format_eta(state.remaining_total * seconds_per_position_);
+  }
+  if (state.last_heading_error_deg) line += fmt::format(" last error {:+.3f} deg", *state.last_heading_error_deg);
+  if (line.size() > 100) line.resize(100);
+  out_ << "\r\033[K" << line << std::flush;
+  line_drawn_ = true;
+}
+
+void RunOutput::summary(std::string_view text, std::string_view json_line) {
+  clear_line();
+  if (mode_ == OutputMode::json) {
+    out_ << json_line << '\n' << std::flush;
+  } else {
+    out_ << text << std::flush;
+  }
+}
+
+}  // namespace compass::rig

@@ -1,0 +1,174 @@
+// The compass-rig binary as a child process against an in-process simulated rig: SIGKILL at
+// several points and --resume, SIGINT, and configuration errors that must send nothing.
+#include <fcntl.h>
+#include <signal.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <fstream>
+#include <sstream>
+#include <vector>
+
+#include <gtest/gtest.h>
+
+#include "rig_test_support.hpp"
+
+#ifndef COMPASS_RIG_BINARY
+#error "COMPASS_RIG_BINARY must name the compass-rig executable"
+#endif
+
+namespace compass::rig::test {
+namespace {
+
+using namespace std::chrono_literals;
+
+struct Child {
+  pid_t pid = -1;
+  std::filesystem::path out;
+  std::filesystem::path err;
+};
+
+Child spawn(const std::vector<std::string>& args, const std::filesystem::path& dir, const std::string& tag) {
+  Child c;
+  c.out = dir / (tag + ".out");
+  c.err = dir / (tag + ".err");
+  c.pid = ::fork();
+  if (c.pid == 0) {
+    const int o = ::open(c.out.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+    const int e = ::open(c.err.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+    ::dup2(o, 1);
+    ::dup2(e, 2);
+    std::vector<char*> argv;
+    std::string binary = COMPASS_RIG_BINARY;
+    argv.push_back(binary.data());
+    std::vector<std::string> copy = args;
+    for (auto& a : copy) argv.push_back(a.data());
+    argv.push_back(nullptr);
+    ::execv(binary.c_str(), argv.data());
+    ::_exit(127);
+  }
+  return c;
+}
+
+int wait_exit(const Child& c) {
+  int status = 0;
+  ::waitpid(c.pid, &status, 0);
+  if (WIFEXITED(status)) return WEXITSTATUS(status);
+  if (WIFSIGNALED(status)) return 128 + WTERMSIG(status);
+  return -1;
+}
+
+std::string slurp(const std::filesystem::path& p) {
+  std::ifstream in(p);
+  std::stringstream s;
+  s << in.rdbuf();
+  return s.str();
+}
+
+std::vector<std::string> run_args(const TestRig& t, const std::filesystem::path& config, bool resume) {
+  std::vector<std::string> a{"run", "--config", config.string(), "--unit", "SIM-0001", "--db", t.config.db_path.string(),
+                             "--plain"};
+  if (resume) a.push_back("--resume");
+  return a;
+}
+
+TEST(CompassRigProcess, KilledAtSeveralPointsAndResumedCompletesEveryPositionOnce) {
+  TestRig t;
+  const auto config = t.write_config();
+  const std::uint64_t kill_points[] = {6, 30, 55};
+  int attempt = 0;
+  for (std::uint64_t point : kill_points) {
+    Child c = spawn(run_args(t, config, attempt > 0), t.dir.path, "kill" + std::to_string(attempt));
+    const bool reached = wait_until([&] { return t.rig->world().commands_taken() >= point; }, 60s);
+    ::kill(c.pid, SIGKILL);
+    EXPECT_EQ(wait_exit(c), 128 + SIGKILL);
+    ASSERT_TRUE(reached) << slurp(c.out) << slurp(c.err);
+    ++attempt;
+  }
+  Child last = spawn(run_args(t, config, true), t.dir.path, "final");
+  const int code = wait_exit(last);
+  ASSERT_EQ(code, kExitPass) << slurp(last.out) << slurp(last.err);
+
+  db::RunStore store = db::RunStore::open(t.config.db_path, db::RunStore::Mode::read_only);
+  const auto runs = store.runs("SIM-0001");
+  ASSERT_EQ(runs.size(), 1u);  // every attempt continued the same run
+  expect_complete_run(t.config.db_path, runs[0].id, t.config);
+  // The table tripped on the lost heartbeat after each kill and the resumed run cleared it.
+  EXPECT_TRUE(has_event(t.config.db_path, runs[0].id, "resume"));
+}
+
+TEST(CompassRigProcess, SigintStopsTheTableAndLeavesTheRunResumable) {
+  TestRig t;
+  const auto config = t.write_config();
+  Child c = spawn(run_args(t, config, false), t.dir.path, "int");
+  ASSERT_TRUE(wait_until([&] { return t.rig->world().commands_taken() >= 10; }, 60s));
+  ::kill(c.pid, SIGINT);
+  EXPECT_EQ(wait_exit(c), kExitInterrupted) << slurp(c.out) << slurp(c.err);
+  EXPECT_FALSE(t.rig->world().table_status().moving);
+  {
+    db::RunStore store = db::RunStore::open(t.config.db_path, db::RunStore::Mode::read_only);
+    const auto runs = store.runs("SIM-0001");
+    ASSERT_EQ(runs.size(), 1u);
+    EXPECT_EQ(runs[0].state, db::RunState::interrupted);
+  }
+  Child resumed = spawn(run_args(t, config, true), t.dir.path, "resume");
+  ASSERT_EQ(wait_exit(resumed), kExitPass) << slurp(resumed.out) << slurp(resumed.err);
+  db::RunStore store = db::RunStore::open(t.config.db_path, db::RunStore::Mode::read_only);
+  expect_complete_run(t.config.db_path, store.runs("SIM-0001").at(0).id, t.config);
+}
+
+struct BadConfig {
+  std::string extra;
+  std::string expected;  ///< in the one-line error
+};
+
+TEST(CompassRigProcess, ConfigurationErrorsNameTheKeyAndSendNothing) {
+  TestRig t;
+  const BadConfig cases[] = {
+      {"\n[turntable]\nprot = 1502\n", "[turntable] prot: unknown key"},
+      {"\n[extras]\nx = 1\n", "[extras]: unknown section"},
+      {"\n[limits]\nmax_heading_error_deg = \"tight\"\n", "[limits] max_heading_error_deg: expected a number"},
+      {"\n[compass]\nstream_rate_hz = 0\n", "[compass] stream_rate_hz: expected an integer in 1..1000, got 0"},
+  };
+  int k = 0;
+  for (const BadConfig& bad : cases) {
+    // Appending a section that already exists is a TOML error too; use fresh sections only.
+    std::string text = to_toml(t.config);
+    if (bad.extra.find("[turntable]") != std::string::npos) {
+      text.replace(text.find("[turntable]\n"), 12, "[turntable]\nprot = 1502\n");
+    } else if (bad.extra.find("[limits]") != std::string::npos) {
+      text.replace(text.find("max_heading_error_deg = "), 24, "max_heading_error_deg = \"tight\" #");
+    } else if (bad.extra.find("[compass]") != std::string::npos) {
+      text.replace(text.find("stream_rate_hz = "), 17, "stream_rate_hz = 0 #");
+    } else {
+      text += bad.extra;
+    }
+    const auto path = t.dir.write("bad" + std::to_string(k) + ".toml", text);
+    Child c = spawn(run_args(t, path, false), t.dir.path, "bad" + std::to_string(k));
+    EXPECT_NE(wait_exit(c), 0);
+    const std::string err = slurp(c.err);
+    EXPECT_NE(err.find(bad.expected), std::string::npos) << err;
+    EXPECT_EQ(std::count(err.begin(), err.end(), '\n'), 1) << err;
+    ++k;
+  }
+  // A setpoint outside the travel: refused before the table is touched.
+  {
+    const auto csv = t.dir.write("outside.csv", "heading_deg,pitch_deg,roll_deg\n10,0,0\n20,75,0\n");
+    std::string text = to_toml(t.config);
+    const auto pos = text.find("[verify]\n");
+    const auto end = text.find("samples_per_position", pos);
+    text.replace(pos, end - pos, "[verify]\nfile = \"" + csv.string() + "\"\n");
+    text.replace(text.find("pitch_max_deg = "), 16, "pitch_max_deg = 60 #");
+    const auto path = t.dir.write("travel.toml", text);
+    Child c = spawn(run_args(t, path, false), t.dir.path, "travel");
+    EXPECT_NE(wait_exit(c), 0);
+    const std::string err = slurp(c.err);
+    EXPECT_NE(err.find("is outside the turntable travel"), std::string::npos) << err;
+  }
+  EXPECT_EQ(t.rig->modbus_server().counters().writes, 0u);
+  EXPECT_EQ(t.rig->modbus_server().counters().connections_accepted, 0u);
+  EXPECT_FALSE(std::filesystem::exists(t.config.db_path));
+}
+
+}  // namespace
+}  // namespace compass::rig::test

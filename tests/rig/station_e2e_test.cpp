@@ -1,0 +1,123 @@
+// End to end on the simulated rig through the real drivers (Modbus TCP on loopback, a pty),
+// with real SQLite files in a temporary directory.
+#include <future>
+#include <sstream>
+
+#include <gtest/gtest.h>
+
+#include "rig_test_support.hpp"
+
+namespace compass::rig::test {
+namespace {
+
+using namespace std::chrono_literals;
+
+RunResult run_quietly(const StationConfig& config, const std::string& unit, std::ostringstream& log, bool resume = false) {
+  RunOptions options;
+  options.unit_serial = unit;
+  options.resume = resume;
+  options.output = OutputMode::plain;
+  options.out = &log;
+  options.handle_signals = false;
+  return run_station(config, options);
+}
+
+TEST(StationRun, GoodUnitPassesWithACompleteRecord) {
+  TestRig t;
+  std::ostringstream log;
+  const RunResult r = run_quietly(t.config, "SIM-0001", log);
+  ASSERT_EQ(r.exit_code, kExitPass) << r.message << "\n" << log.str();
+  ASSERT_TRUE(r.verdict.has_value());
+  EXPECT_EQ(*r.verdict, db::Verdict::pass);
+  EXPECT_LT(r.peak_error_deg, t.config.max_heading_error_deg);
+  EXPECT_GT(r.peak_error_deg, 0.0);
+  expect_complete_run(t.config.db_path, r.run_id, t.config);
+  // The unit holds the calibration that was stored.
+  const auto held = t.rig->compass().stored_calibration();
+  ASSERT_TRUE(held.has_value());
+  db::RunStore store = db::RunStore::open(t.config.db_path, db::RunStore::Mode::read_only);
+  const auto cal = store.calibrations(r.run_id).at(0);
+  for (int k = 0; k < 9; ++k) EXPECT_NEAR(held->numbers[k], cal.mag_matrix[static_cast<std::size_t>(k)], 1e-6);
+  EXPECT_NE(log.str().find("PASS"), std::string::npos);
+}
+
+TEST(StationRun, TightLimitFailsWithTheFailVerdict) {
+  TestRig t;
+  t.config.max_heading_error_deg = 0.001;
+  std::ostringstream log;
+  const RunResult r = run_quietly(t.config, "SIM-0001", log);
+  ASSERT_EQ(r.exit_code, kExitFail) << r.message << "\n" << log.str();
+  ASSERT_TRUE(r.verdict.has_value());
+  EXPECT_EQ(*r.verdict, db::Verdict::fail);
+  expect_complete_run(t.config.db_path, r.run_id, t.config);
+  db::RunStore store = db::RunStore::open(t.config.db_path, db::RunStore::Mode::read_only);
+  EXPECT_EQ(store.certificates(r.run_id).at(0).verdict, db::Verdict::fail);
+}
+
+TEST(StationRun, WrongUnitIsRefusedBeforeAnythingMoves) {
+  TestRig t("SIM-0042");
+  std::ostringstream log;
+  const RunResult r = run_quietly(t.config, "SIM-0001", log);
+  EXPECT_EQ(r.exit_code, kExitError);
+  EXPECT_NE(r.message.find("is SIM-0042"), std::string::npos) << r.message;
+  EXPECT_NE(r.message.find("not SIM-0001"), std::string::npos) << r.message;
+  EXPECT_EQ(t.rig->modbus_server().counters().commands, 0u);
+  db::RunStore store = db::RunStore::open(t.config.db_path, db::RunStore::Mode::read_only);
+  EXPECT_TRUE(store.runs().empty());
+}
+
+TEST(StationRun, ModbusDropTimeoutAndBusyAreRecoveredFrom) {
+  TestRig t;
+  std::ostringstream log;
+  auto future = std::async(std::launch::async, [&] { return run_quietly(t.config, "SIM-0001", log); });
+  ASSERT_TRUE(wait_until([&] { return t.rig->world().commands_taken() >= 8; }, 60s));
+  t.rig->modbus_server().drop_connection_after(3);
+  ASSERT_TRUE(wait_until([&] { return t.rig->world().commands_taken() >= 20; }, 60s));
+  t.rig->modbus_server().set_no_reply(2);
+  ASSERT_TRUE(wait_until([&] { return t.rig->world().commands_taken() >= 35; }, 60s));
+  t.rig->modbus_server().set_exception(6, 3);  // server device busy
+  const RunResult r = future.get();
+  ASSERT_EQ(r.exit_code, kExitPass) << r.message << "\n" << log.str();
+  expect_complete_run(t.config.db_path, r.run_id, t.config);
+  EXPECT_TRUE(has_event(t.config.db_path, r.run_id, "connection_lost"));
+  EXPECT_TRUE(has_event(t.config.db_path, r.run_id, "reconnect"));
+  EXPECT_TRUE(has_event(t.config.db_path, r.run_id, "retry"));
+}
+
+TEST(StationRun, EstopStopsTheRunUntilClearedThenItContinues) {
+  TestRig t;
+  std::ostringstream log;
+  auto future = std::async(std::launch::async, [&] { return run_quietly(t.config, "SIM-0001", log); });
+  ASSERT_TRUE(wait_until([&] { return t.rig->world().commands_taken() >= 15; }, 60s));
+  t.rig->world().set_estop(true);
+  ASSERT_TRUE(wait_until([&] { return has_event_any(t.config.db_path, "fault"); }, 30s));
+  const std::uint64_t commands = t.rig->world().commands_taken();
+  EXPECT_FALSE(wait_until([&] { return t.rig->world().commands_taken() > commands + 1; }, 300ms))
+      << "the controller went on while the e-stop was pressed";
+  t.rig->world().set_estop(false);
+  const RunResult r = future.get();
+  ASSERT_EQ(r.exit_code, kExitPass) << r.message << "\n" << log.str();
+  expect_complete_run(t.config.db_path, r.run_id, t.config);
+  EXPECT_TRUE(has_event(t.config.db_path, r.run_id, "fault"));
+  EXPECT_TRUE(has_event(t.config.db_path, r.run_id, "fault_cleared"));
+}
+
+TEST(StationRun, SerialSilenceAndDisconnectReopenThePort) {
+  TestRig t;
+  t.config.compass.port = t.rig->compass().port_path();  // the stable symlink
+  t.config.compass.sample_timeout_ms = 400;
+  std::ostringstream log;
+  auto future = std::async(std::launch::async, [&] { return run_quietly(t.config, "SIM-0001", log); });
+  ASSERT_TRUE(wait_until([&] { return t.rig->world().commands_taken() >= 10; }, 60s));
+  t.rig->compass().silence_for(1000ms);
+  ASSERT_TRUE(wait_until([&] { return t.rig->world().commands_taken() >= 30; }, 60s));
+  t.rig->compass().disconnect_now();
+  const RunResult r = future.get();
+  ASSERT_EQ(r.exit_code, kExitPass) << r.message << "\n" << log.str();
+  expect_complete_run(t.config.db_path, r.run_id, t.config);
+  EXPECT_TRUE(has_event(t.config.db_path, r.run_id, "serial"));
+  EXPECT_GE(t.rig->compass().counters().disconnects, 1u);
+}
+
+}  // namespace
+}  // namespace compass::rig::test
