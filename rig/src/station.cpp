@@ -4,7 +4,6 @@
 
 #include <algorithm>
 #include <cmath>
-#include <fstream>
 #include <iostream>
 #include <numeric>
 #include <sstream>
@@ -29,6 +28,8 @@
 #include "compass/drivers/compass_unit.hpp"
 #include "compass/drivers/modbus.hpp"
 #include "compass/rig/version.hpp"
+#include "calibration_io.hpp"
+#include "records.hpp"
 
 namespace compass::rig {
 
@@ -137,78 +138,8 @@ std::int64_t steady_ns(Clock::time_point t) {
   return std::chrono::duration_cast<std::chrono::nanoseconds>(t.time_since_epoch()).count();
 }
 
-template <class M>
-std::array<double, 9> row_major(const M& m) {
-  std::array<double, 9> a{};
-  for (int r = 0; r < 3; ++r)
-    for (int c = 0; c < 3; ++c) a[static_cast<std::size_t>(3 * r + c)] = m(r, c);
-  return a;
-}
-template <class V>
-std::array<double, 3> vec3(const V& v) {
-  return {v(0), v(1), v(2)};
-}
-
-nlohmann::json matrix_json(const std::array<double, 9>& m) {
-  return nlohmann::json::array({{m[0], m[1], m[2]}, {m[3], m[4], m[5]}, {m[6], m[7], m[8]}});
-}
-
-nlohmann::json quality_json(const calib::Quality& q) {
-  nlohmann::json j{{"samples_total", q.samples_total},
-                   {"samples_used", q.samples_used},
-                   {"samples_rejected", q.samples_rejected},
-                   {"mag_residual_rms", q.mag_residual_rms},
-                   {"field_magnitude_mean_uT", q.field_magnitude_mean_uT},
-                   {"field_magnitude_std_uT", q.field_magnitude_std_uT},
-                   {"dip_mean_deg", q.dip_mean_deg},
-                   {"dip_std_deg", q.dip_std_deg},
-                   {"gravity_mean_mps2", q.gravity_mean_mps2},
-                   {"gravity_std_mps2", q.gravity_std_mps2},
-                   {"accel_residual_rms", q.accel_residual_rms},
-                   {"accel_route", q.accel_route},
-                   {"mag_condition_number", q.mag_condition_number},
-                   {"accel_condition_number", q.accel_condition_number},
-                   {"rotation_condition_number", q.rotation_condition_number},
-                   {"rotation_angle_deg", q.rotation_angle_deg},
-                   {"predicted_heading_sigma_deg", q.predicted_heading_sigma_deg},
-                   {"iterations", q.iterations}};
-  for (const auto& [name, value] : q.extra) j[name] = value;
-  return j;
-}
-
-calib::Calibration from_db(const db::Calibration& c) {
-  calib::Calibration out;
-  out.method = calib::parse_method(c.method).value_or(calib::Method::ellipsoid);
-  for (int r = 0; r < 3; ++r) {
-    for (int k = 0; k < 3; ++k) {
-      out.mag.matrix(r, k) = c.mag_matrix[static_cast<std::size_t>(3 * r + k)];
-      out.accel.matrix(r, k) = c.accel_matrix[static_cast<std::size_t>(3 * r + k)];
-    }
-    out.mag.offset_uT(r) = c.mag_offset_uT[static_cast<std::size_t>(r)];
-    out.accel.offset_mps2(r) = c.accel_offset_mps2[static_cast<std::size_t>(r)];
-  }
-  return out;
-}
-
 drivers::UnitCalibration to_unit(const db::Calibration& c) {
   return {c.mag_matrix, c.mag_offset_uT, c.accel_matrix, c.accel_offset_mps2};
-}
-
-/// Samples of stored positions as calib sees them: truth heading relative to magnetic north.
-std::vector<calib::Sample> to_calib_samples(const std::vector<db::Position>& positions, double north_offset_deg) {
-  std::vector<calib::Sample> out;
-  for (const db::Position& p : positions) {
-    for (const db::Sample& s : p.samples) {
-      calib::Sample c;
-      c.mag_raw_uT = {s.mag_raw_uT[0], s.mag_raw_uT[1], s.mag_raw_uT[2]};
-      c.accel_raw_mps2 = {s.accel_raw_mps2[0], s.accel_raw_mps2[1], s.accel_raw_mps2[2]};
-      c.truth = calib::Attitude{calib::wrap_deg_360(p.truth_heading_deg + north_offset_deg), p.truth_pitch_deg,
-                                p.truth_roll_deg};
-      c.position_index = p.index;
-      out.push_back(c);
-    }
-  }
-  return out;
 }
 
 struct UnitHeadingStats {
@@ -248,23 +179,6 @@ UnitHeadingStats unit_heading_stats(const std::vector<db::Position>& positions, 
 }
 
 std::string json_line(const nlohmann::json& j) { return j.dump(-1, ' ', false, nlohmann::json::error_handler_t::replace); }
-
-/// Writes `text` to `path` through a temporary file and a rename (never a partial file).
-void write_file_atomically(const std::filesystem::path& path, const std::string& text) {
-  std::filesystem::create_directories(path.parent_path().empty() ? "." : path.parent_path());
-  const std::filesystem::path tmp = path.string() + ".tmp";
-  {
-    std::ofstream out(tmp, std::ios::binary | std::ios::trunc);
-    out << text;
-    out.flush();
-    if (!out) {
-      std::error_code ignored;
-      std::filesystem::remove(tmp, ignored);
-      throw std::runtime_error(fmt::format("{}: cannot write the report file", path.string()));
-    }
-  }
-  std::filesystem::rename(tmp, path);
-}
 
 // ---- the run ----
 
@@ -869,26 +783,7 @@ asio::awaitable<void> StationRun::calibrate_and_write() {
                                               calib::to_string(outcome.status), outcome.message));
     }
     const calib::Calibration& cal = outcome.calibration;
-    db::Calibration d;
-    d.run_id = run_id_;
-    d.method = calib::to_string(cal.method);
-    d.fit_status = calib::to_string(outcome.status);
-    d.mag_matrix = row_major(cal.mag.matrix);
-    d.mag_offset_uT = vec3(cal.mag.offset_uT);
-    d.accel_matrix = row_major(cal.accel.matrix);
-    d.accel_offset_mps2 = vec3(cal.accel.offset_mps2);
-    if (cal.method == calib::Method::cia_linear) d.lambda = cal.quality.lambda;
-    nlohmann::json q = quality_json(cal.quality);
-    q["accel_columns_observed"] = cal.accel.columns_observed;
-    d.quality_json = q.dump();
-    nlohmann::json doc{{"method", d.method},
-                       {"mag", {{"matrix", matrix_json(d.mag_matrix)}, {"offset", d.mag_offset_uT}}},
-                       {"accel", {{"matrix", matrix_json(d.accel_matrix)}, {"offset", d.accel_offset_mps2}}},
-                       {"quality", q},
-                       {"unit", options_.unit_serial},
-                       {"run_id", run_id_}};
-    d.calibration_json = doc.dump(2);
-    d.source = db::Source::run;
+    db::Calibration d = to_db(cal, outcome.status, run_id_, options_.unit_serial, db::Source::run);
     d.id = store_.store_calibration(d);
     calibration_ = d;
     event(db::EventLevel::info, "calibration",
@@ -1032,18 +927,17 @@ void StationRun::certify_and_finish() {
                    {"mean_error_deg", d.mean_error_deg},
                    {"limit_deg", d.limit_deg},
                    {"unit_heading_peak_error_deg", unit.peak_abs_deg},
-                   {"method", c.method},
-                   {"mag", {{"matrix", matrix_json(c.mag_matrix)}, {"offset", c.mag_offset_uT}}},
-                   {"accel", {{"matrix", matrix_json(c.accel_matrix)}, {"offset", c.accel_offset_mps2}}},
                    {"samples_sha256", d.samples_sha256},
                    {"db", db_display_path()},
                    {"warnings", warnings_},
                    {"errors", errors_},
                    {"elapsed_s", elapsed}};
+  j.update(coefficients_json(c));
   if (!passed) j["reason"] = reason;
   out_.summary(text, json_line(j));
   if (!config_.report_dir.empty()) {
     const auto path = config_.report_dir / fmt::format("{}-run{}.json", options_.unit_serial, run_id_);
+    std::filesystem::create_directories(config_.report_dir);
     write_file_atomically(path, j.dump(2) + "\n");
   }
 }

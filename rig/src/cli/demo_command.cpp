@@ -20,9 +20,7 @@ struct DemoArgs {
   std::string db = "compass-rig-demo.db";
   std::string unit = "SIM-0001";
   double time_scale = kDemoTimeScale;
-  bool quiet = false;
-  bool json = false;
-  bool plain = false;
+  OutputFlags output;
 };
 
 }  // namespace
@@ -36,10 +34,7 @@ void add_demo_command(CLI::App& app, int& exit_code) {
   sub->add_option("--time-scale", args->time_scale, "simulated seconds per wall second")
       ->check(CLI::Range(1.0, 200.0))
       ->capture_default_str();
-  auto* quiet = sub->add_flag("--quiet,-q", args->quiet, "print warnings, errors and the summary only");
-  auto* json = sub->add_flag("--json", args->json, "one JSON object per line (events, positions, summary)");
-  sub->add_flag("--plain", args->plain, "plain log lines even on a terminal");
-  quiet->excludes(json);
+  add_output_flags(*sub, args->output);
   sub->callback([args, &exit_code] {
     if (args->unit.empty()) throw UsageError("--unit: the serial number must not be empty");
     drivers::sim::SimRigConfig sim_config = demo_sim_config(args->unit, args->time_scale);
@@ -49,10 +44,7 @@ void add_demo_command(CLI::App& app, int& exit_code) {
     config.db_path = args->db;
     RunOptions options;
     options.unit_serial = args->unit;
-    options.output = args->json ? OutputMode::json
-                     : args->quiet ? OutputMode::quiet
-                     : args->plain ? OutputMode::plain
-                                   : OutputMode::automatic;
+    options.output = output_mode(args->output);
     if (options.output != OutputMode::json && options.output != OutputMode::quiet) {
       std::cout << fmt::format("simulated rig: Modbus on {}:{}, unit {} on {}, time x{:g}\n", rig.modbus_host(),
                                rig.modbus_port(), args->unit, rig.compass_pty_path(), args->time_scale)

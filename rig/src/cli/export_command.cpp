@@ -11,28 +11,23 @@
 #include <array>
 #include <cctype>
 #include <cstdio>
-#include <filesystem>
-#include <fstream>
 #include <iostream>
 #include <optional>
 #include <string>
 
-#include <fcntl.h>
-#include <unistd.h>
-
 #include <fmt/format.h>
 #include <nlohmann/json.hpp>
 
+#include "calibration_io.hpp"
 #include "cli/commands.hpp"
 #include "compass/calib/attitude.hpp"
 #include "compass/db/run_store.hpp"
 #include "compass/rig/version.hpp"
+#include "records.hpp"
 
 namespace compass::rig::cli {
 
 namespace {
-
-namespace fs = std::filesystem;
 
 struct ExportOptions {
   std::string db;
@@ -42,33 +37,6 @@ struct ExportOptions {
   std::string format;
   std::string output;
 };
-
-/// Writes through FILE.tmp-PID, fsync, rename: a reader sees the old file or the whole new one.
-void write_atomically(const fs::path& path, const std::string& text) {
-  const fs::path tmp = path.string() + ".tmp-" + std::to_string(::getpid());
-  {
-    std::ofstream out(tmp, std::ios::binary | std::ios::trunc);
-    if (!out) throw UsageError(path.string() + ": cannot create the output file");
-    out.write(text.data(), static_cast<std::streamsize>(text.size()));
-    out.flush();
-    if (!out) {
-      std::error_code ec;
-      fs::remove(tmp, ec);
-      throw UsageError(path.string() + ": cannot write the output file");
-    }
-  }
-  const int fd = ::open(tmp.c_str(), O_RDONLY);
-  if (fd >= 0) {
-    ::fsync(fd);
-    ::close(fd);
-  }
-  std::error_code ec;
-  fs::rename(tmp, path, ec);
-  if (ec) {
-    fs::remove(tmp, ec);
-    throw UsageError(path.string() + ": cannot write the output file: " + ec.message());
-  }
-}
 
 db::Run select_run(const db::RunStore& store, const ExportOptions& o) {
   if (!store.unit(o.unit)) throw UsageError(fmt::format("unit '{}' is not in {}", o.unit, o.db));
@@ -127,10 +95,6 @@ Issued issued_of(const db::RunStore& store, const db::Run& run) {
   return out;
 }
 
-nlohmann::json matrix_json(const std::array<double, 9>& m) {
-  return nlohmann::json::array({{m[0], m[1], m[2]}, {m[3], m[4], m[5]}, {m[6], m[7], m[8]}});
-}
-
 nlohmann::json parse_or_text(const std::string& text) {
   auto j = nlohmann::json::parse(text, nullptr, false);
   return j.is_discarded() ? nlohmann::json(text) : j;
@@ -140,14 +104,12 @@ std::string json_of(const db::RunStore& store, const db::Run& run) {
   const Issued issued = issued_of(store, run);
   const db::Calibration& c = issued.calibration;
   const auto unit = store.unit(run.unit_serial).value();
-  nlohmann::json cal{{"method", c.method},
-                     {"mag", {{"matrix", matrix_json(c.mag_matrix)}, {"offset", c.mag_offset_uT}}},
-                     {"accel", {{"matrix", matrix_json(c.accel_matrix)}, {"offset", c.accel_offset_mps2}}},
-                     {"quality", parse_or_text(c.quality_json)},
-                     {"fit_status", c.fit_status},
-                     {"id", c.id},
-                     {"source", db::to_string(c.source)},
-                     {"created_utc_ms", c.created_utc_ms}};
+  nlohmann::json cal = coefficients_json(c);
+  cal.update({{"quality", parse_or_text(c.quality_json)},
+              {"fit_status", c.fit_status},
+              {"id", c.id},
+              {"source", db::to_string(c.source)},
+              {"created_utc_ms", c.created_utc_ms}});
   if (c.lambda) cal["lambda"] = *c.lambda;
   nlohmann::json cert = nullptr;
   if (const auto& t = issued.certificate) {
@@ -243,7 +205,7 @@ void run_export(const ExportOptions& o) {
   if (o.output.empty() || o.output == "-") {
     std::cout << text << std::flush;
   } else {
-    write_atomically(o.output, text);
+    write_file_atomically(o.output, text);
   }
 }
 

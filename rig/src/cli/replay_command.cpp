@@ -25,10 +25,10 @@
 #include <toml++/toml.h>
 
 #include "cli/commands.hpp"
-#include "compass/calib/attitude.hpp"
 #include "compass/calib/calibration.hpp"
 #include "compass/calib/certify.hpp"
 #include "compass/db/run_store.hpp"
+#include "records.hpp"
 
 namespace compass::rig::cli {
 
@@ -62,56 +62,6 @@ RunSettings settings_of(const db::Run& run) {
   }
   if (s.method == "auto") s.method = "automatic";
   return s;
-}
-
-std::vector<calib::Sample> samples_of(const std::vector<db::Position>& positions, db::Phase phase,
-                                      double north_offset_deg) {
-  std::vector<calib::Sample> out;
-  for (const auto& p : positions) {
-    if (p.phase != phase) continue;
-    const calib::Attitude truth{calib::wrap_deg_360(p.truth_heading_deg + north_offset_deg), p.truth_pitch_deg,
-                                p.truth_roll_deg};
-    for (const auto& s : p.samples) {
-      calib::Sample c;
-      c.mag_raw_uT = {s.mag_raw_uT[0], s.mag_raw_uT[1], s.mag_raw_uT[2]};
-      c.accel_raw_mps2 = {s.accel_raw_mps2[0], s.accel_raw_mps2[1], s.accel_raw_mps2[2]};
-      c.truth = truth;
-      c.position_index = p.index;
-      out.push_back(c);
-    }
-  }
-  return out;
-}
-
-std::array<double, 9> row_major(const Eigen::Matrix3d& m) {
-  return {m(0, 0), m(0, 1), m(0, 2), m(1, 0), m(1, 1), m(1, 2), m(2, 0), m(2, 1), m(2, 2)};
-}
-std::array<double, 3> vec3(const Eigen::Vector3d& v) { return {v(0), v(1), v(2)}; }
-nlohmann::json matrix_json(const std::array<double, 9>& m) {
-  return nlohmann::json::array({{m[0], m[1], m[2]}, {m[3], m[4], m[5]}, {m[6], m[7], m[8]}});
-}
-
-nlohmann::json quality_json(const calib::Quality& q) {
-  nlohmann::json j{{"samples_total", q.samples_total},
-                   {"samples_used", q.samples_used},
-                   {"samples_rejected", q.samples_rejected},
-                   {"mag_residual_rms", q.mag_residual_rms},
-                   {"field_magnitude_mean_uT", q.field_magnitude_mean_uT},
-                   {"field_magnitude_std_uT", q.field_magnitude_std_uT},
-                   {"dip_mean_deg", q.dip_mean_deg},
-                   {"dip_std_deg", q.dip_std_deg},
-                   {"gravity_mean_mps2", q.gravity_mean_mps2},
-                   {"gravity_std_mps2", q.gravity_std_mps2},
-                   {"accel_residual_rms", q.accel_residual_rms},
-                   {"accel_route", q.accel_route},
-                   {"mag_condition_number", q.mag_condition_number},
-                   {"accel_condition_number", q.accel_condition_number},
-                   {"rotation_condition_number", q.rotation_condition_number},
-                   {"rotation_angle_deg", q.rotation_angle_deg},
-                   {"lambda", q.lambda},
-                   {"iterations", q.iterations}};
-  for (const auto& [name, value] : q.extra) j[name] = value;
-  return j;
 }
 
 /// The run's original certificate (source=run), if any.
@@ -155,14 +105,14 @@ void compute(Job& job, const ReplayOptions& o) {
   }
   calib::CalibrationOptions options;
   options.field_magnitude_uT = settings.field_magnitude_uT;
-  const auto cal_samples = samples_of(job.positions, db::Phase::calibration, run.north_offset_deg);
+  const auto cal_samples = to_calib_samples(job.positions, run.north_offset_deg, db::Phase::calibration);
   job.outcome = calib::calibrate(cal_samples, *method, options);
   if (job.outcome.status != calib::FitStatus::ok) {
     job.error = fmt::format("calibration ({}) failed: {}: {}", job.method_name,
                             calib::to_string(job.outcome.status), job.outcome.message);
     return;
   }
-  const auto ver_samples = samples_of(job.positions, db::Phase::verification, run.north_offset_deg);
+  const auto ver_samples = to_calib_samples(job.positions, run.north_offset_deg, db::Phase::verification);
   // Truth headings already carry the north offset.
   job.cert = calib::certify(job.outcome.calibration, ver_samples, 0.0, run.max_heading_error_deg);
   job.samples_sha256 = db::RunStore::sha256_hex(db::RunStore::canonical_samples_text(job.positions));
@@ -201,26 +151,7 @@ void store_and_compare(db::RunStore& store, const Job& job, const ReplayOptions&
   const calib::Calibration& cal = outcome.calibration;
   const calib::Certificate& cert = job.cert;
 
-  db::Calibration d;
-  d.run_id = run.id;
-  d.method = calib::to_string(cal.method);
-  d.fit_status = calib::to_string(outcome.status);
-  d.mag_matrix = row_major(cal.mag.matrix);
-  d.mag_offset_uT = vec3(cal.mag.offset_uT);
-  d.accel_matrix = row_major(cal.accel.matrix);
-  d.accel_offset_mps2 = vec3(cal.accel.offset_mps2);
-  if (cal.method == calib::Method::cia_linear) d.lambda = cal.quality.lambda;
-  nlohmann::json q = quality_json(cal.quality);
-  q["accel_columns_observed"] = cal.accel.columns_observed;
-  d.quality_json = q.dump();
-  d.calibration_json = nlohmann::json{{"method", d.method},
-                                      {"mag", {{"matrix", matrix_json(d.mag_matrix)}, {"offset", d.mag_offset_uT}}},
-                                      {"accel", {{"matrix", matrix_json(d.accel_matrix)}, {"offset", d.accel_offset_mps2}}},
-                                      {"quality", q},
-                                      {"unit", run.unit_serial},
-                                      {"run_id", run.id}}
-                           .dump(2);
-  d.source = db::Source::replay;
+  db::Calibration d = to_db(cal, outcome.status, run.id, run.unit_serial, db::Source::replay);
   d.id = store.store_calibration(d);
 
   const auto original = original_certificate(store, run.id);

@@ -16,9 +16,7 @@ struct RunArgs {
   std::string unit;
   std::string db;
   bool resume = false;
-  bool quiet = false;
-  bool json = false;
-  bool plain = false;
+  OutputFlags output;
 };
 
 }  // namespace
@@ -33,20 +31,14 @@ void add_run_command(CLI::App& app, int& exit_code) {
   sub->add_option("--unit", args->unit, "serial number of the unit on the table (checked against the unit)")->required();
   sub->add_option("--db", args->db, "run store (SQLite); default: [store] db of the configuration");
   sub->add_flag("--resume", args->resume, "continue the unit's unfinished run from its last committed position");
-  auto* quiet = sub->add_flag("--quiet,-q", args->quiet, "print warnings, errors and the summary only");
-  auto* json = sub->add_flag("--json", args->json, "one JSON object per line (events, positions, summary)");
-  sub->add_flag("--plain", args->plain, "plain log lines even on a terminal");
-  quiet->excludes(json);
+  add_output_flags(*sub, args->output);
   sub->callback([args, &exit_code] {
     StationConfig config = load_station_config(args->config_path);
     if (!args->db.empty()) config.db_path = args->db;
     RunOptions options;
     options.unit_serial = args->unit;
     options.resume = args->resume;
-    options.output = args->json ? OutputMode::json
-                     : args->quiet ? OutputMode::quiet
-                     : args->plain ? OutputMode::plain
-                                   : OutputMode::automatic;
+    options.output = output_mode(args->output);
     const RunResult result = run_station(config, options);
     if (!result.message.empty()) std::cerr << "compass-rig: " << result.message << '\n';
     exit_code = result.exit_code;
