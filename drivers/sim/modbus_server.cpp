@@ -1,4 +1,4 @@
-// The simulated table and encoder served over Modbus TCP (libmodbus server API).
+// The simulated table and encoder served over Modbus TCP and RTU (libmodbus server API).
 #include "compass/drivers/sim/modbus_server.hpp"
 
 #include <arpa/inet.h>
@@ -7,6 +7,7 @@
 #include <netinet/in.h>
 #include <poll.h>
 #include <sys/socket.h>
+#include <termios.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -15,6 +16,7 @@
 #include <list>
 #include <mutex>
 #include <stdexcept>
+#include <system_error>
 #include <string>
 #include <thread>
 
@@ -102,6 +104,54 @@ WriteRange touched_range(const std::uint8_t* query, int header, int length) {
   }
 }
 
+/// One pty: the master end (the bridge's) and the slave end's path. `slave` stays open when the
+/// pty is kept for a client, so that the master reads nothing but data between its sessions.
+struct Pty {
+  int master = -1;
+  int slave = -1;
+  std::string path;
+
+  Pty() = default;
+  Pty(const Pty&) = delete;
+  Pty& operator=(const Pty&) = delete;
+  ~Pty() { close(); }
+
+  void open(bool keep_slave) {
+    master = ::posix_openpt(O_RDWR | O_NOCTTY | O_CLOEXEC);
+    if (master < 0) throw std::system_error(errno, std::generic_category(), "sim server: posix_openpt");
+    char name[128] = {};
+    if (::grantpt(master) != 0 || ::unlockpt(master) != 0 || ::ptsname_r(master, name, sizeof name) != 0)
+      throw std::system_error(errno, std::generic_category(), "sim server: pty");
+    path = name;
+    const int fd = ::open(name, O_RDWR | O_NOCTTY | O_CLOEXEC);
+    if (fd < 0) throw std::system_error(errno, std::generic_category(), "sim server: open " + path);
+    termios t{};
+    ::tcgetattr(fd, &t);
+    ::cfmakeraw(&t);  // no echo, no line editing, before any client sees the line
+    ::tcsetattr(fd, TCSANOW, &t);
+    if (keep_slave) {
+      slave = fd;
+    } else {
+      ::close(fd);
+    }
+  }
+  void close() {
+    if (slave >= 0) ::close(slave);
+    if (master >= 0) ::close(master);
+    slave = master = -1;
+  }
+};
+
+void write_all(int fd, const std::uint8_t* data, std::size_t size) {
+  while (size > 0) {
+    const auto n = ::write(fd, data, size);
+    if (n < 0 && errno == EINTR) continue;
+    if (n <= 0) return;  // a full pty: the bytes are lost, as on a line nobody listens to
+    data += n;
+    size -= static_cast<std::size_t>(n);
+  }
+}
+
 }  // namespace
 
 struct SimModbusServer::Impl {
@@ -128,6 +178,14 @@ struct SimModbusServer::Impl {
   MappingPtr encoder_map;
   std::list<std::unique_ptr<Connection>> connections;
   int open = 0;
+
+  // The RTU line: the client's pty, one pty per unit with its RTU server, and their threads.
+  Pty rtu_client;
+  Pty rtu_units[2];
+  ContextPtr rtu_ctx[2];
+  std::thread rtu_bridge;
+  std::thread rtu_serve[2];
+  bool rtu_link_made = false;
 
   void set_faults_locked(const ModbusFaults& f) {
     faults = f;
@@ -302,6 +360,112 @@ struct SimModbusServer::Impl {
     }
   }
 
+  /// Copies each frame of the master to the line of the unit it addresses (both for broadcast,
+  /// none for an absent unit id) and every unit's reply back to the master. Frames are told apart
+  /// as on the wire: a frame starts after a silence of at least 1.75 ms (the RTU inter-frame gap
+  /// above 19200 baud) or after a reply. Routing instead of copying to every unit keeps libmodbus's slaves from
+  /// mistaking the request after an unanswered one for a reply to skip.
+  void bridge_loop() {
+    constexpr auto kFrameGap = std::chrono::microseconds(1750);
+    std::uint8_t buf[512];
+    Clock::time_point last_byte{};
+    int route = -1;  // unit index, 2 = both, -1 = nobody
+    for (;;) {
+      pollfd p[4] = {{rtu_client.master, POLLIN, 0},
+                     {rtu_units[0].master, POLLIN, 0},
+                     {rtu_units[1].master, POLLIN, 0},
+                     {wake[0], POLLIN, 0}};
+      if (::poll(p, 4, -1) < 0) {
+        if (errno == EINTR) continue;
+        return;
+      }
+      if (p[3].revents != 0) return;
+      if (p[0].revents & POLLIN) {
+        const auto n = ::read(rtu_client.master, buf, sizeof buf);
+        const auto now = Clock::now();
+        if (n > 0) {
+          if (now - last_byte >= kFrameGap) {
+            const int unit = buf[0];
+            route = unit == 0                         ? 2
+                    : unit == config.turntable_unit_id ? 0
+                    : unit == config.encoder_unit_id   ? 1
+                                                       : -1;
+          }
+          last_byte = now;
+          for (int i = 0; i < 2; ++i) {
+            if (route == i || route == 2) write_all(rtu_units[i].master, buf, static_cast<std::size_t>(n));
+          }
+        }
+      }
+      for (int i = 1; i <= 2; ++i) {
+        if ((p[i].revents & POLLIN) == 0) continue;
+        const auto n = ::read(rtu_units[i - 1].master, buf, sizeof buf);
+        if (n > 0) write_all(rtu_client.master, buf, static_cast<std::size_t>(n));
+        last_byte = Clock::time_point{};  // a reply ends the request: the master's next byte starts a frame
+      }
+    }
+  }
+
+  /// One unit's RTU server: libmodbus filters the frames addressed to its unit id.
+  void rtu_serve_loop(modbus_t* ctx) {
+    std::uint8_t query[MODBUS_RTU_MAX_ADU_LENGTH];
+    const int fd = modbus_get_socket(ctx);
+    for (;;) {
+      pollfd p[2] = {{fd, POLLIN, 0}, {wake[0], POLLIN, 0}};
+      if (::poll(p, 2, -1) < 0) {
+        if (errno == EINTR) continue;
+        return;
+      }
+      if (p[1].revents != 0) return;
+      const int rc = modbus_receive(ctx, query);
+      if (rc <= 0) continue;  // another unit's frame, or a garbled one (flushed)
+      if (handle(ctx, query, rc) == Outcome::close && stopping()) return;
+    }
+  }
+
+  /// Creates the RTU line; throws with the ptys closed when it cannot.
+  void start_rtu() {
+    const SimRtuConfig& r = config.rtu;
+    try {
+      rtu_client.open(true);
+      const int ids[2] = {config.turntable_unit_id, config.encoder_unit_id};
+      for (int i = 0; i < 2; ++i) {
+        rtu_units[i].open(false);
+        rtu_ctx[i].reset(modbus_new_rtu(rtu_units[i].path.c_str(), r.baud, r.parity, 8, 1));
+        if (!rtu_ctx[i]) throw std::runtime_error(std::string("sim server: RTU: ") + modbus_strerror(errno));
+        modbus_set_slave(rtu_ctx[i].get(), ids[i]);
+        if (modbus_connect(rtu_ctx[i].get()) != 0)
+          throw std::runtime_error("sim server: RTU: cannot open " + rtu_units[i].path + ": " + modbus_strerror(errno));
+      }
+      if (!r.link_path.empty()) {
+        const std::string temporary = r.link_path + ".new";
+        ::unlink(temporary.c_str());
+        if (::symlink(rtu_client.path.c_str(), temporary.c_str()) != 0 ||
+            ::rename(temporary.c_str(), r.link_path.c_str()) != 0) {
+          const int e = errno;
+          ::unlink(temporary.c_str());
+          throw std::system_error(e, std::generic_category(), "sim server: symlink " + r.link_path);
+        }
+        rtu_link_made = true;
+      }
+    } catch (...) {
+      stop_rtu_resources();
+      throw;
+    }
+  }
+
+  void stop_rtu_resources() {
+    for (auto& c : rtu_ctx) {
+      if (c) modbus_close(c.get());
+      c.reset();
+    }
+    for (Pty& u : rtu_units) u.close();
+    rtu_client.close();
+    rtu_client.path.clear();
+    if (rtu_link_made) ::unlink(config.rtu.link_path.c_str());
+    rtu_link_made = false;
+  }
+
   void accept_loop() {
     for (;;) {
       pollfd p[2] = {{listen_fd, POLLIN, 0}, {wake[0], POLLIN, 0}};
@@ -335,6 +499,8 @@ SimModbusServer::SimModbusServer(SimServerConfig config, SimWorld& world)
   if (c.turntable_unit_id < 0 || c.turntable_unit_id > 247 || c.encoder_unit_id < 0 || c.encoder_unit_id > 247 ||
       c.turntable_unit_id == c.encoder_unit_id)
     throw std::invalid_argument("sim server: unit ids must be distinct and in 0..247");
+  if (c.rtu.enabled && (c.rtu.baud <= 0 || (c.rtu.parity != 'N' && c.rtu.parity != 'E' && c.rtu.parity != 'O')))
+    throw std::invalid_argument("sim server: RTU needs a positive baud rate and parity N, E or O");
   impl_->set_faults_locked(c.faults);
 }
 
@@ -372,6 +538,21 @@ void SimModbusServer::start() {
     m.listen_fd = -1;
     throw std::runtime_error("sim server: cannot create its wake-up pipe");
   }
+  if (m.config.rtu.enabled) {
+    try {
+      m.start_rtu();
+    } catch (...) {
+      ::close(m.listen_fd);
+      m.listen_fd = -1;
+      m.listen_ctx.reset();
+      ::close(m.wake[0]);
+      ::close(m.wake[1]);
+      m.wake[0] = m.wake[1] = -1;
+      throw;
+    }
+    m.rtu_bridge = std::thread([&m] { m.bridge_loop(); });
+    for (int i = 0; i < 2; ++i) m.rtu_serve[i] = std::thread([&m, i] { m.rtu_serve_loop(m.rtu_ctx[i].get()); });
+  }
   m.listener = std::thread([&m] { m.accept_loop(); });
 }
 
@@ -381,6 +562,11 @@ void SimModbusServer::stop() {
   const char byte = 1;
   [[maybe_unused]] const auto n = ::write(m.wake[1], &byte, 1);
   m.listener.join();
+  if (m.rtu_bridge.joinable()) m.rtu_bridge.join();
+  for (auto& t : m.rtu_serve) {
+    if (t.joinable()) t.join();
+  }
+  m.stop_rtu_resources();
   std::list<std::unique_ptr<Impl::Connection>> connections;
   {
     std::lock_guard lock(m.mutex);
@@ -397,6 +583,13 @@ void SimModbusServer::stop() {
 
 std::uint16_t SimModbusServer::port() const noexcept { return impl_->bound_port; }
 const std::string& SimModbusServer::host() const noexcept { return impl_->config.host; }
+
+std::string SimModbusServer::rtu_path() const {
+  if (impl_->rtu_client.path.empty()) return {};
+  return impl_->config.rtu.link_path.empty() ? impl_->rtu_client.path : impl_->config.rtu.link_path;
+}
+
+std::string SimModbusServer::rtu_pty_path() const { return impl_->rtu_client.path; }
 const SimServerConfig& SimModbusServer::config() const noexcept { return impl_->config; }
 
 void SimModbusServer::set_faults(const ModbusFaults& faults) {

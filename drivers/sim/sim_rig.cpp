@@ -50,6 +50,7 @@ void SimRig::stop() {
 bool SimRig::running() const noexcept { return running_; }
 std::string SimRig::modbus_host() const { return server_->host(); }
 std::uint16_t SimRig::modbus_port() const { return server_->port(); }
+std::string SimRig::modbus_rtu_path() const { return server_->rtu_path(); }
 std::string SimRig::compass_pty_path() const { return compass_ ? compass_->port_path() : std::string(); }
 std::string SimRig::compass_serial() const { return config_.compass.serial; }
 const SimRigConfig& SimRig::config() const noexcept { return config_; }

@@ -59,6 +59,11 @@ void read(TomlDocument& doc, SimRigConfig& c) {
     c.server.turntable_registers.word_order = order;
     c.server.encoder_registers.word_order = order;
     c.server.max_connections = static_cast<int>(s.get_int("max_connections", c.server.max_connections, 1, 1024));
+    auto& rtu = c.server.rtu;
+    rtu.enabled = s.get_choice("transport", rtu.enabled ? "rtu" : "tcp", {"tcp", "rtu"}) == "rtu";  // TCP always runs
+    rtu.link_path = s.get_string("rtu_link", rtu.link_path);
+    rtu.baud = static_cast<int>(s.get_int("rtu_baud", rtu.baud, 50, 4'000'000));
+    rtu.parity = s.get_choice("rtu_parity", std::string(1, rtu.parity), {"N", "E", "O"})[0];
     s.check_unknown();
   }
   {

@@ -103,6 +103,24 @@ bad_checksum_rate = 0.25
   EXPECT_DOUBLE_EQ(c.compass.faults.bad_checksum_rate, 0.25);
 }
 
+TEST(SimConfig, RtuTransportKeys) {
+  EXPECT_FALSE(parse_sim_config("", "sim.toml").server.rtu.enabled);
+  const auto c = parse_sim_config(R"(
+[server]
+transport = "rtu"
+rtu_link = "/tmp/compass-table"
+rtu_baud = 19200
+rtu_parity = "E"
+)",
+                                  "sim.toml");
+  EXPECT_TRUE(c.server.rtu.enabled);
+  EXPECT_EQ(c.server.rtu.link_path, "/tmp/compass-table");
+  EXPECT_EQ(c.server.rtu.baud, 19200);
+  EXPECT_EQ(c.server.rtu.parity, 'E');
+  EXPECT_NE(error_of("[server]\ntransport = \"udp\"\n").find("transport"), std::string::npos);
+  EXPECT_NE(error_of("[server]\nrtu_parity = \"X\"\n").find("rtu_parity"), std::string::npos);
+}
+
 TEST(SimConfig, UnknownKeysAndBadValuesNameTheKey) {
   EXPECT_NE(error_of("[table]\nmax_rate = 3\n").find("[table] max_rate: unknown key"), std::string::npos)
       << error_of("[table]\nmax_rate = 3\n");
@@ -190,6 +208,40 @@ TEST(SimCommand, PrintsOneJsonLineThenServesUntilSigterm) {
   encoder.reset();
   EXPECT_EQ(sim.stop(SIGTERM), 0);
   EXPECT_EQ(sim.line(), "");  // the one line was all it printed
+}
+
+TEST(SimCommand, RtuPrintsTheSerialDeviceAndServesTheEncoderOnIt) {
+  SimProcess sim({"sim", "--port", "0", "--rtu", "--print-json"});
+  ASSERT_GT(sim.pid, 0);
+  const auto j = nlohmann::json::parse(sim.line());
+  EXPECT_GT(j.at("modbus").at("port").get<int>(), 0);  // TCP still served, keys unchanged
+  EXPECT_EQ(j.at("compass_serial"), "SIM-0001");
+  const std::string device = j.at("modbus_rtu");
+  EXPECT_EQ(device.rfind("/dev/pts/", 0), 0u) << device;
+
+  boost::asio::io_context io;
+  drivers::EncoderConfig ec;
+  ec.endpoint.transport = drivers::ModbusTransport::rtu;
+  ec.endpoint.device = device;
+  ec.endpoint.baud = 115200;
+  ec.endpoint.parity = 'N';
+  auto encoder = drivers::make_modbus_encoder(io.get_executor(), ec);
+  std::optional<drivers::Result<drivers::EncoderReading>> reading;
+  boost::asio::co_spawn(io, encoder->async_read(), [&](std::exception_ptr, drivers::Result<drivers::EncoderReading> r) {
+    reading = r;
+  });
+  io.run();
+  ASSERT_TRUE(reading && reading->ok()) << (reading ? reading->error.message() : "no reading");
+  EXPECT_TRUE(reading->value.valid);
+  encoder.reset();
+  EXPECT_EQ(sim.stop(SIGTERM), 0);
+}
+
+TEST(SimCommand, WithoutRtuTheJsonHasNoRtuKey) {
+  SimProcess sim({"sim", "--port", "0", "--print-json"});
+  ASSERT_GT(sim.pid, 0);
+  EXPECT_FALSE(nlohmann::json::parse(sim.line()).contains("modbus_rtu"));
+  EXPECT_EQ(sim.stop(SIGTERM), 0);
 }
 
 TEST(SimCommand, ExitsCleanlyOnSigint) {

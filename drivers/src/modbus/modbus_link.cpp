@@ -4,6 +4,10 @@
 #include <modbus/modbus.h>
 
 #include <cerrno>
+#include <filesystem>
+#include <map>
+#include <memory>
+#include <mutex>
 #include <string>
 #include <utility>
 
@@ -66,11 +70,36 @@ std::string ModbusEndpoint::describe() const {
 
 namespace compass::drivers::detail {
 
+namespace {
+
+/// One mutex per serial line (by canonical device path): the masters on one RTU bus (the
+/// turntable and the encoder on one RS-485 line) take turns, one whole exchange at a time, so
+/// that neither reads the other's reply.
+std::shared_ptr<std::mutex> serial_line_mutex(const std::string& device) {
+  static std::mutex registry_mutex;
+  static std::map<std::string, std::weak_ptr<std::mutex>> registry;
+  std::error_code ec;
+  std::string key = std::filesystem::weakly_canonical(device, ec).string();
+  if (ec || key.empty()) key = device;
+  std::lock_guard lock(registry_mutex);
+  std::weak_ptr<std::mutex>& slot = registry[key];
+  std::shared_ptr<std::mutex> line = slot.lock();
+  if (!line) {
+    line = std::make_shared<std::mutex>();
+    slot = line;
+  }
+  return line;
+}
+
+}  // namespace
+
 struct ModbusLink::Connection {
-  explicit Connection(const ModbusEndpoint& e) : endpoint(e) {}
+  explicit Connection(const ModbusEndpoint& e)
+      : endpoint(e), line(e.transport == ModbusTransport::rtu ? serial_line_mutex(e.device) : nullptr) {}
   ~Connection() { release(); }
 
   const ModbusEndpoint& endpoint;
+  std::shared_ptr<std::mutex> line;  ///< RTU: shared with every link on the same device
   modbus_t* ctx = nullptr;
   bool connected = false;
 
@@ -157,7 +186,10 @@ asio::awaitable<R> ModbusLink::run_on_worker(F work) {
     auto guard = asio::make_work_guard(asio::get_associated_executor(handler, executor_));
     asio::post(worker_, [this, work = std::move(work), handler = std::move(handler),
                          guard = std::move(guard)]() mutable {
+      std::unique_lock<std::mutex> turn;
+      if (connection_->line) turn = std::unique_lock<std::mutex>(*connection_->line);
       R result = work(*connection_);
+      if (turn) turn.unlock();
       auto ex = asio::get_associated_executor(handler, executor_);
       asio::post(ex, [handler = std::move(handler), result = std::move(result)]() mutable {
         std::move(handler)(std::move(result));

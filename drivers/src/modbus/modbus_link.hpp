@@ -6,7 +6,8 @@
 // connection is closed, and the next request connects again, so a stale late reply can never
 // be taken for the answer to a later request.
 //
-// Thread safety: one coroutine at a time per link (requests are not pipelined).
+// Thread safety: one coroutine at a time per link (requests are not pipelined); links on the
+// same RTU device serialise their exchanges on a mutex shared per device.
 #pragma once
 
 #include <cstdint>

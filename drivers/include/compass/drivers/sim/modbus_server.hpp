@@ -1,12 +1,18 @@
-// The simulated turntable controller (unit 1) and encoder (unit 2) as a real Modbus TCP server.
+// The simulated turntable controller (unit 1) and encoder (unit 2) as a real Modbus TCP server,
+// and optionally as two slaves on a simulated Modbus RTU line (a pty).
 //
-// In: Modbus requests from any number of clients on 127.0.0.1:port. Out: replies built from
+// In: Modbus requests from any number of clients on 127.0.0.1:port, and with `rtu.enabled` from
+// the one RTU master on the client side of a pty (rtu_path()). Out: replies built from
 // the SimWorld (status, positions, counts) and register writes passed on to it (setpoints,
 // mailbox command, max rate, heartbeat). Requests for other unit ids get exception 11
 // (gateway target failed to respond). Communication faults (no reply, delayed reply,
 // exception replies, dropped connections) are injected by configuration and at run time.
 // One listener thread accepts; every connection is served on its own thread, so a delayed
-// reply holds up only its own client.
+// reply holds up only its own client. The RTU line is a multi-drop bus: a bridge thread copies
+// the master's bytes to one pty per unit, where a libmodbus RTU server for that unit id answers
+// (frames for other ids are ignored, as a slave on RS-485 does, so an absent id times out) and
+// its replies are copied back. TCP and RTU requests share the register bank, the fault knobs
+// and the counters; on RTU a "dropped connection" is a request left unanswered.
 //
 // Thread safety: start()/stop() from the owning thread; every other member function may be
 // called from any thread at any time.
@@ -41,6 +47,15 @@ struct ModbusFaults {
                                         ///< on which the next one arrives (-1: never)
 };
 
+/// The RTU line (in addition to TCP). The client opens rtu_path() with these settings; a pty
+/// ignores the baud rate, but libmodbus's framing timeouts follow it.
+struct SimRtuConfig {
+  bool enabled = false;
+  std::string link_path;  ///< when set, a symlink to the client-side pty (replaced, removed at stop)
+  int baud = 115200;
+  char parity = 'N';      ///< 'N', 'E' or 'O'; 8 data bits, 1 stop bit
+};
+
 struct SimServerConfig {
   std::string host = "127.0.0.1";
   std::uint16_t port = 0;       ///< 0 = any free port (see SimModbusServer::port())
@@ -50,6 +65,7 @@ struct SimServerConfig {
   EncoderRegisterMap encoder_registers;
   int max_connections = 16;
   ModbusFaults faults;
+  SimRtuConfig rtu;
 };
 
 /// What the server has seen since start(), for tests.
@@ -81,6 +97,11 @@ class SimModbusServer {
   /// The bound port (valid after start()).
   std::uint16_t port() const noexcept;
   const std::string& host() const noexcept;
+  /// The RTU device a client opens (link_path when configured, else the pty, /dev/pts/N);
+  /// empty when RTU is disabled or the server is not started.
+  std::string rtu_path() const;
+  /// The client-side pty itself (/dev/pts/N); empty when RTU is disabled or not started.
+  std::string rtu_pty_path() const;
   const SimServerConfig& config() const noexcept;
 
   // ---- fault knobs ----

@@ -1,5 +1,5 @@
 // A whole simulated station in one object: the world (turntable + encoder), the Modbus TCP
-// server that serves it, and the simulated compass unit on a pty that sits on the table.
+// server that serves it (and, optionally, its RTU line on a pty), and the simulated compass unit on a pty that sits on the table.
 //
 // In: a SimRigConfig (a default-constructed one is a good rig: a realistic unit "SIM-0001"
 // with a fixed error model, a two-axis table, Modbus on any free port of 127.0.0.1). Out: where
@@ -51,6 +51,8 @@ class SimRig {
 
   std::string modbus_host() const;
   std::uint16_t modbus_port() const;
+  /// The Modbus RTU device of table and encoder (SimServerConfig::rtu); empty without RTU.
+  std::string modbus_rtu_path() const;
   /// The compass's port path (link_path when configured, else the pty); empty without compass.
   std::string compass_pty_path() const;
   std::string compass_serial() const;
