@@ -19,6 +19,7 @@ add_library(compass_rig
   src/demo.cpp
   # --- end station controller ---
   src/calibration_io.cpp
+  src/records.cpp
   src/cli/commands.cpp
   src/cli/calibrate_command.cpp
   src/cli/sim_command.cpp
@@ -28,6 +29,7 @@ add_library(compass_rig
   src/cli/ports_command.cpp
   src/cli/replay_command.cpp
   src/cli/export_command.cpp
+  src/cli/verify_command.cpp
 )
 add_library(compass::rig ALIAS compass_rig)
 target_include_directories(compass_rig

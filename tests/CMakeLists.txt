@@ -56,8 +56,9 @@ compass_add_test(test_drivers_modbus
 compass_add_test(test_rig_cli
   SOURCES
     rig/calibrate_cli_test.cpp
-  LIBS compass::rig nlohmann_json::nlohmann_json fmt::fmt)
-target_include_directories(test_rig_cli PRIVATE ${PROJECT_SOURCE_DIR}/rig/src)
+    rig/verify_cli_test.cpp
+  LIBS compass::rig nlohmann_json::nlohmann_json fmt::fmt SQLite::SQLite3)
+target_include_directories(test_rig_cli PRIVATE ${PROJECT_SOURCE_DIR}/rig/src ${PROJECT_SOURCE_DIR}/tests)
 
 # The simulator's config file and `compass-rig sim` as a process.
 compass_add_test(test_rig_sim

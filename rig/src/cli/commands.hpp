@@ -6,6 +6,8 @@
 
 #include <CLI/CLI.hpp>
 
+#include "compass/rig/run_output.hpp"
+
 namespace compass::rig::cli {
 
 /// A failure the user can act on; main prints what() as the one-line reason.
@@ -13,6 +15,16 @@ class UsageError : public std::runtime_error {
  public:
   using std::runtime_error::runtime_error;
 };
+
+/// The output flags of `run` and `demo`: --quiet/-q (excludes --json), --json, --plain.
+struct OutputFlags {
+  bool quiet = false;
+  bool json = false;
+  bool plain = false;
+};
+void add_output_flags(CLI::App& sub, OutputFlags& flags);
+/// json, else quiet, else plain, else automatic.
+OutputMode output_mode(const OutputFlags& flags);
 
 /// Each add_* installs a subcommand whose callback sets `exit_code` (0 on success) or throws.
 void add_calibrate_command(CLI::App& app, int& exit_code);
@@ -22,5 +34,6 @@ void add_demo_command(CLI::App& app, int& exit_code);
 void add_ports_command(CLI::App& app, int& exit_code);
 void add_replay_command(CLI::App& app, int& exit_code);
 void add_export_command(CLI::App& app, int& exit_code);
+void add_verify_command(CLI::App& app, int& exit_code);
 
 }  // namespace compass::rig::cli

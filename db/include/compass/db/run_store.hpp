@@ -282,7 +282,7 @@ class RunStore {
 
   /// SHA-256 (lower-case hex) of the run's raw samples in the canonical serialization of
   /// docs/database.md: every position of both phases in (phase, index) order, every sample in
-  /// received order, one line of %.17g fields each.
+  /// received order, one fixed-layout little-endian binary record each.
   std::string samples_sha256(RunId run) const;
   /// The canonical serialization itself (what samples_sha256 hashes).
   static std::string canonical_samples_text(const std::vector<Position>& positions);
