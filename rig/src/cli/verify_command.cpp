@@ -62,7 +62,7 @@ int verify_store(const VerifyOptions& options) {
 
 void add_verify_command(CLI::App& app, int& exit_code) {
   auto options = std::make_shared<VerifyOptions>();
-  auto* sub = app.add_subcommand("verify", "check every stored certificate against the SHA-256 of its raw samples");
+  auto* sub = app.add_subcommand("verify", "Check every stored certificate against the SHA-256 of its raw samples");
   sub->add_option("--db", options->db_path, "run store (SQLite file)")->required();
   sub->add_option("--unit", options->unit_serial, "only this unit's certificates");
   sub->footer("Exit codes: 0 every certificate matches, 3 a mismatch or a damaged file, 1 bad input.");
