@@ -238,7 +238,9 @@ TEST_F(CompassSerial, SilenceFromSampleNForADuration) {
   EXPECT_EQ(sim_->counters().samples_sent, 20U);
   const auto s = run_op(io_, unit->async_next_sample(5000ms));
   ASSERT_FALSE(s.error) << "stream did not resume after the silence";
-  EXPECT_GT(sim_->counters().samples_sent, 20U);
+  EXPECT_GE(s.value.sequence, 20U) << "a sample from before the silence arrived late";
+  // The simulator counts a sample just after writing it: wait for the count, do not race it.
+  EXPECT_TRUE(sim_->wait_for_samples(21, 2000ms));
 }
 
 TEST_F(CompassSerial, DisconnectGivesConnectionLostThenReopenSucceeds) {
