@@ -1,5 +1,6 @@
 // Constant intersection angle solvers (see cia.hpp for the method and conventions).
 #include "compass/calib/cia.hpp"
+#include "scalar_search.hpp"
 
 #include <algorithm>
 #include <cmath>
@@ -153,42 +154,7 @@ double l_curve_curvature(const Eigen::VectorXd& s, const Eigen::VectorXd& beta, 
 // Minimises (or maximises) f over log10(lambda) in [lo, hi]: grid, then golden section.
 template <class F>
 double search_log_lambda(F&& objective, double lo, double hi) {
-  constexpr int kGrid = 120;
-  double best_t = lo;
-  double best_v = std::numeric_limits<double>::max();
-  const double step = (hi - lo) / kGrid;
-  for (int k = 0; k <= kGrid; ++k) {
-    const double t = lo + step * k;
-    const double v = objective(t);
-    if (v < best_v) {
-      best_v = v;
-      best_t = t;
-    }
-  }
-  double a = std::max(lo, best_t - step);
-  double b = std::min(hi, best_t + step);
-  const double phi = (std::sqrt(5.0) - 1.0) / 2.0;
-  double c = b - phi * (b - a);
-  double d = a + phi * (b - a);
-  double fc = objective(c);
-  double fd = objective(d);
-  for (int it = 0; it < 40; ++it) {
-    if (fc < fd) {
-      b = d;
-      d = c;
-      fd = fc;
-      c = b - phi * (b - a);
-      fc = objective(c);
-    } else {
-      a = c;
-      c = d;
-      fc = fd;
-      d = a + phi * (b - a);
-      fd = objective(d);
-    }
-  }
-  const double t = 0.5 * (a + b);
-  return objective(t) <= best_v ? t : best_t;
+  return detail::minimize_on_grid_then_golden(objective, lo, hi, 120, 40);
 }
 
 // Rows kron(g_i, h_i): x[3j + k] = R(j, k).

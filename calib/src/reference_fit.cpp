@@ -1,5 +1,6 @@
 // Reference fit of the magnetometer against encoder truth (see reference_fit.hpp).
 #include "compass/calib/reference_fit.hpp"
+#include "scalar_search.hpp"
 
 #include <algorithm>
 #include <cmath>
@@ -91,42 +92,8 @@ double search_dip(const Problem& p, const std::vector<double>& w, double north_r
   };
   constexpr double kGridStepDeg = 3.0;
   const int nodes = std::max(2, static_cast<int>(std::ceil((hi_deg - lo_deg) / kGridStepDeg)) + 1);
-  const double step = (hi_deg - lo_deg) / (nodes - 1);
-  double best = lo_deg;
-  double best_cost = std::numeric_limits<double>::max();
-  for (int k = 0; k < nodes; ++k) {
-    const double d = lo_deg + step * k;
-    const double c = cost(d);
-    if (c < best_cost) {
-      best_cost = c;
-      best = d;
-    }
-  }
-  double a = std::max(lo_deg, best - step);
-  double b = std::min(hi_deg, best + step);
-  const double phi = (std::sqrt(5.0) - 1.0) / 2.0;
-  double x1 = b - phi * (b - a);
-  double x2 = a + phi * (b - a);
-  double f1 = cost(x1);
-  double f2 = cost(x2);
   // 30 golden steps shrink the bracket below 1e-5 deg; Gauss-Newton refines the dip anyway.
-  for (int it = 0; it < 30; ++it) {
-    if (f1 < f2) {
-      b = x2;
-      x2 = x1;
-      f2 = f1;
-      x1 = b - phi * (b - a);
-      f1 = cost(x1);
-    } else {
-      a = x1;
-      x1 = x2;
-      f1 = f2;
-      x2 = a + phi * (b - a);
-      f2 = cost(x2);
-    }
-  }
-  const double mid = 0.5 * (a + b);
-  return cost(mid) <= best_cost ? mid : best;
+  return detail::minimize_on_grid_then_golden(cost, lo_deg, hi_deg, nodes - 1, 30);
 }
 
 struct Params {
