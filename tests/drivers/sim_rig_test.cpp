@@ -79,10 +79,12 @@ TEST(SimWorld, TimeScaleRunsMotionFasterThanWallTime) {
   sim::SimWorld world(c);
   const auto after_construction = std::chrono::steady_clock::now();
   world.post_command(1, {90000, 0, 0, 1000.0});
-  while (!world.table_status().in_position && world.sim_time().count() < 60.0) {
+  // One read decides: the in-position bit may flicker while the arrival overshoot rings down.
+  bool in_position = false;
+  while (!(in_position = world.table_status().in_position) && world.sim_time().count() < 60.0) {
     std::this_thread::sleep_for(5ms);
   }
-  ASSERT_TRUE(world.table_status().in_position);
+  ASSERT_TRUE(in_position);
   const auto before_read = std::chrono::steady_clock::now();
   const double sim_s = world.sim_time().count();
   const auto after_read = std::chrono::steady_clock::now();
