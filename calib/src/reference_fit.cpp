@@ -45,25 +45,63 @@ struct LinearFit {
   double cost = std::numeric_limits<double>::max();
 };
 
-// Weighted linear least squares for (M, b) at fixed dip and north offset: every raw axis k is
-// m_k = M.row(k) u + b_k, all three sharing the design [u^T 1]. With check_conditioning the
-// normal matrix must be well conditioned (else ok = false); the dip search skips that check.
-LinearFit linear_fit(const Problem& p, const std::vector<double>& w, double dip_rad, double north_rad,
-                     bool check_conditioning = true) {
-  LinearFit fit;
-  const Eigen::Vector3d n = rz_passive(north_rad) * field_ned(p.field, dip_rad);
-  Eigen::Matrix4d normal = Eigen::Matrix4d::Zero();
-  Eigen::Matrix<double, 4, 3> rhs = Eigen::Matrix<double, 4, 3>::Zero();
-  double m_sq = 0.0;
-  const std::size_t count = p.m.size();
-  for (std::size_t i = 0; i < count; ++i) {
-    Eigen::Vector4d d;
-    d.head<3>() = p.body_R_ned[i] * n;
-    d(3) = 1.0;
-    normal.noalias() += w[i] * d * d.transpose();
-    rhs.noalias() += w[i] * d * p.m[i].transpose();
-    m_sq += w[i] * p.m[i].squaredNorm();
+// Weighted sums that make the linear fit at any dip O(1). The field direction in the body frame
+// is u_i(dip) = cos(dip) a_i + sin(dip) c_i, with a_i, c_i the body images of the rotated NED
+// north and down axes (scaled by the field), so the normal equations of [u^T 1] are fixed
+// combinations of these sums: one pass over the samples serves the whole dip search.
+struct DipMoments {
+  Eigen::Matrix3d aa = Eigen::Matrix3d::Zero();  // sum w a a^T
+  Eigen::Matrix3d ac = Eigen::Matrix3d::Zero();  // sum w a c^T
+  Eigen::Matrix3d cc = Eigen::Matrix3d::Zero();  // sum w c c^T
+  Eigen::Vector3d a1 = Eigen::Vector3d::Zero();  // sum w a
+  Eigen::Vector3d c1 = Eigen::Vector3d::Zero();  // sum w c
+  Eigen::Matrix3d am = Eigen::Matrix3d::Zero();  // sum w a m^T
+  Eigen::Matrix3d cm = Eigen::Matrix3d::Zero();  // sum w c m^T
+  Eigen::Vector3d m1 = Eigen::Vector3d::Zero();  // sum w m
+  double w1 = 0.0;                               // sum w
+  double m_sq = 0.0;                             // sum w |m|^2
+};
+
+DipMoments dip_moments(const Problem& p, const std::vector<double>& w, double north_rad) {
+  DipMoments mo;
+  const Eigen::Matrix3d rz = rz_passive(north_rad);
+  const Eigen::Vector3d north = rz * field_ned(p.field, 0.0);
+  const Eigen::Vector3d down = rz * (p.field * Eigen::Vector3d::UnitZ());
+  for (std::size_t i = 0; i < p.m.size(); ++i) {
+    const Eigen::Vector3d a = p.body_R_ned[i] * north;
+    const Eigen::Vector3d c = p.body_R_ned[i] * down;
+    const Eigen::Vector3d wa = w[i] * a;
+    const Eigen::Vector3d wc = w[i] * c;
+    mo.aa.noalias() += wa * a.transpose();
+    mo.ac.noalias() += wa * c.transpose();
+    mo.cc.noalias() += wc * c.transpose();
+    mo.a1 += wa;
+    mo.c1 += wc;
+    mo.am.noalias() += wa * p.m[i].transpose();
+    mo.cm.noalias() += wc * p.m[i].transpose();
+    mo.m1 += w[i] * p.m[i];
+    mo.w1 += w[i];
+    mo.m_sq += w[i] * p.m[i].squaredNorm();
   }
+  return mo;
+}
+
+// Weighted linear least squares for (M, b) at fixed dip (and the north offset of the moments):
+// every raw axis k is m_k = M.row(k) u + b_k, all three sharing the design [u^T 1]. With
+// check_conditioning the normal matrix must be well conditioned (else ok = false); the dip
+// search skips that check.
+LinearFit fit_at_dip(const DipMoments& mo, double dip_rad, bool check_conditioning = true) {
+  LinearFit fit;
+  const double cs = std::cos(dip_rad);
+  const double sn = std::sin(dip_rad);
+  Eigen::Matrix4d normal;
+  normal.topLeftCorner<3, 3>() = cs * cs * mo.aa + cs * sn * (mo.ac + mo.ac.transpose()) + sn * sn * mo.cc;
+  normal.topRightCorner<3, 1>() = cs * mo.a1 + sn * mo.c1;
+  normal.bottomLeftCorner<1, 3>() = normal.topRightCorner<3, 1>().transpose();
+  normal(3, 3) = mo.w1;
+  Eigen::Matrix<double, 4, 3> rhs;
+  rhs.topRows<3>() = cs * mo.am + sn * mo.cm;
+  rhs.row(3) = mo.m1.transpose();
   // Scale to unit diagonal before judging the conditioning and solving.
   const Eigen::Vector4d diag = normal.diagonal();
   if (!(diag.minCoeff() > 0.0)) return fit;
@@ -79,15 +117,15 @@ LinearFit linear_fit(const Problem& p, const std::vector<double>& w, double dip_
   fit.M = x.topRows<3>().transpose();
   fit.b = x.row(3).transpose();
   // Residual sum of squares from the normal equations: sum w |m|^2 - trace(X^T rhs).
-  fit.cost = std::max(0.0, m_sq - (x.cwiseProduct(rhs)).sum());
+  fit.cost = std::max(0.0, mo.m_sq - (x.cwiseProduct(rhs)).sum());
   fit.ok = std::isfinite(fit.cost) && fit.M.allFinite() && fit.b.allFinite();
   return fit;
 }
 
 // Variable projection over the dip: coarse grid, then golden section around the best node.
-double search_dip(const Problem& p, const std::vector<double>& w, double north_rad, double lo_deg, double hi_deg) {
+double search_dip(const DipMoments& mo, double lo_deg, double hi_deg) {
   auto cost = [&](double dip_deg) {
-    const LinearFit f = linear_fit(p, w, dip_deg * kRadPerDeg, north_rad, false);
+    const LinearFit f = fit_at_dip(mo, dip_deg * kRadPerDeg, false);
     return f.ok ? f.cost : std::numeric_limits<double>::max();
   };
   constexpr double kGridStepDeg = 3.0;
@@ -206,8 +244,9 @@ ReferenceFitResult fit_core(std::span<const Eigen::Vector3d> m, std::span<const 
   //    pulled by outliers).
   const int passes = opt.robust == RobustLoss::huber ? 2 : 1;
   for (int pass = 0; pass < passes; ++pass) {
-    x.dip_rad = search_dip(p, w, x.north_rad, opt.dip_min_deg, opt.dip_max_deg) * kRadPerDeg;
-    const LinearFit lin = linear_fit(p, w, x.dip_rad, x.north_rad);
+    const DipMoments moments = dip_moments(p, w, x.north_rad);
+    x.dip_rad = search_dip(moments, opt.dip_min_deg, opt.dip_max_deg) * kRadPerDeg;
+    const LinearFit lin = fit_at_dip(moments, x.dip_rad);
     if (!lin.ok) {
       result.status = FitStatus::degenerate_coverage;
       return result;
