@@ -5,10 +5,11 @@ add_library(compass_db
   src/schema.cpp
   src/sha256.cpp
   src/run_store.cpp
+  src/record_writer.cpp
 )
 add_library(compass::db ALIAS compass_db)
 target_include_directories(compass_db PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
-target_link_libraries(compass_db PRIVATE SQLite::SQLite3 OpenSSL::Crypto compass_warnings)
+target_link_libraries(compass_db PUBLIC Threads::Threads PRIVATE SQLite::SQLite3 OpenSSL::Crypto compass_warnings)
 
 if(COMPASS_BUILD_BENCHMARKS AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/bench/db_benchmark.cpp)
   add_subdirectory(bench)

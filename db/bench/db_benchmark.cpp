@@ -3,14 +3,20 @@
 //
 //   db_benchmark [--dir DIR] [--units N] [--samples-per-position K] [--insert-samples N] [--keep]
 //
-// 1. Inserts: positions of 10, 20 and 50 samples, each position one durable transaction
-//    (WAL, synchronous=FULL: the call returns after fsync), N samples per batch size; prints
-//    samples/s, positions (commits)/s and the mean commit latency.
+// 1. Durable inserts (WAL, synchronous=FULL), N samples for each position size (10 to 100):
+//    a. one transaction per position, the caller waiting for each (RunStore::record_position):
+//       bound by one fdatasync per position;
+//    b. group commit through a RecordWriter: one producer queueing positions ahead, and 1, 4
+//       and 16 stations each waiting for its acknowledgement before its next position. Every
+//       position is still all-or-nothing and acknowledged only once its commit is on disk.
+//    Prints samples/s, commits/s, positions per commit and acknowledgement latency; every
+//    figure is checked against the samples really on file.
 // 2. Replay: generates N units (default 10,000), each a completed run with the paper46
 //    calibration sweep and the level36+tilt30 verification sweep, K samples per position, raw
 //    readings from calib's forward sensor model with a random error model per unit, and the
 //    run's own calibration and certificate; then times `compass-rig replay --db FILE` (read
 //    samples + calibrate + certify + write, every unit) and prints units/s.
+#include <algorithm>
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
@@ -18,7 +24,9 @@
 #include <iostream>
 #include <random>
 #include <sstream>
+#include <stdexcept>
 #include <string>
+#include <thread>
 #include <vector>
 
 #include <fcntl.h>
@@ -28,6 +36,7 @@
 #include "compass/calib/certify.hpp"
 #include "compass/calib/schedule.hpp"
 #include "compass/calib/sensor_model.hpp"
+#include "compass/db/record_writer.hpp"
 #include "compass/db/run_store.hpp"
 #include "compass/rig/cli.hpp"
 
@@ -68,46 +77,126 @@ db::Position make_position(db::Phase phase, int index, const calib::Attitude& tr
   return p;
 }
 
+/// A store with one running run of one unit, fresh at `file`.
+db::RunStore fresh_store(const fs::path& file, db::RunId& run, int runs = 1, std::vector<db::RunId>* all = nullptr) {
+  fs::remove(file);
+  fs::remove(file.string() + "-wal");
+  fs::remove(file.string() + "-shm");
+  auto store = db::RunStore::open(file);
+  store.upsert_station({"bench", ""});
+  for (int r = 0; r < runs; ++r) {
+    const std::string serial = "BENCH-" + std::to_string(r);
+    store.upsert_unit({serial, "sim", "1"});
+    db::NewRun nr;
+    nr.unit_serial = serial;
+    nr.station_id = "bench";
+    run = store.begin_run(nr);
+    if (all) all->push_back(run);
+  }
+  return store;
+}
+
+/// Every run holds `positions` positions of `per_position` samples: the figures count only what
+/// is really on file.
+void check_stored(const db::RunStore& store, const std::vector<db::RunId>& runs, std::size_t samples) {
+  std::size_t n = 0;
+  for (db::RunId r : runs) n += store.sample_count(r);
+  if (n != samples)
+    throw std::runtime_error("the store holds " + std::to_string(n) + " samples, expected " + std::to_string(samples));
+}
+
+double percentile_ms(std::vector<double> v, double q) {
+  if (v.empty()) return 0.0;
+  std::sort(v.begin(), v.end());
+  return v[static_cast<std::size_t>(q * static_cast<double>(v.size() - 1))];
+}
+
 void bench_inserts(const fs::path& dir, int total_samples) {
-  std::printf("durable inserts (WAL, synchronous=FULL, one transaction per position), %d samples per row:\n",
+  std::printf("durable inserts (WAL, synchronous=FULL; a position counts once it is on disk), %d samples per row:\n",
               total_samples);
   calib::SiteField site;
   std::mt19937_64 rng(1);
   const auto model = calib::random_error_model(rng);
-  for (int per_position : {10, 20, 50}) {
-    const fs::path file = dir / ("inserts-" + std::to_string(per_position) + ".db");
-    fs::remove(file);
-    auto store = db::RunStore::open(file);
-    store.upsert_station({"bench", ""});
-    store.upsert_unit({"BENCH-0001", "sim", "1"});
-    db::NewRun nr;
-    nr.unit_serial = "BENCH-0001";
-    nr.station_id = "bench";
-    const db::RunId run = store.begin_run(nr);
-    const int positions = total_samples / per_position;
-    std::vector<db::Position> rows;
+  const std::vector<int> sizes = {10, 20, 50, 100};
+  std::vector<std::vector<db::Position>> rows_of(sizes.size());
+  for (std::size_t z = 0; z < sizes.size(); ++z) {
     std::int64_t seq = 0;
-    for (int i = 0; i < positions; ++i)
-      rows.push_back(make_position(db::Phase::calibration, i, {double(i % 360), 0.0, 0.0}, per_position, model, site,
-                                   rng, seq));
+    for (int i = 0; i < total_samples / sizes[z]; ++i)
+      rows_of[z].push_back(make_position(db::Phase::calibration, i, {double(i % 360), 0.0, 0.0}, sizes[z], model, site,
+                                         rng, seq));
+  }
+
+  std::printf("  one commit per position (RunStore::record_position; the caller waits for each):\n");
+  for (std::size_t z = 0; z < sizes.size(); ++z) {
+    const auto& rows = rows_of[z];
+    db::RunId run = 0;
+    auto store = fresh_store(dir / "inserts.db", run);
     const auto t0 = Clock::now();
     for (const auto& p : rows) store.record_position(run, p);
     const double s = seconds_since(t0);
-    std::printf("  %2d samples/position: %9.0f samples/s  %7.0f positions/s  %6.3f ms per durable commit\n",
-                per_position, positions * per_position / s, positions / s, 1e3 * s / positions);
-    if (per_position == 50) {
-      // Ten positions per durable commit (each position still all-or-nothing): the CPU bound.
-      const db::RunId run2 = store.begin_run(nr);
-      const auto t1 = Clock::now();
-      for (std::size_t i = 0; i < rows.size(); i += 10) {
-        db::Transaction tx(store);
-        for (std::size_t k = i; k < std::min(rows.size(), i + 10); ++k) store.record_position(run2, rows[k]);
-        tx.commit();
+    check_stored(store, {run}, rows.size() * static_cast<std::size_t>(sizes[z]));
+    std::printf("    %3d samples/position: %9.0f samples/s  %6.0f commits/s  %6.3f ms per commit\n", sizes[z],
+                static_cast<double>(rows.size()) * sizes[z] / s, static_cast<double>(rows.size()) / s,
+                1e3 * s / static_cast<double>(rows.size()));
+  }
+
+  std::printf("  group commit (RecordWriter; a position is acknowledged once its commit is on disk):\n");
+  std::printf("    one producer queueing ahead (bulk import, generated stores):\n");
+  for (std::size_t z = 0; z < sizes.size(); ++z) {
+    const auto& rows = rows_of[z];
+    db::RunId run = 0;
+    auto store = fresh_store(dir / "group.db", run);
+    std::vector<double> ack_ms(rows.size());
+    db::RecordWriter::Stats stats;
+    const auto t0 = Clock::now();
+    {
+      db::RecordWriter writer(store);
+      for (std::size_t i = 0; i < rows.size(); ++i) {
+        const auto submitted = Clock::now();
+        writer.submit(run, rows[i], [&ack_ms, i, submitted](std::exception_ptr e, db::PositionId) {
+          if (e) std::rethrow_exception(e);
+          ack_ms[i] = 1e3 * seconds_since(submitted);
+        });
       }
-      const double s2 = seconds_since(t1);
-      std::printf("  %2d samples/position, 10 positions per commit: %9.0f samples/s\n", per_position,
-                  positions * per_position / s2);
+      writer.flush();
+      stats = writer.stats();
     }
+    const double s = seconds_since(t0);
+    check_stored(store, {run}, rows.size() * static_cast<std::size_t>(sizes[z]));
+    std::printf("    %3d samples/position: %9.0f samples/s  %6.0f commits/s  %5.1f positions per commit  "
+                "acknowledged after %.2f ms median, %.2f ms p99\n",
+                sizes[z], static_cast<double>(rows.size()) * sizes[z] / s, static_cast<double>(stats.commits) / s,
+                static_cast<double>(stats.positions) / static_cast<double>(std::max<std::uint64_t>(1, stats.commits)),
+                percentile_ms(ack_ms, 0.5), percentile_ms(ack_ms, 0.99));
+  }
+
+  const std::size_t z10 = 0;  // stations record positions of 10 samples (the example config)
+  std::printf("    stations in lockstep, %d samples/position (each waits for its acknowledgement before its next):\n",
+              sizes[z10]);
+  for (int stations : {1, 4, 16}) {
+    const auto& rows = rows_of[z10];
+    std::vector<db::RunId> runs;
+    db::RunId last = 0;
+    auto store = fresh_store(dir / "stations.db", last, stations, &runs);
+    db::RecordWriter::Stats stats;
+    const auto t0 = Clock::now();
+    {
+      db::RecordWriter writer(store);
+      std::vector<std::thread> threads;
+      const std::size_t per_station = rows.size() / static_cast<std::size_t>(stations);
+      for (int k = 0; k < stations; ++k)
+        threads.emplace_back([&, k] {
+          for (std::size_t i = 0; i < per_station; ++i)
+            writer.submit(runs[static_cast<std::size_t>(k)], rows[i]).get();
+        });
+      for (auto& t : threads) t.join();
+      stats = writer.stats();
+    }
+    const double s = seconds_since(t0);
+    check_stored(store, runs, stats.samples);
+    std::printf("    %3d stations: %9.0f samples/s  %6.0f commits/s  %5.1f positions per commit\n", stations,
+                static_cast<double>(stats.samples) / s, static_cast<double>(stats.commits) / s,
+                static_cast<double>(stats.positions) / static_cast<double>(std::max<std::uint64_t>(1, stats.commits)));
   }
 }
 

@@ -91,8 +91,27 @@ struct RunStore::Impl {
   int schema_version = 0;
   mutable std::recursive_mutex mutex;
   int depth = 0;  // open Transaction objects
-  std::int64_t next_savepoint = 0;
   std::unordered_map<std::string_view, Statement> cache;
+  // Savepoint statements of each nesting level n (named spN), prepared once: a group commit
+  // opens one per position, and parsing them each time cost a quarter of a small position.
+  struct Savepoint {
+    Statement open, release, rollback_to;
+  };
+  std::vector<std::unique_ptr<Savepoint>> savepoints;  // [n - 1]
+
+  Savepoint& savepoint(std::int64_t level) {
+    while (savepoints.size() < static_cast<std::size_t>(level)) {
+      const std::string name = "sp" + std::to_string(savepoints.size() + 1);
+      savepoints.push_back(std::make_unique<Savepoint>(Savepoint{Statement(conn, "SAVEPOINT " + name, true),
+                                                                 Statement(conn, "RELEASE " + name, true),
+                                                                 Statement(conn, "ROLLBACK TO " + name, true)}));
+    }
+    return *savepoints[static_cast<std::size_t>(level - 1)];
+  }
+  void run(Statement& s) {
+    StatementUse use(s);
+    use->run();
+  }
 
   /// Cached prepared statement for a SQL literal of this file (the key is the literal itself).
   Statement& stmt(std::string_view sql) {
@@ -111,7 +130,10 @@ RunStore::RunStore(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
 RunStore::RunStore(RunStore&&) noexcept = default;
 RunStore& RunStore::operator=(RunStore&&) noexcept = default;
 RunStore::~RunStore() {
-  if (impl_) impl_->cache.clear();  // finalize statements before the connection closes
+  if (impl_) {  // finalize statements before the connection closes
+    impl_->cache.clear();
+    impl_->savepoints.clear();
+  }
 }
 
 const fs::path& RunStore::path() const noexcept { return impl_->path; }
@@ -125,11 +147,11 @@ Transaction::Transaction(RunStore& store) : store_(store) {
   try {
     impl.require_writable();
     if (impl.depth == 0) {
-      impl.conn.exec("BEGIN IMMEDIATE");
+      impl.run(impl.stmt("BEGIN IMMEDIATE"));
       outermost_ = true;
     } else {
-      savepoint_ = ++impl.next_savepoint;
-      impl.conn.exec(("SAVEPOINT sp" + std::to_string(savepoint_)).c_str());
+      savepoint_ = impl.depth;
+      impl.run(impl.savepoint(savepoint_).open);
     }
   } catch (...) {
     impl.mutex.unlock();
@@ -142,9 +164,9 @@ void Transaction::commit() {
   auto& impl = *store_.impl_;
   if (done_) throw DbError(DbErrorKind::invalid_state, impl.file() + ": transaction committed twice");
   if (outermost_) {
-    impl.conn.exec("COMMIT");
+    impl.run(impl.stmt("COMMIT"));
   } else {
-    impl.conn.exec(("RELEASE sp" + std::to_string(savepoint_)).c_str());
+    impl.run(impl.savepoint(savepoint_).release);
   }
   done_ = true;
 }
@@ -186,7 +208,8 @@ void configure(const Connection& c, bool writable) {
 }
 
 /// Header-level checks on raw bytes: nothing has opened the file through SQLite yet.
-void check_header(const std::string& file, std::uintmax_t size) {
+/// `hot_wal`: a non-empty -wal file lies beside it, whose frames SQLite will read first.
+void check_header(const std::string& file, std::uintmax_t size, bool hot_wal) {
   const std::string refuse = "; refusing to open it as a run store (the file was not modified)";
   unsigned char header[100] = {};
   {
@@ -207,8 +230,12 @@ void check_header(const std::string& file, std::uintmax_t size) {
   const std::uint32_t change_counter = be32(header + 24);
   const std::uint32_t page_count = be32(header + 28);
   const std::uint32_t valid_for = be32(header + 92);
+  // A file shorter than its header says is truncated, unless a WAL is pending: a checkpoint
+  // writes page 1 (with the new page count) before the pages that extend the file, so a crash
+  // during one leaves exactly that, and SQLite recovers it from the WAL. inspect() then checks
+  // the recovered content.
   if (size % page_size != 0 ||
-      (valid_for == change_counter && std::uintmax_t{page_count} * page_size > size))
+      (!hot_wal && valid_for == change_counter && std::uintmax_t{page_count} * page_size > size))
     throw DbError(DbErrorKind::damaged,
                   file + ": damaged or truncated SQLite file (" + std::to_string(size) +
                       " bytes, header says " + std::to_string(std::uintmax_t{page_count} * page_size) +
@@ -355,7 +382,7 @@ RunStore RunStore::open(const fs::path& path, Mode mode) {
     if (mode == Mode::read_only) throw DbError(DbErrorKind::not_found, file + ": no such run store");
     create_store_file(path);
   }
-  check_header(file, fs::file_size(path, ec));
+  check_header(file, fs::file_size(path, ec), nonempty_file(file + "-wal"));
   const Inspection found = inspect(file, fs::file_size(path, ec));
   const int version = found.empty ? 0 : found.user_version;
 
@@ -381,6 +408,18 @@ RunStore RunStore::open(const fs::path& path, Mode mode) {
     }
   }
   impl->schema_version = static_cast<int>(impl->conn.query_int("PRAGMA user_version"));
+  return RunStore(std::move(impl));
+}
+
+RunStore RunStore::open_reader() const {
+  if (impl_->path == ":memory:")
+    throw DbError(DbErrorKind::invalid_argument, "an in-memory store has no file for a second reader");
+  auto impl = std::make_unique<Impl>();
+  impl->path = impl_->path;
+  impl->read_only = true;
+  impl->conn = Connection(impl_->path.string(), SQLITE_OPEN_READONLY);
+  configure(impl->conn, false);
+  impl->schema_version = impl_->schema_version;
   return RunStore(std::move(impl));
 }
 
@@ -849,23 +888,20 @@ ResumePoint RunStore::resume_point(RunId run) const {
 
 std::vector<Position> RunStore::positions(RunId run, std::optional<Phase> phase) const {
   std::lock_guard lock(impl_->mutex);
-  StatementUse s(impl_->stmt(
-      "SELECT p.id, p.phase, p.idx, p.commanded_heading_deg, p.commanded_pitch_deg, "
-      "p.commanded_roll_deg, p.truth_heading_deg, p.truth_pitch_deg, p.truth_roll_deg, "
-      "p.settle_time_ms, p.recorded_utc_ms, s.ordinal, s.sequence, s.device_time_ms, "
-      "s.host_monotonic_ns, s.mag_x_uT, s.mag_y_uT, s.mag_z_uT, s.accel_x_mps2, s.accel_y_mps2, "
-      "s.accel_z_mps2, s.temperature_degC, s.unit_heading_deg "
-      "FROM positions p LEFT JOIN samples s ON s.position_id = p.id "
-      "WHERE p.run_id = ?1 AND p.phase BETWEEN ?2 AND ?3 ORDER BY p.phase, p.idx, s.ordinal"));
-  s->bind(1, run);
-  s->bind(2, phase ? to_string(*phase) : "calibration");
-  s->bind(3, phase ? to_string(*phase) : "verification");
+  const char* const first = phase ? to_string(*phase) : "calibration";
+  const char* const last = phase ? to_string(*phase) : "verification";
   std::vector<Position> out;
-  while (s->step()) {
-    const PositionId id = s->column_int(0);
-    if (out.empty() || out.back().id != id) {
+  {
+    StatementUse s(impl_->stmt(
+        "SELECT id, phase, idx, commanded_heading_deg, commanded_pitch_deg, commanded_roll_deg, "
+        "truth_heading_deg, truth_pitch_deg, truth_roll_deg, settle_time_ms, recorded_utc_ms, sample_count "
+        "FROM positions WHERE run_id = ?1 AND phase BETWEEN ?2 AND ?3 ORDER BY phase, idx"));
+    s->bind(1, run);
+    s->bind(2, first);
+    s->bind(3, last);
+    while (s->step()) {
       Position p;
-      p.id = id;
+      p.id = s->column_int(0);
       p.phase = phase_from_string(s->column_text(1));
       p.index = static_cast<std::int32_t>(s->column_int(2));
       p.commanded_heading_deg = s->column_double(3);
@@ -876,18 +912,35 @@ std::vector<Position> RunStore::positions(RunId run, std::optional<Phase> phase)
       p.truth_roll_deg = s->column_double(8);
       p.settle_time_ms = s->column_double(9);
       p.recorded_utc_ms = s->column_int(10);
+      p.samples.reserve(static_cast<std::size_t>(std::max<std::int64_t>(0, s->column_int(11))));
       out.push_back(std::move(p));
     }
-    if (s->column_is_null(11)) continue;  // a position without samples
+  }
+  // The samples in the same (phase, idx, ordinal) order, only their own columns per row.
+  StatementUse s(impl_->stmt(
+      "SELECT s.position_id, s.sequence, s.device_time_ms, s.host_monotonic_ns, s.mag_x_uT, s.mag_y_uT, "
+      "s.mag_z_uT, s.accel_x_mps2, s.accel_y_mps2, s.accel_z_mps2, s.temperature_degC, s.unit_heading_deg "
+      "FROM positions p JOIN samples s ON s.position_id = p.id "
+      "WHERE p.run_id = ?1 AND p.phase BETWEEN ?2 AND ?3 ORDER BY p.phase, p.idx, s.ordinal"));
+  s->bind(1, run);
+  s->bind(2, first);
+  s->bind(3, last);
+  std::size_t k = 0;
+  while (s->step()) {
+    const PositionId id = s->column_int(0);
+    while (k < out.size() && out[k].id != id) ++k;
+    if (k == out.size())
+      throw DbError(DbErrorKind::damaged, impl_->file() + ": samples of run " + std::to_string(run) +
+                                              " out of position order");
     Sample x;
-    x.sequence = s->column_int(12);
-    x.device_time_ms = s->column_int(13);
-    x.host_monotonic_ns = s->column_int(14);
-    x.mag_raw_uT = {s->column_double(15), s->column_double(16), s->column_double(17)};
-    x.accel_raw_mps2 = {s->column_double(18), s->column_double(19), s->column_double(20)};
-    x.temperature_degC = s->column_double(21);
-    x.unit_heading_deg = s->column_optional_double(22);
-    out.back().samples.push_back(x);
+    x.sequence = s->column_int(1);
+    x.device_time_ms = s->column_int(2);
+    x.host_monotonic_ns = s->column_int(3);
+    x.mag_raw_uT = {s->column_double(4), s->column_double(5), s->column_double(6)};
+    x.accel_raw_mps2 = {s->column_double(7), s->column_double(8), s->column_double(9)};
+    x.temperature_degC = s->column_double(10);
+    x.unit_heading_deg = s->column_optional_double(11);
+    out[k].samples.push_back(x);
   }
   return out;
 }

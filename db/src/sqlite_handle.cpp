@@ -23,7 +23,10 @@ void throw_sqlite(sqlite3* db, int rc, const std::string& file, std::string_view
 }
 
 Connection::Connection(const std::string& file, int flags) : file_(file) {
-  const int rc = sqlite3_open_v2(file.c_str(), &db_, flags | SQLITE_OPEN_EXRESCODE, nullptr);
+  // NOMUTEX: a connection is only ever used under its owner's lock (RunStore's mutex, or one
+  // thread for the opening checks), so SQLite's own per-call mutex would only cost time (a
+  // lock and unlock per column read).
+  const int rc = sqlite3_open_v2(file.c_str(), &db_, flags | SQLITE_OPEN_EXRESCODE | SQLITE_OPEN_NOMUTEX, nullptr);
   if (rc != SQLITE_OK) {
     std::string msg = db_ ? sqlite3_errmsg(db_) : sqlite3_errstr(rc);
     sqlite3_close_v2(db_);

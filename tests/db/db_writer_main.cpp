@@ -1,23 +1,27 @@
 // Writer process of the crash tests: records the positions of one run of a unit into a store,
 // resuming the unit's unfinished run if there is one, and marks the run completed.
 //
-//   test_db_writer DB SERIAL CALIBRATION_POSITIONS VERIFICATION_POSITIONS SAMPLES_PER_POSITION
+//   test_db_writer DB SERIAL CALIBRATION_POSITIONS VERIFICATION_POSITIONS SAMPLES_PER_POSITION [group]
 //
 // Sample values are test::expected_sample(), so the test can check every stored value. It
 // prints "run N" once the run is begun, "pos PHASE INDEX" after each committed position and
-// "done" once the run is completed.
+// "done" once the run is completed. With "group", every position is handed to a RecordWriter at
+// once (groups of at most four positions per commit) and "pos" is printed by its completion.
 #include <cstdio>
 #include <cstdlib>
 #include <exception>
 #include <set>
+#include <string>
 
+#include "compass/db/record_writer.hpp"
 #include "compass/db/run_store.hpp"
 #include "test_support.hpp"
 
 int main(int argc, char** argv) {
   using namespace compass::db;
-  if (argc != 6) {
-    std::fprintf(stderr, "usage: %s DB SERIAL CAL_POSITIONS VER_POSITIONS SAMPLES\n", argv[0]);
+  const bool group = argc == 7 && std::string(argv[6]) == "group";
+  if (argc != 6 && !group) {
+    std::fprintf(stderr, "usage: %s DB SERIAL CAL_POSITIONS VER_POSITIONS SAMPLES [group]\n", argv[0]);
     return 2;
   }
   try {
@@ -39,14 +43,34 @@ int main(int argc, char** argv) {
     const ResumePoint rp = store.resume_point(run);
     const std::set<std::int32_t> done[2] = {{rp.calibration_indices.begin(), rp.calibration_indices.end()},
                                             {rp.verification_indices.begin(), rp.verification_indices.end()}};
-    for (int ph = 0; ph < 2; ++ph) {
-      const Phase phase = ph == 0 ? Phase::calibration : Phase::verification;
-      for (int i = 0; i < counts[ph]; ++i)
-        if (!done[ph].count(i)) {
-          store.record_position(run, test::expected_position(phase, i, samples));
-          std::printf("pos %d %d\n", ph, i);  // committed
-          std::fflush(stdout);
-        }
+    if (group) {
+      RecordWriter::Options options;
+      options.max_records_per_commit = 4;
+      RecordWriter writer(store, options);
+      for (int ph = 0; ph < 2; ++ph) {
+        const Phase phase = ph == 0 ? Phase::calibration : Phase::verification;
+        for (int i = 0; i < counts[ph]; ++i)
+          if (!done[ph].count(i))
+            writer.submit(run, test::expected_position(phase, i, samples), [ph, i](std::exception_ptr error, PositionId) {
+              if (error) {  // the test sees the exit status
+                std::fprintf(stderr, "test_db_writer: position %d %d not recorded\n", ph, i);
+                std::_Exit(1);
+              }
+              std::printf("pos %d %d\n", ph, i);  // durable
+              std::fflush(stdout);
+            });
+      }
+      writer.flush();
+    } else {
+      for (int ph = 0; ph < 2; ++ph) {
+        const Phase phase = ph == 0 ? Phase::calibration : Phase::verification;
+        for (int i = 0; i < counts[ph]; ++i)
+          if (!done[ph].count(i)) {
+            store.record_position(run, test::expected_position(phase, i, samples));
+            std::printf("pos %d %d\n", ph, i);  // committed
+            std::fflush(stdout);
+          }
+      }
     }
     store.set_run_state(run, RunState::completed);
     std::printf("done\n");

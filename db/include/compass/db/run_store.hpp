@@ -10,6 +10,9 @@
 //
 // Durability: WAL journal with synchronous=FULL; every write call returns only after its
 // transaction is on disk. A crash, power cut or SIGKILL loses at most the write in flight.
+// RecordWriter (record_writer.hpp) records positions and events on a thread of its own with
+// group commit, under the same guarantees, when one fsync per position is too slow or the
+// caller must not wait on the disk.
 //
 // Safety of foreign files: open() inspects a file read-only before anything writes to it; a file
 // that is not a run store, is damaged or was written by a newer schema is refused with a DbError
@@ -231,6 +234,10 @@ class RunStore {
   static RunStore open(const std::filesystem::path& path, Mode mode = Mode::read_write);
   /// A private in-memory store (tests).
   static RunStore open_memory();
+  /// A second, read-only connection to this store's file, for a reader on another thread (in
+  /// WAL mode it reads while this one writes). The file was checked when this store opened
+  /// it, so the checks are not repeated. DbError(invalid_argument) for an in-memory store.
+  RunStore open_reader() const;
 
   RunStore(RunStore&&) noexcept;
   RunStore& operator=(RunStore&&) noexcept;
