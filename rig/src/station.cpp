@@ -5,6 +5,7 @@
 #include <algorithm>
 #include <cmath>
 #include <iostream>
+#include <mutex>
 #include <numeric>
 #include <sstream>
 
@@ -26,6 +27,7 @@
 #include "compass/calib/certify.hpp"
 #include "compass/calib/heading.hpp"
 #include "compass/drivers/compass_unit.hpp"
+#include "compass/db/record_writer.hpp"
 #include "compass/drivers/modbus.hpp"
 #include "compass/rig/version.hpp"
 #include "calibration_io.hpp"
@@ -186,7 +188,7 @@ class StationRun {
  public:
   StationRun(const StationConfig& config, const RunOptions& options, asio::io_context& io, db::RunStore& store,
              RunOutput& output)
-      : config_(config), options_(options), io_(io), store_(store), out_(output) {}
+      : config_(config), options_(options), io_(io), store_(store), out_(output), writer_(store) {}
 
   RunResult result;
 
@@ -222,6 +224,11 @@ class StationRun {
   asio::awaitable<void> do_position(db::Phase phase, int index, const AxisAngles& setpoint, int samples);
   asio::awaitable<double> move_and_settle(const AxisAngles& setpoint);
   asio::awaitable<std::vector<db::Sample>> collect_samples(int count);
+  /// Hands the position to the writer and resumes once it is on disk (or throws its DbError);
+  /// the io thread, and with it the heartbeat, never waits for the fsync.
+  asio::awaitable<db::PositionId> record_durably(const db::Position& position);
+  /// Waits for every queued event, then throws if one of them could not be recorded.
+  void flush_records();
 
   // calibration and certificate
   asio::awaitable<void> calibrate_and_write();
@@ -274,7 +281,33 @@ class StationRun {
   int warnings_ = 0;
   int errors_ = 0;
   Clock::time_point started_ = Clock::now();
+
+  std::mutex record_failure_mutex_;
+  std::string record_failure_;  ///< the first event the writer could not record
+  db::RecordWriter writer_;     ///< last: drained while everything above still exists
 };
+
+asio::awaitable<db::PositionId> StationRun::record_durably(const db::Position& position) {
+  // Not a coroutine itself (see ModbusLink::run_on_worker): the completion comes on the
+  // writer's thread and is handed back on the awaiting coroutine's executor.
+  auto initiation = [this, &position](auto handler) {
+    auto ex = asio::get_associated_executor(handler, io_.get_executor());
+    auto guard = asio::make_work_guard(ex);
+    auto shared = std::make_shared<decltype(handler)>(std::move(handler));
+    writer_.submit(run_id_, position, [shared, ex, guard](std::exception_ptr error, db::PositionId id) mutable {
+      asio::post(ex, [shared, error, id]() mutable { std::move (*shared)(error, id); });
+      guard.reset();
+    });
+  };
+  return asio::async_initiate<const asio::use_awaitable_t<>&, void(std::exception_ptr, db::PositionId)>(
+      std::move(initiation), asio::use_awaitable);
+}
+
+void StationRun::flush_records() {
+  writer_.flush();
+  std::lock_guard lock(record_failure_mutex_);
+  if (!record_failure_.empty()) throw std::runtime_error(record_failure_);
+}
 
 asio::awaitable<void> StationRun::sleep_for(Clock::duration d) {
   asio::steady_timer timer(co_await asio::this_coro::executor, d);
@@ -291,7 +324,19 @@ void StationRun::event(db::EventLevel level, const std::string& kind, const std:
   e.level = level;
   e.kind = kind;
   e.detail = detail;
-  store_.record_event(e);
+  // Queued behind the positions, in order; a failure surfaces at the next flush_records().
+  writer_.submit(std::move(e), [this, kind](std::exception_ptr error, db::EventId) {
+    if (!error) return;
+    std::lock_guard lock(record_failure_mutex_);
+    if (!record_failure_.empty()) return;
+    try {
+      std::rethrow_exception(error);
+    } catch (const std::exception& x) {
+      record_failure_ = fmt::format("recording the {} event failed: {}", kind, x.what());
+    } catch (...) {
+      record_failure_ = fmt::format("recording the {} event failed", kind);
+    }
+  });
 }
 
 void StationRun::progress(std::string activity) {
@@ -706,7 +751,7 @@ asio::awaitable<void> StationRun::do_position(db::Phase phase, int index, const 
       }
       check_stop();
       try {
-        store_.record_position(run_id_, p);
+        (void)co_await record_durably(p);
       } catch (const db::DbError& e) {
         if (e.kind() != db::DbErrorKind::duplicate_position) throw;
         event(db::EventLevel::warning, "duplicate_position", e.what());
@@ -765,6 +810,7 @@ asio::awaitable<void> StationRun::run_phase(db::Phase phase, const std::vector<A
 }
 
 asio::awaitable<void> StationRun::calibrate_and_write() {
+  flush_records();
   phase_name_ = "calibrate";
   phase_count_ = 0;
   progress("fitting");
@@ -830,6 +876,7 @@ asio::awaitable<void> StationRun::calibrate_and_write() {
 }
 
 void StationRun::certify_and_finish() {
+  flush_records();
   phase_name_ = "certify";
   const auto positions = store_.positions(run_id_, db::Phase::verification);
   const auto samples = to_calib_samples(positions, north_offset_deg_);
@@ -1057,6 +1104,7 @@ asio::awaitable<void> StationRun::main() {
     // Leave the table stopped and the run resumable (or failed when the unit cannot be fitted).
     if (table_ && table_commanded_) (void)co_await table_->async_stop();
     try {
+      writer_.flush();  // the events that led here go first
       if (run_id_ != 0) {
         const auto run = store_.run(run_id_);
         if (run && run->state == db::RunState::running) {
@@ -1069,6 +1117,7 @@ asio::awaitable<void> StationRun::main() {
       }
       event(interrupted_by ? db::EventLevel::warning : db::EventLevel::error, interrupted_by ? "interrupted" : "run_error",
             failure);
+      flush_records();
     } catch (const std::exception& e) {
       failure += fmt::format(" (and recording it failed: {})", e.what());
     }
@@ -1083,6 +1132,14 @@ asio::awaitable<void> StationRun::main() {
                                options_.unit_serial, run_id_, failure, db_display_path()),
                    json_line(j));
       result.verdict = db::Verdict::fail;
+    }
+  }
+  writer_.flush();
+  {
+    std::lock_guard lock(record_failure_mutex_);
+    if (!record_failure_.empty() && failure.empty()) {  // the run passed, but its log is incomplete
+      code = kExitError;
+      result.message = record_failure_;
     }
   }
   result.exit_code = code;
