@@ -7,13 +7,18 @@
 // the run's original certificate: a changed verdict, a peak/RMS error delta beyond
 // --tolerance-deg, a different method, or samples whose SHA-256 no longer matches the one the
 // certificate rests on are printed, one line per run; a summary line ends the output.
-// Runs are processed in batches: read sequentially, fitted in parallel (calib is pure and
-// thread-safe; one worker per core), then stored and compared in order, each batch one
+// Runs are processed in batches, as a pipeline: a reader thread with its own read-only
+// connection reads the next batch while the current one is fitted in parallel (calib is pure
+// and thread-safe; one worker per core) and then stored and compared in order, each batch one
 // transaction: a crash loses at most the current batch, which a new replay recomputes.
 #include <algorithm>
 #include <atomic>
 #include <cmath>
+#include <condition_variable>
+#include <deque>
+#include <exception>
 #include <iostream>
+#include <mutex>
 #include <optional>
 #include <string>
 #include <thread>
@@ -136,6 +141,75 @@ void compute_all(std::vector<Job>& jobs, const ReplayOptions& o, unsigned thread
   for (auto& t : pool) t.join();
 }
 
+/// Reads the jobs of `runs` batch by batch on a thread of its own, through a second read-only
+/// connection, staying at most two batches ahead of the consumer.
+class BatchReader {
+ public:
+  BatchReader(const db::RunStore& store, const std::vector<db::Run>& runs, std::size_t batch)
+      : reader_(store.open_reader()), runs_(runs), batch_(batch), thread_([this] { read_all(); }) {}
+  ~BatchReader() {
+    {
+      std::lock_guard lock(mutex_);
+      stop_ = true;
+    }
+    changed_.notify_all();
+    thread_.join();
+  }
+  BatchReader(const BatchReader&) = delete;
+  BatchReader& operator=(const BatchReader&) = delete;
+
+  /// The next batch in order; empty once every run was handed out. Rethrows a read error.
+  std::vector<Job> next() {
+    std::unique_lock lock(mutex_);
+    changed_.wait(lock, [&] { return !ready_.empty() || done_ || error_; });
+    if (!ready_.empty()) {
+      std::vector<Job> jobs = std::move(ready_.front());
+      ready_.pop_front();
+      changed_.notify_all();
+      return jobs;
+    }
+    if (error_) std::rethrow_exception(error_);
+    return {};
+  }
+
+ private:
+  void read_all() {
+    try {
+      for (std::size_t start = 0; start < runs_.size(); start += batch_) {
+        std::vector<Job> jobs(std::min(runs_.size(), start + batch_) - start);
+        for (std::size_t k = 0; k < jobs.size(); ++k) {
+          jobs[k].run = runs_[start + k];
+          jobs[k].positions = reader_.positions(jobs[k].run.id);
+        }
+        std::unique_lock lock(mutex_);
+        changed_.wait(lock, [&] { return ready_.size() < 2 || stop_; });
+        if (stop_) return;
+        ready_.push_back(std::move(jobs));
+        changed_.notify_all();
+      }
+    } catch (...) {
+      std::lock_guard lock(mutex_);
+      error_ = std::current_exception();
+    }
+    {
+      std::lock_guard lock(mutex_);
+      done_ = true;
+    }
+    changed_.notify_all();
+  }
+
+  db::RunStore reader_;
+  const std::vector<db::Run>& runs_;
+  const std::size_t batch_;
+  std::mutex mutex_;
+  std::condition_variable changed_;
+  std::deque<std::vector<Job>> ready_;
+  bool done_ = false;
+  bool stop_ = false;
+  std::exception_ptr error_;
+  std::thread thread_;  ///< last: starts once everything above exists
+};
+
 /// The writing part: stores the replayed rows and prints what differs from the original.
 void store_and_compare(db::RunStore& store, const Job& job, const ReplayOptions& o, Tally& tally) {
   const db::Run& run = job.run;
@@ -246,15 +320,10 @@ void run_replay(const ReplayOptions& o, int& exit_code) {
   const unsigned threads = std::clamp(std::thread::hardware_concurrency(), 1u, 8u);
   Tally tally;
   tally.units_without_run = o.unit.empty() ? static_cast<int>(store.units().size() - runs.size()) : 0;
-  for (std::size_t start = 0; start < runs.size(); start += static_cast<std::size_t>(o.batch)) {
-    db::Transaction tx(store);
-    const std::size_t end = std::min(runs.size(), start + static_cast<std::size_t>(o.batch));
-    std::vector<Job> jobs(end - start);
-    for (std::size_t k = start; k < end; ++k) {
-      jobs[k - start].run = runs[k];
-      jobs[k - start].positions = store.positions(runs[k].id);
-    }
+  BatchReader reader(store, runs, static_cast<std::size_t>(std::max(1, o.batch)));
+  for (std::vector<Job> jobs = reader.next(); !jobs.empty(); jobs = reader.next()) {
     compute_all(jobs, o, threads);
+    db::Transaction tx(store);
     for (const auto& job : jobs) store_and_compare(store, job, o, tally);
     tx.commit();
   }
