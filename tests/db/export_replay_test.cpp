@@ -41,71 +41,115 @@ CliResult cli(std::vector<std::string> args) {
   return {rc, out.str(), err.str()};
 }
 
+/// Records one completed run of `serial` from calib's forward model (error model from `seed`),
+/// with an original certificate that claims FAIL at 9.9 deg. Returns the run id.
+RunId record_unit(RunStore& store, const std::string& serial, std::uint64_t seed) {
+  store.upsert_station({"st1", ""});
+  store.upsert_unit({serial, "CMPS-3", "2.0.1"});
+  NewRun nr;
+  nr.unit_serial = serial;
+  nr.station_id = "st1";
+  nr.config_text = "[calibration]\nmethod = \"reference\"\n[site]\nnorth_offset_deg = 12.5\n";
+  nr.method = "reference";
+  nr.north_offset_deg = kNorthOffsetDeg;
+  nr.max_heading_error_deg = 0.5;
+  const RunId run = store.begin_run(nr);
+  std::mt19937_64 rng(seed);
+  calib::ErrorModelBounds bounds;
+  bounds.mag_noise_sigma_rel = 0.0005;
+  const auto model = calib::random_error_model(rng, bounds);
+  const calib::SiteField site;
+  std::int64_t seq = 0;
+  auto record = [&](Phase phase, const std::vector<calib::Attitude>& schedule) {
+    for (std::size_t i = 0; i < schedule.size(); ++i) {
+      Position p;
+      p.phase = phase;
+      p.index = static_cast<std::int32_t>(i);
+      // The encoder reads from its zero, which points kNorthOffsetDeg east of magnetic north.
+      p.truth_heading_deg = calib::wrap_deg_360(schedule[i].heading_deg - kNorthOffsetDeg);
+      p.truth_pitch_deg = schedule[i].pitch_deg;
+      p.truth_roll_deg = schedule[i].roll_deg;
+      for (int k = 0; k < kSamplesPerPosition; ++k) {
+        const auto r = calib::simulate_reading(model, site, schedule[i], &rng);
+        Sample s;
+        s.sequence = seq++;
+        s.mag_raw_uT = {r.mag_uT.x(), r.mag_uT.y(), r.mag_uT.z()};
+        s.accel_raw_mps2 = {r.accel_mps2.x(), r.accel_mps2.y(), r.accel_mps2.z()};
+        p.samples.push_back(s);
+      }
+      store.record_position(run, p);
+    }
+  };
+  record(Phase::calibration, calib::paper46_schedule());
+  record(Phase::verification, calib::level36_tilt30_schedule());
+  Calibration c;
+  c.run_id = run;
+  c.method = "ellipsoid";
+  c.mag_offset_uT = {1.0, 2.0, 3.0};
+  const CalibrationId cal = store.store_calibration(c);
+  Certificate cert;
+  cert.run_id = run;
+  cert.calibration_id = cal;
+  cert.verdict = Verdict::fail;
+  cert.limit_deg = 0.5;
+  cert.peak_error_deg = 9.9;
+  cert.rms_error_deg = 5.0;
+  cert.samples_sha256 = store.samples_sha256(run);
+  store.store_certificate(cert);
+  store.set_run_state(run, RunState::completed);
+  return run;
+}
+
 /// One completed run of unit SIM-42 with an original certificate that claims FAIL at 9.9 deg.
 class RecordedUnit : public ::testing::Test {
  protected:
   void SetUp() override {
     file_ = dir_ / "line.db";
     auto store = RunStore::open(file_);
-    store.upsert_station({"st1", ""});
-    store.upsert_unit({"SIM-42", "CMPS-3", "2.0.1"});
-    NewRun nr;
-    nr.unit_serial = "SIM-42";
-    nr.station_id = "st1";
-    nr.config_text = "[calibration]\nmethod = \"reference\"\n[site]\nnorth_offset_deg = 12.5\n";
-    nr.method = "reference";
-    nr.north_offset_deg = kNorthOffsetDeg;
-    nr.max_heading_error_deg = 0.5;
-    run_ = store.begin_run(nr);
-    std::mt19937_64 rng(99);
-    calib::ErrorModelBounds bounds;
-    bounds.mag_noise_sigma_rel = 0.0005;
-    const auto model = calib::random_error_model(rng, bounds);
-    const calib::SiteField site;
-    std::int64_t seq = 0;
-    auto record = [&](Phase phase, const std::vector<calib::Attitude>& schedule) {
-      for (std::size_t i = 0; i < schedule.size(); ++i) {
-        Position p;
-        p.phase = phase;
-        p.index = static_cast<std::int32_t>(i);
-        // The encoder reads from its zero, which points kNorthOffsetDeg east of magnetic north.
-        p.truth_heading_deg = calib::wrap_deg_360(schedule[i].heading_deg - kNorthOffsetDeg);
-        p.truth_pitch_deg = schedule[i].pitch_deg;
-        p.truth_roll_deg = schedule[i].roll_deg;
-        for (int k = 0; k < kSamplesPerPosition; ++k) {
-          const auto r = calib::simulate_reading(model, site, schedule[i], &rng);
-          Sample s;
-          s.sequence = seq++;
-          s.mag_raw_uT = {r.mag_uT.x(), r.mag_uT.y(), r.mag_uT.z()};
-          s.accel_raw_mps2 = {r.accel_mps2.x(), r.accel_mps2.y(), r.accel_mps2.z()};
-          p.samples.push_back(s);
-        }
-        store.record_position(run_, p);
-      }
-    };
-    record(Phase::calibration, calib::paper46_schedule());
-    record(Phase::verification, calib::level36_tilt30_schedule());
-    Calibration c;
-    c.run_id = run_;
-    c.method = "ellipsoid";
-    c.mag_offset_uT = {1.0, 2.0, 3.0};
-    const CalibrationId cal = store.store_calibration(c);
-    Certificate cert;
-    cert.run_id = run_;
-    cert.calibration_id = cal;
-    cert.verdict = Verdict::fail;
-    cert.limit_deg = 0.5;
-    cert.peak_error_deg = 9.9;
-    cert.rms_error_deg = 5.0;
-    cert.samples_sha256 = store.samples_sha256(run_);
-    store.store_certificate(cert);
-    store.set_run_state(run_, RunState::completed);
+    run_ = record_unit(store, "SIM-42", 99);
   }
 
   test::TempDir dir_;
   std::filesystem::path file_;
   RunId run_ = 0;
 };
+
+// Many units in small batches go through the reader thread (several batches in flight) and
+// must give exactly what one batch gives: the same output, one replayed certificate per run
+// with the same figures.
+TEST(ReplayManyUnits, SmallBatchesThroughTheReaderMatchOneBatch) {
+  test::TempDir dir;
+  const auto small_batches = dir / "small.db";
+  constexpr int kUnits = 7;
+  {
+    auto store = RunStore::open(small_batches);
+    for (int u = 0; u < kUnits; ++u) record_unit(store, "SIM-" + std::to_string(u), 100 + static_cast<std::uint64_t>(u));
+  }
+  const auto one_batch = dir / "one.db";
+  std::filesystem::copy_file(small_batches, one_batch);
+  const auto a = cli({"replay", "--db", small_batches.string(), "--batch", "2"});
+  const auto b = cli({"replay", "--db", one_batch.string()});
+  ASSERT_EQ(a.exit_code, 0) << a.err;
+  ASSERT_EQ(b.exit_code, 0) << b.err;
+  EXPECT_NE(a.out.find("replayed 7 run(s): 7 verdict change(s)"), std::string::npos) << a.out;
+  EXPECT_EQ(a.out, b.out);
+  const auto sa = RunStore::open(small_batches, RunStore::Mode::read_only);
+  const auto sb = RunStore::open(one_batch, RunStore::Mode::read_only);
+  const auto runs = sa.runs();
+  ASSERT_EQ(runs.size(), static_cast<std::size_t>(kUnits));
+  for (const auto& run : runs) {
+    const auto ca = sa.certificates(run.id);
+    const auto cb = sb.certificates(run.id);
+    ASSERT_EQ(ca.size(), 2u) << run.unit_serial;  // the original and one replay
+    ASSERT_EQ(cb.size(), 2u) << run.unit_serial;
+    EXPECT_EQ(ca[1].source, Source::replay);
+    EXPECT_EQ(ca[1].verdict, Verdict::pass) << run.unit_serial;
+    EXPECT_EQ(ca[1].peak_error_deg, cb[1].peak_error_deg) << run.unit_serial;
+    EXPECT_EQ(ca[1].rms_error_deg, cb[1].rms_error_deg) << run.unit_serial;
+    EXPECT_EQ(ca[1].samples_sha256, ca[0].samples_sha256) << run.unit_serial;
+  }
+  EXPECT_NE(cli({"replay", "--db", small_batches.string(), "--batch", "0"}).exit_code, 0);
+}
 
 TEST_F(RecordedUnit, ExportCsvIsTheLosslessCalibrationSweepRelativeToMagneticNorth) {
   const auto r = cli({"export", "--db", file_.string(), "--unit", "SIM-42", "--format", "csv"});

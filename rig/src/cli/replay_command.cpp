@@ -348,6 +348,8 @@ void add_replay_command(CLI::App& app, int& exit_code) {
   sub->add_option("--method", opts->method, "Calibration method (default: the run's own): ellipsoid, cia-linear, cia, reference");
   sub->add_option("--tolerance-deg", opts->tolerance_deg, "Report peak/rms error changes larger than this")
       ->check(CLI::NonNegativeNumber);
+  sub->add_option("--batch", opts->batch, "Runs fitted together and stored in one transaction (default 200)")
+      ->check(CLI::PositiveNumber);
   sub->callback([opts, run_opt, &exit_code] {
     if (run_opt->count() > 0) opts->run = opts->run_id;
     run_replay(*opts, exit_code);
