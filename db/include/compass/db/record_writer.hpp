@@ -24,8 +24,9 @@
 // heartbeat runs.
 //
 // Thread-safety: submit() and flush() may be called from any thread. Completions run on the
-// writer thread, in submission order; they must be short and must not throw (post to your own
-// executor). submit() blocks while more than Options::max_queued_samples samples wait
+// writer thread, in submission order; they must be short, must not throw (a throw is caught
+// and ignored) and must not call submit() or flush(), which could wait on the writer thread
+// itself: post to your own executor instead. submit() blocks while more than Options::max_queued_samples samples wait
 // (back-pressure on a disk that cannot keep up). The destructor commits everything submitted
 // before it, then stops the thread.
 #pragma once
