@@ -36,6 +36,7 @@ target_compile_definitions(test_db PRIVATE COMPASS_DB_WRITER="$<TARGET_FILE:test
 compass_add_test(test_db_cli
   SOURCES
     db/export_replay_test.cpp
+    db/report_test.cpp
   LIBS compass::rig compass::db compass::calib SQLite::SQLite3 nlohmann_json::nlohmann_json)
 
 compass_add_test(test_drivers_compass

@@ -14,91 +14,11 @@
 #include "compass/calib/sensor_model.hpp"
 #include "compass/db/run_store.hpp"
 #include "compass/rig/cli.hpp"
+#include "recorded_unit.hpp"
 #include "test_support.hpp"
 
 namespace compass::db {
 namespace {
-
-constexpr double kNorthOffsetDeg = 12.5;
-constexpr int kSamplesPerPosition = 4;
-
-struct CliResult {
-  int exit_code;
-  std::string out;
-  std::string err;
-};
-
-CliResult cli(std::vector<std::string> args) {
-  args.insert(args.begin(), "compass-rig");
-  std::vector<char*> argv;
-  for (auto& a : args) argv.push_back(a.data());
-  std::ostringstream out, err;
-  auto* old_out = std::cout.rdbuf(out.rdbuf());
-  auto* old_err = std::cerr.rdbuf(err.rdbuf());
-  const int rc = rig::run_cli(static_cast<int>(argv.size()), argv.data());
-  std::cout.rdbuf(old_out);
-  std::cerr.rdbuf(old_err);
-  return {rc, out.str(), err.str()};
-}
-
-/// Records one completed run of `serial` from calib's forward model (error model from `seed`),
-/// with an original certificate that claims FAIL at 9.9 deg. Returns the run id.
-RunId record_unit(RunStore& store, const std::string& serial, std::uint64_t seed) {
-  store.upsert_station({"st1", ""});
-  store.upsert_unit({serial, "CMPS-3", "2.0.1"});
-  NewRun nr;
-  nr.unit_serial = serial;
-  nr.station_id = "st1";
-  nr.config_text = "[calibration]\nmethod = \"reference\"\n[site]\nnorth_offset_deg = 12.5\n";
-  nr.method = "reference";
-  nr.north_offset_deg = kNorthOffsetDeg;
-  nr.max_heading_error_deg = 0.5;
-  const RunId run = store.begin_run(nr);
-  std::mt19937_64 rng(seed);
-  calib::ErrorModelBounds bounds;
-  bounds.mag_noise_sigma_rel = 0.0005;
-  const auto model = calib::random_error_model(rng, bounds);
-  const calib::SiteField site;
-  std::int64_t seq = 0;
-  auto record = [&](Phase phase, const std::vector<calib::Attitude>& schedule) {
-    for (std::size_t i = 0; i < schedule.size(); ++i) {
-      Position p;
-      p.phase = phase;
-      p.index = static_cast<std::int32_t>(i);
-      // The encoder reads from its zero, which points kNorthOffsetDeg east of magnetic north.
-      p.truth_heading_deg = calib::wrap_deg_360(schedule[i].heading_deg - kNorthOffsetDeg);
-      p.truth_pitch_deg = schedule[i].pitch_deg;
-      p.truth_roll_deg = schedule[i].roll_deg;
-      for (int k = 0; k < kSamplesPerPosition; ++k) {
-        const auto r = calib::simulate_reading(model, site, schedule[i], &rng);
-        Sample s;
-        s.sequence = seq++;
-        s.mag_raw_uT = {r.mag_uT.x(), r.mag_uT.y(), r.mag_uT.z()};
-        s.accel_raw_mps2 = {r.accel_mps2.x(), r.accel_mps2.y(), r.accel_mps2.z()};
-        p.samples.push_back(s);
-      }
-      store.record_position(run, p);
-    }
-  };
-  record(Phase::calibration, calib::paper46_schedule());
-  record(Phase::verification, calib::level36_tilt30_schedule());
-  Calibration c;
-  c.run_id = run;
-  c.method = "ellipsoid";
-  c.mag_offset_uT = {1.0, 2.0, 3.0};
-  const CalibrationId cal = store.store_calibration(c);
-  Certificate cert;
-  cert.run_id = run;
-  cert.calibration_id = cal;
-  cert.verdict = Verdict::fail;
-  cert.limit_deg = 0.5;
-  cert.peak_error_deg = 9.9;
-  cert.rms_error_deg = 5.0;
-  cert.samples_sha256 = store.samples_sha256(run);
-  store.store_certificate(cert);
-  store.set_run_state(run, RunState::completed);
-  return run;
-}
 
 /// One completed run of unit SIM-42 with an original certificate that claims FAIL at 9.9 deg.
 class RecordedUnit : public ::testing::Test {
