@@ -1,14 +1,14 @@
 # rig: the station controller and the command-line app; the only component that knows all others.
 
-# Software version and git revision, recorded with every run.
-execute_process(COMMAND git rev-parse --short=12 HEAD
-  WORKING_DIRECTORY ${PROJECT_SOURCE_DIR}
-  OUTPUT_VARIABLE COMPASS_GIT_REVISION OUTPUT_STRIP_TRAILING_WHITESPACE
-  ERROR_QUIET RESULT_VARIABLE git_result)
-if(NOT git_result EQUAL 0 OR COMPASS_GIT_REVISION STREQUAL "")
-  set(COMPASS_GIT_REVISION "unknown")
-endif()
+# Software version (configure time) and git revision (every build), recorded with every run.
 configure_file(src/version.hpp.in ${CMAKE_CURRENT_BINARY_DIR}/generated/compass/rig/version.hpp @ONLY)
+set(COMPASS_GIT_REVISION_CPP ${CMAKE_CURRENT_BINARY_DIR}/generated/git_revision.cpp)
+add_custom_target(compass_git_revision
+  COMMAND ${CMAKE_COMMAND} -DSOURCE_DIR=${PROJECT_SOURCE_DIR} -DOUT=${COMPASS_GIT_REVISION_CPP}
+          -P ${PROJECT_SOURCE_DIR}/cmake/git_revision.cmake
+  BYPRODUCTS ${COMPASS_GIT_REVISION_CPP}
+  COMMENT "git revision"
+  VERBATIM)
 
 add_library(compass_rig
   # --- station controller (config, run, progress) ---
@@ -20,6 +20,7 @@ add_library(compass_rig
   # --- end station controller ---
   src/calibration_io.cpp
   src/records.cpp
+  ${COMPASS_GIT_REVISION_CPP}
   src/cli/commands.cpp
   src/cli/calibrate_command.cpp
   src/cli/sim_command.cpp
@@ -33,6 +34,7 @@ add_library(compass_rig
   src/cli/report_command.cpp
 )
 add_library(compass::rig ALIAS compass_rig)
+add_dependencies(compass_rig compass_git_revision)
 target_include_directories(compass_rig
   PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include ${CMAKE_CURRENT_BINARY_DIR}/generated
   PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)

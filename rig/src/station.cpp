@@ -1033,7 +1033,7 @@ void StationRun::setup_run() {
   nr.unit_serial = options_.unit_serial;
   nr.station_id = config_.station_id;
   nr.software_version = kVersion;
-  nr.git_revision = kGitRevision;
+  nr.git_revision = git_revision();
   nr.config_text = options_.config_text.empty() ? to_toml(config_) : options_.config_text;
   nr.operator_name = config_.operator_name;
   nr.method = config_.method;

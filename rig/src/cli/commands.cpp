@@ -27,7 +27,7 @@ OutputMode output_mode(const OutputFlags& flags) {
 
 int run_cli(int argc, char** argv) {
   CLI::App app{"compass-rig: calibrate and certify magnetic compass units on a turntable rig"};
-  app.set_version_flag("--version", std::string(kVersion) + " (" + kGitRevision + ")");
+  app.set_version_flag("--version", std::string(kVersion) + " (" + git_revision() + ")");
   app.require_subcommand(1);
 
   int exit_code = 0;

@@ -181,7 +181,7 @@ std::string c_header_of(const db::RunStore& store, const db::Run& run) {
                      comment_safe(unit.model), comment_safe(unit.firmware));
   out += fmt::format(" * Run {} at station {}, method {}, calibration {} ({}); {}.\n", run.id,
                      comment_safe(run.station_id), comment_safe(c.method), c.id, db::to_string(c.source), verdict);
-  out += fmt::format(" * Exported by compass-rig {} ({}).\n", kVersion, kGitRevision);
+  out += fmt::format(" * Exported by compass-rig {} ({}).\n", kVersion, git_revision());
   out += " *\n";
   out += " * m_cal = MAG_MATRIX * (m_raw - MAG_OFFSET_UT)       (uT, body frame FRD, row-major)\n";
   out += " * a_cal = ACCEL_MATRIX * (a_raw - ACCEL_OFFSET_MPS2) (m/s^2)\n";
