@@ -16,6 +16,7 @@ add_library(compass_rig
   src/config/station_config.cpp
   src/run_output.cpp
   src/station.cpp
+  src/station_lock.cpp
   src/demo.cpp
   # --- end station controller ---
   src/calibration_io.cpp

@@ -29,6 +29,7 @@
 #include "compass/drivers/compass_unit.hpp"
 #include "compass/db/record_writer.hpp"
 #include "compass/drivers/modbus.hpp"
+#include "compass/rig/station_lock.hpp"
 #include "compass/rig/version.hpp"
 #include "calibration_io.hpp"
 #include "records.hpp"
@@ -1156,6 +1157,9 @@ asio::awaitable<void> StationRun::main() {
 
 RunResult run_station(const StationConfig& config, const RunOptions& options) {
   if (options.unit_serial.empty()) throw std::invalid_argument("--unit: the serial number of the unit must not be empty");
+  // Before the store or any device is touched: nobody else is driving this table, reading this
+  // port or recording this unit in this store.
+  const std::vector<ResourceLock> claims = claim_station(config, options.unit_serial);
   RunOutput output(options.output, options.out != nullptr ? *options.out : std::cout);
   db::RunStore store = db::RunStore::open(config.db_path);
 

@@ -5,6 +5,7 @@
 #include <sys/wait.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <fstream>
 #include <sstream>
 #include <vector>
@@ -115,6 +116,23 @@ TEST(CompassRigProcess, SigintStopsTheTableAndLeavesTheRunResumable) {
   ASSERT_EQ(wait_exit(resumed), kExitPass) << slurp(resumed.out) << slurp(resumed.err);
   db::RunStore store = db::RunStore::open(t.config.db_path, db::RunStore::Mode::read_only);
   expect_complete_run(t.config.db_path, store.runs("SIM-0001").at(0).id, t.config);
+}
+
+TEST(CompassRigProcess, ASecondRunOnTheSameTableIsRefusedWhileTheFirstGoesOn) {
+  TestRig t;
+  const auto config = t.write_config();
+  Child first = spawn(run_args(t, config, false), t.dir.path, "first");
+  ASSERT_TRUE(wait_until([&] { return t.rig->world().commands_taken() >= 3; }, 60s)) << slurp(first.err);
+  // Another unit, another store: only the table and the compass port are shared.
+  Child second = spawn({"run", "--config", config.string(), "--unit", "SIM-0002", "--db",
+                        (t.dir.path / "other.db").string(), "--plain"},
+                       t.dir.path, "second");
+  EXPECT_EQ(wait_exit(second), kExitError);
+  const std::string err = slurp(second.err);
+  EXPECT_NE(err.find("is in use by another compass-rig run (pid " + std::to_string(first.pid)), std::string::npos) << err;
+  EXPECT_EQ(std::count(err.begin(), err.end(), '\n'), 1) << err;
+  EXPECT_FALSE(std::filesystem::exists(t.dir.path / "other.db"));
+  ASSERT_EQ(wait_exit(first), kExitPass) << slurp(first.out) << slurp(first.err);
 }
 
 struct BadConfig {

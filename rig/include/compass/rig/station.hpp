@@ -58,8 +58,10 @@ struct RunResult {
 };
 
 /// Runs one unit through the whole sequence against the devices the configuration names.
-/// Throws config::ConfigError / db::DbError for bad configuration or an unusable database
-/// before anything is sent to the table; device failures come back in RunResult.
+/// Throws config::ConfigError / db::DbError for bad configuration or an unusable database,
+/// and ResourceBusy (station_lock.hpp) when another run holds the table, the compass port or
+/// the unit's record, all before anything is sent to the table; device failures come back in
+/// RunResult.
 RunResult run_station(const StationConfig& config, const RunOptions& options);
 
 }  // namespace compass::rig
