@@ -1,8 +1,11 @@
 # Station image: compass-rig built from this checkout on Debian 12.
 #   docker build -f docker/Dockerfile -t compass-rig .
 #   docker run --rm compass-rig demo
-#   docker run --rm --device /dev/ttyUSB0 -v /srv/rig:/data compass-rig \
+#   docker run --rm --device /dev/ttyUSB0 -v /srv/rig:/data \
+#       -v /run/lock/compass-rig:/run/lock/compass-rig compass-rig \
 #       run --config /data/station.toml --unit SN1234 --db /data/line.db
+# (the lock directory mounted from the host: runs in other containers, or on the host, then
+# see each other's claims on the table and the port; docs/station.md)
 # Dependencies come from scripts/setup.sh, the one place the package list lives.
 FROM debian:12 AS build
 WORKDIR /src
@@ -18,6 +21,7 @@ RUN apt-get update -qq \
       libmodbus5 libserialport0 libsqlite3-0 libssl3 libfmt9 mbpoll sqlite3 \
  && rm -rf /var/lib/apt/lists/*
 COPY --from=build /src/build/rig/compass-rig /usr/local/bin/compass-rig
+ENV COMPASS_RIG_LOCK_DIR=/run/lock/compass-rig
 WORKDIR /data
 ENTRYPOINT ["compass-rig"]
 CMD ["--help"]
