@@ -21,6 +21,7 @@ add_library(compass_rig
   # --- end station controller ---
   src/calibration_io.cpp
   src/records.cpp
+  src/report.cpp
   ${COMPASS_GIT_REVISION_CPP}
   src/cli/commands.cpp
   src/cli/calibrate_command.cpp

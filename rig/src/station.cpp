@@ -33,6 +33,7 @@
 #include "compass/rig/version.hpp"
 #include "calibration_io.hpp"
 #include "records.hpp"
+#include "report.hpp"
 
 namespace compass::rig {
 
@@ -984,9 +985,12 @@ void StationRun::certify_and_finish() {
   if (!passed) j["reason"] = reason;
   out_.summary(text, json_line(j));
   if (!config_.report_dir.empty()) {
-    const auto path = config_.report_dir / fmt::format("{}-run{}.json", options_.unit_serial, run_id_);
+    const auto stem = fmt::format("{}-run{}", options_.unit_serial, run_id_);
     std::filesystem::create_directories(config_.report_dir);
-    write_file_atomically(path, j.dump(2) + "\n");
+    write_file_atomically(config_.report_dir / (stem + ".json"), j.dump(2) + "\n");
+    writer_.flush();  // the certificate's event belongs in the report
+    write_file_atomically(config_.report_dir / (stem + ".html"),
+                          unit_report_html(store_, options_.unit_serial, run_id_, db_display_path()));
   }
 }
 

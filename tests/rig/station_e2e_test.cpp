@@ -1,9 +1,12 @@
 // End to end on the simulated rig through the real drivers (Modbus TCP on loopback, a pty),
 // with real SQLite files in a temporary directory.
+#include <fstream>
 #include <future>
+#include <iterator>
 #include <sstream>
 
 #include <gtest/gtest.h>
+#include <nlohmann/json.hpp>
 
 #include "rig_test_support.hpp"
 
@@ -39,6 +42,31 @@ TEST(StationRun, GoodUnitPassesWithACompleteRecord) {
   const auto cal = store.calibrations(r.run_id).at(0);
   for (int k = 0; k < 9; ++k) EXPECT_NEAR(held->numbers[k], cal.mag_matrix[static_cast<std::size_t>(k)], 1e-6);
   EXPECT_NE(log.str().find("PASS"), std::string::npos);
+}
+
+TEST(StationRun, ReportDirGetsTheJsonSummaryAndTheHtmlCertificate) {
+  TestRig t;
+  t.config.report_dir = t.dir.path / "reports";
+  std::ostringstream log;
+  const RunResult r = run_quietly(t.config, "SIM-0001", log);
+  ASSERT_EQ(r.exit_code, kExitPass) << r.message << "\n" << log.str();
+  const auto stem = t.config.report_dir / ("SIM-0001-run" + std::to_string(r.run_id));
+  std::ifstream json_in(stem.string() + ".json");
+  const auto summary = nlohmann::json::parse(json_in);
+  EXPECT_EQ(summary.at("verdict"), "pass");
+  EXPECT_EQ(summary.at("run_id"), r.run_id);
+  std::ifstream html_in(stem.string() + ".html");
+  const std::string html((std::istreambuf_iterator<char>(html_in)), std::istreambuf_iterator<char>());
+  EXPECT_NE(html.find("<span class=\"verdict pass\">PASS</span>"), std::string::npos);
+  db::RunStore store = db::RunStore::open(t.config.db_path, db::RunStore::Mode::read_only);
+  const std::string sha = store.samples_sha256(r.run_id);
+  EXPECT_NE(html.find("matches: the certificate rests on the recorded samples"), std::string::npos);
+  EXPECT_NE(html.find(sha), std::string::npos);
+  std::size_t rows = 0;
+  for (auto at = html.find("<tr class=\"position\">"); at != std::string::npos; at = html.find("<tr class=\"position\">", at + 1))
+    ++rows;
+  EXPECT_EQ(rows, store.positions(r.run_id, db::Phase::verification).size());
+  EXPECT_NE(html.find(">certificate<"), std::string::npos);  // the certificate's own event is listed
 }
 
 TEST(StationRun, TightLimitFailsWithTheFailVerdict) {

@@ -1,0 +1,461 @@
+// The certificate report and the line view as HTML: see report.hpp.
+#include "report.hpp"
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <ctime>
+#include <map>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+#include <fmt/format.h>
+#include <nlohmann/json.hpp>
+
+#include "compass/calib/attitude.hpp"
+#include "compass/calib/heading.hpp"
+#include "records.hpp"
+
+namespace compass::rig {
+
+namespace {
+
+std::string escape(std::string_view text) {
+  std::string out;
+  out.reserve(text.size());
+  for (const char c : text) {
+    switch (c) {
+      case '&': out += "&amp;"; break;
+      case '<': out += "&lt;"; break;
+      case '>': out += "&gt;"; break;
+      case '"': out += "&quot;"; break;
+      case '\'': out += "&#39;"; break;
+      default: out += c;
+    }
+  }
+  return out;
+}
+
+std::string utc(std::optional<std::int64_t> ms) {
+  if (!ms || *ms <= 0) return "-";
+  const std::time_t t = static_cast<std::time_t>(*ms / 1000);
+  std::tm tm{};
+  gmtime_r(&t, &tm);
+  char buf[32];
+  std::strftime(buf, sizeof buf, "%Y-%m-%d %H:%M:%S UTC", &tm);
+  return buf;
+}
+
+std::string now_utc() {
+  using namespace std::chrono;
+  return utc(duration_cast<milliseconds>(system_clock::now().time_since_epoch()).count());
+}
+
+constexpr const char* kStyle = R"css(
+body { font-family: system-ui, sans-serif; margin: 2em; color: #222; max-width: 70em; }
+h1 { margin-bottom: 0.2em; } h2 { margin-top: 1.6em; border-bottom: 1px solid #ccc; }
+table { border-collapse: collapse; margin: 0.5em 0; }
+td, th { border: 1px solid #ccc; padding: 0.2em 0.6em; text-align: left; }
+td.num, th.num { text-align: right; font-variant-numeric: tabular-nums; }
+.verdict { display: inline-block; font-size: 2em; font-weight: bold; padding: 0.1em 0.6em; color: #fff; }
+.pass { background: #1a7f37; } .fail { background: #cf222e; } .none { background: #6e7781; }
+td.pass, td.fail, td.none { color: #fff; font-weight: bold; }
+.bad { color: #cf222e; font-weight: bold; } .ok { color: #1a7f37; font-weight: bold; }
+code { font-size: 0.9em; word-break: break-all; }
+.meta { color: #555; }
+)css";
+
+std::string page(const std::string& title, const std::string& body) {
+  return fmt::format(
+      "<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n<title>{}</title>\n<style>{}</style>\n"
+      "</head>\n<body>\n{}<p class=\"meta\">compass-rig report, generated {}</p>\n</body>\n</html>\n",
+      escape(title), kStyle, body, now_utc());
+}
+
+std::string row(const std::string& key, const std::string& value_html) {
+  return fmt::format("<tr><th>{}</th><td>{}</td></tr>\n", escape(key), value_html);
+}
+
+std::string matrix_html(const std::array<double, 9>& m) {
+  std::string out = "<table>";
+  for (int r = 0; r < 3; ++r) {
+    out += "<tr>";
+    for (int k = 0; k < 3; ++k) out += fmt::format("<td class=\"num\">{:.6f}</td>", m[static_cast<std::size_t>(3 * r + k)]);
+    out += "</tr>";
+  }
+  return out + "</table>";
+}
+
+std::string vector_html(const std::array<double, 3>& v) { return fmt::format("[{:.4f}, {:.4f}, {:.4f}]", v[0], v[1], v[2]); }
+
+/// The run's original certificate (source=run), else its latest one.
+std::optional<db::Certificate> certificate_of(const std::vector<db::Certificate>& certificates) {
+  std::optional<db::Certificate> out;
+  for (const auto& c : certificates)
+    if (c.source == db::Source::run) out = c;
+  if (!out && !certificates.empty()) out = certificates.back();
+  return out;
+}
+
+std::string verdict_class(const std::optional<db::Certificate>& c) {
+  if (!c) return "none";
+  return c->verdict == db::Verdict::pass ? "pass" : "fail";
+}
+
+std::string verdict_text(const std::optional<db::Certificate>& c) {
+  if (!c) return "NOT CERTIFIED";
+  return c->verdict == db::Verdict::pass ? "PASS" : "FAIL";
+}
+
+/// Heading error of each verification position: computed with the certificate's calibration,
+/// and the unit's own heading, both against encoder truth + the run's north offset.
+struct PositionRow {
+  const db::Position* position = nullptr;
+  std::optional<double> error_deg;       ///< mean over the position's samples
+  std::optional<double> peak_sample_deg; ///< largest |error| of one sample
+  std::optional<double> unit_error_deg;  ///< the unit's own heading, mean
+};
+
+std::vector<PositionRow> position_rows(const std::vector<db::Position>& positions, const db::Run& run,
+                                       const std::optional<db::Calibration>& calibration) {
+  std::vector<PositionRow> rows;
+  std::optional<calib::Calibration> cal;
+  if (calibration) cal = from_db(*calibration);
+  for (const auto& p : positions) {
+    PositionRow r;
+    r.position = &p;
+    const double truth = p.truth_heading_deg + run.north_offset_deg;
+    if (cal && !p.samples.empty()) {
+      const auto samples = to_calib_samples({p}, run.north_offset_deg);
+      const auto errors = calib::heading_errors_deg(cal->mag, cal->accel, samples, 0.0);
+      double sum = 0.0, peak = 0.0;
+      int n = 0;
+      for (const auto& e : errors) {
+        if (!e) continue;
+        sum += *e;
+        peak = std::max(peak, std::abs(*e));
+        ++n;
+      }
+      if (n > 0) {
+        r.error_deg = sum / n;
+        r.peak_sample_deg = peak;
+      }
+    }
+    double sum = 0.0;
+    int n = 0;
+    for (const auto& s : p.samples) {
+      if (!s.unit_heading_deg) continue;
+      sum += calib::wrap_deg_180(*s.unit_heading_deg - truth);
+      ++n;
+    }
+    if (n > 0) r.unit_error_deg = sum / n;
+    rows.push_back(r);
+  }
+  return rows;
+}
+
+/// Heading error against truth heading, one dot per position (colour by pitch), +-limit dashed.
+std::string error_chart(const std::vector<PositionRow>& rows, double limit_deg) {
+  double span = std::max(limit_deg, 1e-3) * 1.25;
+  for (const auto& r : rows)
+    if (r.error_deg) span = std::max(span, std::abs(*r.error_deg) * 1.1);
+  constexpr double kW = 720, kH = 260, kLeft = 60, kRight = 20, kTop = 15, kBottom = 35;
+  const double pw = kW - kLeft - kRight, ph = kH - kTop - kBottom;
+  auto x = [&](double heading_deg) { return kLeft + pw * calib::wrap_deg_360(heading_deg) / 360.0; };
+  auto y = [&](double error_deg) { return kTop + ph * (0.5 - error_deg / (2.0 * span)); };
+  std::string svg = fmt::format(
+      "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{0}\" height=\"{1}\" viewBox=\"0 0 {0} {1}\" role=\"img\" "
+      "aria-label=\"heading error per verification position\">\n"
+      "<rect x=\"{2}\" y=\"{3}\" width=\"{4}\" height=\"{5}\" fill=\"#fafafa\" stroke=\"#999\"/>\n",
+      kW, kH, kLeft, kTop, pw, ph);
+  for (double lim : {limit_deg, -limit_deg})
+    svg += fmt::format("<line x1=\"{0}\" x2=\"{1}\" y1=\"{2:.1f}\" y2=\"{2:.1f}\" stroke=\"#cf222e\" stroke-dasharray=\"6 4\"/>\n",
+                       kLeft, kLeft + pw, y(lim));
+  svg += fmt::format("<line x1=\"{0}\" x2=\"{1}\" y1=\"{2:.1f}\" y2=\"{2:.1f}\" stroke=\"#999\"/>\n", kLeft, kLeft + pw, y(0.0));
+  for (int h = 0; h <= 360; h += 90)
+    svg += fmt::format("<text x=\"{:.1f}\" y=\"{:.1f}\" font-size=\"11\" text-anchor=\"middle\">{}</text>\n",
+                       kLeft + pw * h / 360.0, kH - kBottom + 14, h);
+  svg += fmt::format("<text x=\"{:.1f}\" y=\"{:.1f}\" font-size=\"11\" text-anchor=\"middle\">truth heading (deg)</text>\n",
+                     kLeft + pw / 2, kH - 4);
+  for (double v : {span, limit_deg, 0.0, -limit_deg, -span})
+    svg += fmt::format("<text x=\"{:.1f}\" y=\"{:.1f}\" font-size=\"11\" text-anchor=\"end\">{:+.3f}</text>\n", kLeft - 4,
+                       y(v) + 4, v);
+  for (const auto& r : rows) {
+    if (!r.error_deg) continue;
+    const double pitch = r.position->truth_pitch_deg;
+    const char* colour = std::abs(pitch) < 1.0 ? "#0969da" : pitch > 0 ? "#bf8700" : "#8250df";
+    svg += fmt::format("<circle cx=\"{:.1f}\" cy=\"{:.1f}\" r=\"3.5\" fill=\"{}\"><title>position {}: heading {:.2f}, "
+                       "pitch {:.2f}: error {:+.4f} deg</title></circle>\n",
+                       x(r.position->truth_heading_deg), y(*r.error_deg), colour, r.position->index + 1,
+                       r.position->truth_heading_deg, pitch, *r.error_deg);
+  }
+  svg += "</svg>\n<p class=\"meta\">blue: level, ochre: pitched up, violet: pitched down; dashed: the limit</p>\n";
+  return svg;
+}
+
+std::string number_or_dash(const std::optional<double>& v, const char* format = "{:+.4f}") {
+  return v ? fmt::format(fmt::runtime(format), *v) : std::string("-");
+}
+
+}  // namespace
+
+std::string unit_report_html(const db::RunStore& store, const std::string& serial, std::optional<db::RunId> run_id,
+                             const std::string& store_name) {
+  const auto unit = store.unit(serial);
+  if (!unit) throw std::runtime_error(fmt::format("unit '{}' is not in {}", serial, store_name));
+  std::optional<db::Run> run;
+  if (run_id) {
+    run = store.run(*run_id);
+    if (!run || run->unit_serial != serial)
+      throw std::runtime_error(fmt::format("run {} of unit '{}' is not in {}", *run_id, serial, store_name));
+  } else {
+    run = store.latest_run(serial, db::RunState::completed);
+    if (!run) run = store.latest_run(serial);  // an unfinished run still has a report: not certified
+    if (!run) throw std::runtime_error(fmt::format("unit '{}' has no run in {}", serial, store_name));
+  }
+  const auto certificates = store.certificates(run->id);
+  const auto certificate = certificate_of(certificates);
+  std::optional<db::Calibration> calibration;
+  if (certificate) {
+    calibration = store.calibration(certificate->calibration_id);
+  } else if (const auto cals = store.calibrations(run->id); !cals.empty()) {
+    calibration = cals.front();
+  }
+  const auto verification = store.positions(run->id, db::Phase::verification);
+  const std::size_t calibration_positions = store.positions(run->id, db::Phase::calibration).size();
+  const std::string samples_now = store.samples_sha256(run->id);
+
+  std::string b;
+  b += fmt::format("<h1>Compass unit {}</h1>\n", escape(unit->serial));
+  b += fmt::format("<p><span class=\"verdict {}\">{}</span></p>\n", verdict_class(certificate), verdict_text(certificate));
+  std::string reason;
+  if (certificate) {
+    const auto detail = nlohmann::json::parse(certificate->detail_json, nullptr, false);
+    if (detail.is_object() && detail.contains("reason") && detail["reason"].is_string())
+      reason = detail["reason"].get<std::string>();
+  }
+
+  b += "<h2>Result</h2>\n<table>\n";
+  if (certificate) {
+    b += row("heading error limit", fmt::format("{:.3f} deg", certificate->limit_deg));
+    b += row("peak heading error", fmt::format("{:.4f} deg", certificate->peak_error_deg));
+    b += row("RMS heading error", fmt::format("{:.4f} deg", certificate->rms_error_deg));
+    b += row("mean heading error", fmt::format("{:+.4f} deg", certificate->mean_error_deg));
+    b += row("margin to the limit", fmt::format("{:+.4f} deg", certificate->limit_deg - certificate->peak_error_deg));
+    if (!reason.empty()) b += row("reason", escape(reason));
+    b += row("issued", escape(utc(certificate->created_utc_ms)) + " (" + db::to_string(certificate->source) + ")");
+  } else {
+    b += row("certificate", fmt::format("none: the run is {}{}", db::to_string(run->state),
+                                        run->state_detail.empty() ? "" : " (" + escape(run->state_detail) + ")"));
+  }
+  b += row("verification positions", fmt::format("{}", verification.size()));
+  b += "</table>\n";
+
+  b += "<h2>Evidence</h2>\n<table>\n";
+  if (certificate) {
+    const bool ok = certificate->samples_sha256 == samples_now;
+    b += row("samples SHA-256 at certification", "<code>" + escape(certificate->samples_sha256) + "</code>");
+    b += row("samples SHA-256 now", "<code>" + escape(samples_now) + "</code>");
+    b += row("check", ok ? "<span class=\"ok\">matches: the certificate rests on the recorded samples</span>"
+                         : "<span class=\"bad\">DOES NOT MATCH: the samples changed after certification</span>");
+  } else {
+    b += row("samples SHA-256 now", "<code>" + escape(samples_now) + "</code>");
+  }
+  b += row("run store", escape(store_name));
+  b += "</table>\n";
+
+  b += "<h2>Unit and run</h2>\n<table>\n";
+  b += row("serial", escape(unit->serial));
+  b += row("model", escape(unit->model));
+  b += row("firmware", escape(unit->firmware));
+  b += row("station", escape(run->station_id));
+  b += row("run", fmt::format("{} ({}{})", run->id, db::to_string(run->state),
+                              run->state_detail.empty() ? "" : ": " + escape(run->state_detail)));
+  b += row("started", escape(utc(run->started_utc_ms)));
+  b += row("ended", escape(utc(run->ended_utc_ms)));
+  b += row("operator", escape(run->operator_name.empty() ? "-" : run->operator_name));
+  b += row("software", escape(run->software_version) + " (git " + escape(run->git_revision) + ")");
+  b += row("configuration SHA-256", "<code>" + escape(run->config_sha256) + "</code>");
+  b += row("north offset", fmt::format("{:.3f} deg (encoder zero to magnetic north)", run->north_offset_deg));
+  b += "</table>\n";
+
+  b += "<h2>Calibration</h2>\n";
+  if (calibration) {
+    b += "<table>\n";
+    b += row("method", escape(calibration->method) + " (fit " + escape(calibration->fit_status) + ")");
+    b += row("calibration positions", fmt::format("{}", calibration_positions));
+    if (calibration->lambda) b += row("Tikhonov lambda", fmt::format("{:.4g}", *calibration->lambda));
+    b += row("magnetometer matrix", matrix_html(calibration->mag_matrix));
+    b += row("magnetometer offset (uT)", vector_html(calibration->mag_offset_uT));
+    b += row("accelerometer matrix", matrix_html(calibration->accel_matrix));
+    b += row("accelerometer offset (m/s^2)", vector_html(calibration->accel_offset_mps2));
+    const auto quality = nlohmann::json::parse(calibration->quality_json, nullptr, false);
+    if (quality.is_object())
+      for (const auto& [key, value] : quality.items())
+        b += row(key, escape(value.is_number_float() ? fmt::format("{:.6g}", value.get<double>())
+                             : value.is_string()     ? value.get<std::string>()
+                                                     : value.dump()));
+    b += "</table>\n<p class=\"meta\">m_cal = matrix (m_raw - offset), body frame FRD.</p>\n";
+  } else {
+    b += "<p>No calibration was stored for this run.</p>\n";
+  }
+
+  b += "<h2>Verification</h2>\n";
+  const auto rows = position_rows(verification, *run, calibration);
+  if (rows.empty()) {
+    b += "<p>No verification position was recorded.</p>\n";
+  } else {
+    b += error_chart(rows, certificate ? certificate->limit_deg : run->max_heading_error_deg);
+    b += "<table>\n<tr><th class=\"num\">position</th><th class=\"num\">heading (deg)</th><th class=\"num\">pitch (deg)</th>"
+         "<th class=\"num\">roll (deg)</th><th class=\"num\">samples</th><th class=\"num\">heading error (deg)</th>"
+         "<th class=\"num\">peak sample |error| (deg)</th><th class=\"num\">unit's own heading error (deg)</th></tr>\n";
+    const double limit = certificate ? certificate->limit_deg : run->max_heading_error_deg;
+    for (const auto& r : rows) {
+      const bool over = r.error_deg && std::abs(*r.error_deg) > limit;
+      b += fmt::format(
+          "<tr class=\"position\"><td class=\"num\">{}</td><td class=\"num\">{:.3f}</td><td class=\"num\">{:.3f}</td>"
+          "<td class=\"num\">{:.3f}</td><td class=\"num\">{}</td><td class=\"num{}\">{}</td><td class=\"num\">{}</td>"
+          "<td class=\"num\">{}</td></tr>\n",
+          r.position->index + 1, r.position->truth_heading_deg, r.position->truth_pitch_deg, r.position->truth_roll_deg,
+          r.position->samples.size(), over ? " bad" : "", number_or_dash(r.error_deg),
+          number_or_dash(r.peak_sample_deg, "{:.4f}"), number_or_dash(r.unit_error_deg));
+    }
+    b += "</table>\n<p class=\"meta\">Truth: encoder heading from its zero; errors are against encoder heading + the "
+         "north offset. Positions steeper than the heading's pitch limit carry no error.</p>\n";
+  }
+
+  std::vector<db::Certificate> replays;
+  for (const auto& c : certificates)
+    if (c.source == db::Source::replay) replays.push_back(c);
+  if (!replays.empty()) {
+    b += "<h2>Replays</h2>\n<table>\n<tr><th>when</th><th>verdict</th><th class=\"num\">peak (deg)</th>"
+         "<th class=\"num\">RMS (deg)</th><th>samples SHA-256</th></tr>\n";
+    for (const auto& c : replays)
+      b += fmt::format("<tr><td>{}</td><td class=\"{}\">{}</td><td class=\"num\">{:.4f}</td><td class=\"num\">{:.4f}</td>"
+                       "<td><code>{}</code></td></tr>\n",
+                       escape(utc(c.created_utc_ms)), verdict_class(c), verdict_text(c), c.peak_error_deg,
+                       c.rms_error_deg, escape(c.samples_sha256.substr(0, 16)) + "...");
+    b += "</table>\n";
+  }
+
+  const auto events = store.events(run->id);
+  b += fmt::format("<h2>Events ({})</h2>\n", events.size());
+  if (!events.empty()) {
+    b += "<table>\n<tr><th>time</th><th>level</th><th>kind</th><th>detail</th></tr>\n";
+    for (const auto& e : events)
+      b += fmt::format("<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>\n", escape(utc(e.time_utc_ms)),
+                       db::to_string(e.level), escape(e.kind), escape(e.detail));
+    b += "</table>\n";
+  }
+  return page("compass unit " + unit->serial + ": " + verdict_text(certificate), b);
+}
+
+namespace {
+
+/// Peak errors of the certified units against the limit: 20 bins up to the largest of
+/// 1.5 x the largest limit and the largest peak.
+std::string histogram(const std::vector<double>& peaks, double limit_deg) {
+  if (peaks.empty()) return {};
+  constexpr int kBins = 20;
+  double top = 1.5 * limit_deg;
+  for (double p : peaks) top = std::max(top, p);
+  if (!(top > 0.0)) top = 1.0;
+  std::vector<int> counts(kBins, 0);
+  for (double p : peaks) ++counts[static_cast<std::size_t>(std::min(kBins - 1, static_cast<int>(p / top * kBins)))];
+  const int most = *std::max_element(counts.begin(), counts.end());
+  constexpr double kW = 720, kH = 200, kLeft = 40, kBottom = 30, kTop = 10;
+  const double pw = kW - kLeft - 30, ph = kH - kTop - kBottom, bw = pw / kBins;
+  std::string svg = fmt::format("<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{0}\" height=\"{1}\" viewBox=\"0 0 {0} {1}\" "
+                                "role=\"img\" aria-label=\"histogram of peak heading errors\">\n",
+                                kW, kH);
+  for (int k = 0; k < kBins; ++k) {
+    const double h = ph * counts[static_cast<std::size_t>(k)] / std::max(1, most);
+    const bool over = (k + 0.5) * top / kBins > limit_deg;
+    svg += fmt::format("<rect x=\"{:.1f}\" y=\"{:.1f}\" width=\"{:.1f}\" height=\"{:.1f}\" fill=\"{}\"><title>{:.3f}-{:.3f} deg: "
+                       "{} unit(s)</title></rect>\n",
+                       kLeft + k * bw + 1, kTop + ph - h, bw - 2, h, over ? "#cf222e" : "#1a7f37", k * top / kBins,
+                       (k + 1) * top / kBins, counts[static_cast<std::size_t>(k)]);
+  }
+  const double xl = kLeft + pw * limit_deg / top;
+  svg += fmt::format("<line x1=\"{0:.1f}\" x2=\"{0:.1f}\" y1=\"{1}\" y2=\"{2}\" stroke=\"#222\" stroke-dasharray=\"6 4\"/>\n", xl,
+                     kTop, kTop + ph);
+  for (int t = 0; t <= 4; ++t)
+    svg += fmt::format("<text x=\"{:.1f}\" y=\"{:.1f}\" font-size=\"11\" text-anchor=\"middle\">{:.2f}</text>\n",
+                       kLeft + pw * t / 4.0, kH - kBottom + 14, top * t / 4.0);
+  svg += fmt::format("<text x=\"{:.1f}\" y=\"{:.1f}\" font-size=\"11\" text-anchor=\"middle\">peak heading error (deg); "
+                     "dashed: limit {:.3f}</text>\n</svg>\n",
+                     kLeft + pw / 2, kH - 2, limit_deg);
+  return svg;
+}
+
+}  // namespace
+
+std::string line_view_html(const db::RunStore& store, const std::string& store_name) {
+  // Latest completed run of each unit (runs() is oldest first), else its latest run.
+  std::map<std::string, db::Run> latest_completed, latest_any;
+  for (auto& r : store.runs()) {
+    latest_any[r.unit_serial] = r;
+    if (r.state == db::RunState::completed) latest_completed[r.unit_serial] = r;
+  }
+  int pass = 0, fail = 0, uncertified = 0, changed = 0;
+  std::vector<double> peaks;
+  double largest_limit = 0.0;
+  std::string rows;
+  for (const auto& u : store.units()) {
+    std::optional<db::Run> run;
+    if (auto it = latest_completed.find(u.serial); it != latest_completed.end()) {
+      run = it->second;
+    } else if (auto jt = latest_any.find(u.serial); jt != latest_any.end()) {
+      run = jt->second;
+    }
+    std::optional<db::Certificate> cert;
+    std::optional<db::Calibration> cal;
+    std::string evidence = "-";
+    if (run) {
+      cert = certificate_of(store.certificates(run->id));
+      if (cert) {
+        cal = store.calibration(cert->calibration_id);
+        const bool ok = cert->samples_sha256 == store.samples_sha256(run->id);
+        if (!ok) ++changed;
+        evidence = ok ? "<span class=\"ok\">matches</span>" : "<span class=\"bad\">CHANGED</span>";
+      }
+    }
+    if (!cert) {
+      ++uncertified;
+    } else {
+      ++(cert->verdict == db::Verdict::pass ? pass : fail);
+      peaks.push_back(cert->peak_error_deg);
+      largest_limit = std::max(largest_limit, cert->limit_deg);
+    }
+    rows += fmt::format(
+        "<tr class=\"unit\"><td>{}</td><td>{}</td><td>{}</td><td class=\"num\">{}</td><td>{}</td><td>{}</td><td>{}</td>"
+        "<td class=\"{}\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td>{}</td></tr>\n",
+        escape(u.serial), escape(u.model), escape(u.firmware), run ? std::to_string(run->id) : "-",
+        run ? db::to_string(run->state) : "no run", run ? escape(utc(run->ended_utc_ms ? run->ended_utc_ms : run->started_utc_ms)) : "-",
+        cal ? escape(cal->method) : "-", verdict_class(cert), verdict_text(cert),
+        cert ? fmt::format("{:.4f}", cert->peak_error_deg) : "-", cert ? fmt::format("{:.4f}", cert->rms_error_deg) : "-",
+        cert ? fmt::format("{:.3f}", cert->limit_deg) : "-", evidence);
+  }
+  const int certified = pass + fail;
+  std::string b = "<h1>Line view</h1>\n";
+  b += "<table>\n";
+  b += row("run store", escape(store_name));
+  b += row("units", fmt::format("{}", store.units().size()));
+  b += row("pass", fmt::format("{}", pass));
+  b += row("fail", fmt::format("{}", fail));
+  b += row("not certified", fmt::format("{}", uncertified));
+  b += row("yield (pass / certified)", certified > 0 ? fmt::format("{:.1f} %", 100.0 * pass / certified) : "-");
+  b += row("certificates whose samples changed", changed > 0 ? fmt::format("<span class=\"bad\">{}</span>", changed) : "0");
+  b += "</table>\n";
+  if (!peaks.empty()) b += "<h2>Peak heading errors</h2>\n" + histogram(peaks, largest_limit);
+  b += "<h2>Units</h2>\n<table>\n<tr><th>serial</th><th>model</th><th>firmware</th><th class=\"num\">run</th><th>state</th>"
+       "<th>ended</th><th>method</th><th>verdict</th><th class=\"num\">peak (deg)</th><th class=\"num\">RMS (deg)</th>"
+       "<th class=\"num\">limit (deg)</th><th>samples</th></tr>\n";
+  b += rows;
+  b += "</table>\n<p class=\"meta\">Each unit's latest completed run (else its latest run) and that run's own "
+       "certificate; <code>compass-rig report --unit SERIAL</code> gives a unit's full report.</p>\n";
+  return page("compass-rig line view", b);
+}
+
+}  // namespace compass::rig
