@@ -347,5 +347,39 @@ TEST(CalibrateCommand, GeneratedExampleCalibratesBackToTheTrueModel) {
   EXPECT_NE(run({"calibrate", "--generate-example", csv.string(), "--schedule", "nope"}).exit_code, 0);
 }
 
+// The interface contract: any bad input gives a non-zero exit and a one-line reason on stderr,
+// for every subcommand, command-line errors included.
+TEST(CompassRigCli, UsageErrorsOfEverySubcommandAreOneLineAndExitOne) {
+  const std::vector<std::vector<std::string>> bad = {
+      {},
+      {"bogus"},
+      {"run"},
+      {"run", "--config"},
+      {"run", "--unit", "SN1"},
+      {"export", "--db", "x.db"},
+      {"export", "--db", "x.db", "--unit", "U", "--format", "xml"},
+      {"replay", "--db", "x.db", "--batch", "0"},
+      {"replay", "--db", "x.db", "--tolerance-deg", "-1"},
+      {"report", "--db", "x.db"},
+      {"verify"},
+      {"sim", "--time-scale", "0"},
+      {"sim", "--port", "70000"},
+      {"demo", "--no-such-flag"},
+  };
+  for (const auto& args : bad) {
+    std::string joined;
+    for (const auto& a : args) joined += " " + a;
+    const CliResult r = run(args);
+    EXPECT_EQ(r.exit_code, 1) << joined;
+    EXPECT_EQ(std::count(r.err.begin(), r.err.end(), '\n'), 1) << joined << ": " << r.err;
+    EXPECT_EQ(r.err.rfind("compass-rig", 0), 0u) << joined << ": " << r.err;
+  }
+  for (const std::vector<std::string>& help : {std::vector<std::string>{"--help"}, {"report", "--help"}, {"--version"}}) {
+    const CliResult r = run(help);
+    EXPECT_EQ(r.exit_code, 0) << help.back();
+    EXPECT_FALSE(r.out.empty()) << help.back();
+  }
+}
+
 }  // namespace
 }  // namespace compass::rig

@@ -1,5 +1,9 @@
+#include <cmath>
 #include <exception>
 #include <iostream>
+#include <string>
+
+#include <fmt/format.h>
 
 #include "cli/commands.hpp"
 #include "compass/rig/cli.hpp"
@@ -14,6 +18,24 @@ void add_output_flags(CLI::App& sub, OutputFlags& flags) {
   auto* json = sub.add_flag("--json", flags.json, "one JSON object per line (events, positions, summary)");
   sub.add_flag("--plain", flags.plain, "plain log lines even on a terminal");
   quiet->excludes(json);
+}
+
+CLI::Validator at_least(double min, bool inclusive) {
+  return CLI::Validator(
+      [min, inclusive](std::string& input) -> std::string {
+        std::size_t used = 0;
+        double value = 0.0;
+        try {
+          value = std::stod(input, &used);
+        } catch (const std::exception&) {
+          used = 0;
+        }
+        if (used == 0 || used != input.size() || !std::isfinite(value)) return "'" + input + "' is not a number";
+        if (inclusive ? value < min : value <= min)
+          return input + fmt::format(" is not {} {:g}", inclusive ? "at least" : "above", min);
+        return {};
+      },
+      fmt::format("NUMBER {} {:g}", inclusive ? ">=" : ">", min));
 }
 
 OutputMode output_mode(const OutputFlags& flags) {
@@ -44,7 +66,13 @@ int run_cli(int argc, char** argv) {
   try {
     app.parse(argc, argv);
   } catch (const CLI::ParseError& e) {
-    return app.exit(e);
+    if (e.get_exit_code() == 0) return app.exit(e);  // --help, --version
+    // A usage error is one line, like every other error (CLI11 would add a second line and
+    // exit with its own codes): exit 1, "bad input".
+    std::string where = "compass-rig";
+    for (const CLI::App* sub : app.get_subcommands()) where += " " + sub->get_name();
+    std::cerr << where << ": " << e.what() << " (see " << where << " --help)\n";
+    return 1;
   } catch (const std::exception& e) {
     std::cerr << "compass-rig: " << e.what() << '\n';
     return 1;

@@ -26,6 +26,10 @@ void add_output_flags(CLI::App& sub, OutputFlags& flags);
 /// json, else quiet, else plain, else automatic.
 OutputMode output_mode(const OutputFlags& flags);
 
+/// A numeric option that must be >= `min` (> `min` when not `inclusive`), with a short
+/// one-line message (CLI11's own PositiveNumber prints the whole double range).
+CLI::Validator at_least(double min, bool inclusive = true);
+
 /// Each add_* installs a subcommand whose callback sets `exit_code` (0 on success) or throws.
 void add_calibrate_command(CLI::App& app, int& exit_code);
 void add_sim_command(CLI::App& app, int& exit_code);

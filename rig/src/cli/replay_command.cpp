@@ -347,9 +347,9 @@ void add_replay_command(CLI::App& app, int& exit_code) {
   auto* run_opt = sub->add_option("--run", opts->run_id, "Run id of that unit (default: its latest completed run)");
   sub->add_option("--method", opts->method, "Calibration method (default: the run's own): ellipsoid, cia-linear, cia, reference");
   sub->add_option("--tolerance-deg", opts->tolerance_deg, "Report peak/rms error changes larger than this")
-      ->check(CLI::NonNegativeNumber);
+      ->check(at_least(0.0));
   sub->add_option("--batch", opts->batch, "Runs fitted together and stored in one transaction (default 200)")
-      ->check(CLI::PositiveNumber);
+      ->check(at_least(1.0));
   sub->callback([opts, run_opt, &exit_code] {
     if (run_opt->count() > 0) opts->run = opts->run_id;
     run_replay(*opts, exit_code);

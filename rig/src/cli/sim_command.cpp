@@ -104,7 +104,7 @@ void add_sim_command(CLI::App& app, int& exit_code) {
   sub->add_option("--port", options->port, "Modbus TCP port on 127.0.0.1 (default 1502, 0 = any free port)")
       ->check(CLI::Range(0, 65535));
   sub->add_option("--time-scale", options->time_scale, "Sim seconds per wall second (default 1)")
-      ->check(CLI::PositiveNumber);
+      ->check(at_least(0.0, false));
   sub->add_flag("--rtu", options->rtu,
                 "Also serve table and encoder over Modbus RTU on a pty (path printed; see [server] rtu_link)");
   sub->add_flag("--print-json", options->print_json, "When ready, print one JSON line saying where the devices are");
