@@ -171,13 +171,7 @@ TEST_F(RecordedUnit, ReplayStoresNewRowsAndReportsTheVerdictChange) {
 }
 
 TEST_F(RecordedUnit, ReplayDetectsSamplesChangedSinceCertification) {
-  sqlite3* db = nullptr;
-  ASSERT_EQ(sqlite3_open(file_.c_str(), &db), SQLITE_OK);
-  ASSERT_EQ(sqlite3_exec(db, "DROP TRIGGER samples_no_update; UPDATE samples SET mag_x_uT = mag_x_uT + 1e-6 "
-                             "WHERE ordinal = 0 AND position_id = (SELECT min(id) FROM positions)",
-                         nullptr, nullptr, nullptr),
-            SQLITE_OK);
-  sqlite3_close(db);
+  ASSERT_TRUE(tamper_with_a_sample(file_));
   const auto r = cli({"replay", "--db", file_.string(), "--unit", "SIM-42"});
   EXPECT_EQ(r.exit_code, 1);
   EXPECT_NE(r.out.find("SAMPLES CHANGED since certification"), std::string::npos) << r.out;

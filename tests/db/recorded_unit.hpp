@@ -2,6 +2,9 @@
 // forward model, and compass-rig run in-process with its output captured.
 #pragma once
 
+#include <sqlite3.h>
+
+#include <filesystem>
 #include <iostream>
 #include <random>
 #include <sstream>
@@ -97,6 +100,28 @@ inline RunId record_unit(RunStore& store, const std::string& serial, std::uint64
   store.store_certificate(cert);
   store.set_run_state(run, RunState::completed);
   return run;
+}
+
+/// Changes one recorded sample behind the store's back (the immutability trigger dropped, as a
+/// tamperer would): the samples no longer hash to what their certificate recorded.
+inline bool tamper_with_a_sample(const std::filesystem::path& file) {
+  sqlite3* db = nullptr;
+  if (sqlite3_open(file.c_str(), &db) != SQLITE_OK) return false;
+  const int rc = sqlite3_exec(db, "DROP TRIGGER samples_no_update; UPDATE samples SET mag_x_uT = mag_x_uT + 1e-6 "
+                                  "WHERE ordinal = 0 AND position_id = (SELECT min(id) FROM positions);",
+                              nullptr, nullptr, nullptr);
+  sqlite3_close(db);
+  return rc == SQLITE_OK;
+}
+
+/// A unit whose only run was begun and never finished.
+inline RunId begin_unfinished_run(RunStore& store, const std::string& serial, const std::string& model = "CMPS-3") {
+  store.upsert_station({"st1", ""});
+  store.upsert_unit({serial, model, "2.0.1"});
+  NewRun nr;
+  nr.unit_serial = serial;
+  nr.station_id = "st1";
+  return store.begin_run(nr);
 }
 
 }  // namespace compass::db

@@ -75,13 +75,7 @@ TEST_F(Report, AReplayIsListedAndTheOriginalCertificateStaysTheOneShown) {
 }
 
 TEST_F(Report, SamplesChangedAfterCertificationAreFlagged) {
-  sqlite3* db = nullptr;
-  ASSERT_EQ(sqlite3_open(file_.c_str(), &db), SQLITE_OK);
-  ASSERT_EQ(sqlite3_exec(db, "DROP TRIGGER samples_no_update; UPDATE samples SET mag_x_uT = mag_x_uT + 1e-6 "
-                             "WHERE ordinal = 0 AND position_id = (SELECT min(id) FROM positions);",
-                         nullptr, nullptr, nullptr),
-            SQLITE_OK);
-  sqlite3_close(db);
+  ASSERT_TRUE(tamper_with_a_sample(file_));
   const std::string html = report({"--unit", "SIM-42"});
   EXPECT_NE(html.find("DOES NOT MATCH"), std::string::npos);
   EXPECT_EQ(count_of(html, sha_), 1u);  // only as recorded; the samples now hash differently
@@ -92,11 +86,7 @@ TEST_F(Report, SamplesChangedAfterCertificationAreFlagged) {
 TEST_F(Report, TextFromTheStoreIsEscaped) {
   {
     auto store = RunStore::open(file_);
-    store.upsert_unit({"<script>alert(1)</script>&\"'", "<b>model</b>", "1"});
-    NewRun nr;
-    nr.unit_serial = "<script>alert(1)</script>&\"'";
-    nr.station_id = "st1";
-    const RunId run = store.begin_run(nr);
+    const RunId run = begin_unfinished_run(store, "<script>alert(1)</script>&\"'", "<b>model</b>");
     store.record_event({0, run, 0, EventLevel::warning, "retry", "<img src=x onerror=alert(2)>"});
   }
   const std::string html = report({"--unit", "<script>alert(1)</script>&\"'"});
@@ -113,11 +103,7 @@ TEST_F(Report, TextFromTheStoreIsEscaped) {
 TEST_F(Report, AnUnfinishedRunIsReportedAsNotCertified) {
   {
     auto store = RunStore::open(file_);
-    store.upsert_unit({"SIM-7", "CMPS-3", "2.0.1"});
-    NewRun nr;
-    nr.unit_serial = "SIM-7";
-    nr.station_id = "st1";
-    store.begin_run(nr);
+    begin_unfinished_run(store, "SIM-7");
   }
   const std::string html = report({"--unit", "SIM-7"});
   EXPECT_NE(html.find("<span class=\"verdict none\">NOT CERTIFIED</span>"), std::string::npos);
@@ -129,11 +115,7 @@ TEST_F(Report, LineViewCountsEveryUnitWithItsVerdictAndYield) {
   {
     auto store = RunStore::open(file_);
     record_unit(store, "SIM-43", 7, Verdict::pass, 0.1234);
-    store.upsert_unit({"SIM-44", "CMPS-3", "2.0.1"});  // a unit whose run never finished
-    NewRun nr;
-    nr.unit_serial = "SIM-44";
-    nr.station_id = "st1";
-    store.begin_run(nr);
+    begin_unfinished_run(store, "SIM-44");
   }
   const std::string html = report({});
   EXPECT_NE(html.find("<h1>Line view</h1>"), std::string::npos);

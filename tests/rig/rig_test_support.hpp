@@ -10,6 +10,7 @@
 #include <functional>
 #include <memory>
 #include <set>
+#include <sstream>
 #include <string>
 #include <thread>
 
@@ -44,6 +45,18 @@ struct TempDir {
 };
 
 /// Waits (polling, never a blind sleep) until `condition` holds; false on timeout.
+/// run_station() for a test: plain output into `log`, no signal handling.
+inline RunResult run_quietly(const StationConfig& config, const std::string& unit, std::ostringstream& log,
+                             bool resume = false) {
+  RunOptions options;
+  options.unit_serial = unit;
+  options.resume = resume;
+  options.output = OutputMode::plain;
+  options.out = &log;
+  options.handle_signals = false;
+  return run_station(config, options);
+}
+
 inline bool wait_until(const std::function<bool()>& condition, std::chrono::milliseconds timeout) {
   const auto deadline = std::chrono::steady_clock::now() + timeout;
   while (std::chrono::steady_clock::now() < deadline) {

@@ -15,16 +15,6 @@ namespace {
 
 using namespace std::chrono_literals;
 
-RunResult run_quietly(const StationConfig& config, const std::string& unit, std::ostringstream& log, bool resume = false) {
-  RunOptions options;
-  options.unit_serial = unit;
-  options.resume = resume;
-  options.output = OutputMode::plain;
-  options.out = &log;
-  options.handle_signals = false;
-  return run_station(config, options);
-}
-
 TEST(StationRun, GoodUnitPassesWithACompleteRecord) {
   TestRig t;
   std::ostringstream log;

@@ -93,15 +93,6 @@ TEST_F(LockDir, ResourcesNameTheTableEndpointTheResolvedPortAndTheUnitInItsStore
   EXPECT_EQ(a, "turntable modbus rtu line " + std::filesystem::canonical(port).string());
 }
 
-RunResult run_quietly(const StationConfig& config, const std::string& unit, std::ostringstream& log) {
-  RunOptions options;
-  options.unit_serial = unit;
-  options.output = OutputMode::plain;
-  options.out = &log;
-  options.handle_signals = false;
-  return run_station(config, options);
-}
-
 TEST_F(LockDir, ARunOnAClaimedTableIsRefusedBeforeAnythingIsTouched) {
   TestRig t;
   const auto other = claim_station(t.config, "SIM-0777");  // another unit on the same table and port
