@@ -46,6 +46,7 @@ struct SimWorld::State {
   bool homed = false;
   bool homing = false;
   bool goal_valid = true;
+  double settled_s = 0.0;  // sim time every axis has been settled without a break (dwell)
   std::uint16_t fault_code = 0;
   bool heartbeat_lost = false;
   double max_rate_override = 0.0;
@@ -160,6 +161,7 @@ void step(SimWorld::State& s, const SimWorldConfig& c, double dt) {
       latch_fault(s, c, TableFault::following_error);
     }
   }
+  s.settled_s = settled(s, c) ? s.settled_s + dt : 0.0;
   if (s.homing && settled(s, c)) {
     s.homing = false;
     s.homed = true;
@@ -272,6 +274,7 @@ void SimWorld::advance_locked() const {
         take_command(s, config_);
       }
       if (at_rest(s, config_) && s.pending_command == 0) {
+        if (settled(s, config_)) s.settled_s += until - s.sim_now;  // at rest the dwell goes on
         s.sim_now = until;
         break;
       }
@@ -347,7 +350,8 @@ TableStatus SimWorld::table_status() const {
   t.fault = s.fault_code != 0;
   t.fault_code = static_cast<TableFault>(s.fault_code);
   t.heartbeat_lost = s.heartbeat_lost;
-  t.in_position = s.goal_valid && s.pending_command == 0 && !t.fault && !t.estop && !s.homing && settled(s, config_);
+  t.in_position = s.goal_valid && s.pending_command == 0 && !t.fault && !t.estop && !s.homing && settled(s, config_) &&
+                  s.settled_s >= 1e-3 * config_.in_position_dwell_ms;
   t.command_counter = static_cast<std::uint16_t>(s.taken & 0xFFFFu);
   t.motor.heading_deg = wrap_deg_360(s.axes[kHeading].x + config_.heading.motor_offset_deg);
   t.motor.pitch_deg = s.axes[kPitch].x + config_.pitch.motor_offset_deg;

@@ -74,6 +74,7 @@ void read(TomlDocument& doc, SimRigConfig& c) {
     w.start_angles = read_angles(s, "start_deg", w.start_angles, -360.0, 360.0);
     w.heartbeat_timeout_ms = static_cast<int>(s.get_int("heartbeat_timeout_ms", w.heartbeat_timeout_ms, 0, 3'600'000));
     w.command_latency_ms = static_cast<int>(s.get_int("command_latency_ms", w.command_latency_ms, 0, 60'000));
+    w.in_position_dwell_ms = static_cast<int>(s.get_int("in_position_dwell_ms", w.in_position_dwell_ms, 0, 60'000));
     w.travel.pitch_min_deg = s.get_double("pitch_min_deg", w.travel.pitch_min_deg, -180.0, 180.0);
     w.travel.pitch_max_deg = s.get_double("pitch_max_deg", w.travel.pitch_max_deg, -180.0, 180.0);
     w.travel.roll_min_deg = s.get_double("roll_min_deg", w.travel.roll_min_deg, -180.0, 180.0);

@@ -79,7 +79,7 @@ TEST(SimWorld, TimeScaleRunsMotionFasterThanWallTime) {
   sim::SimWorld world(c);
   const auto after_construction = std::chrono::steady_clock::now();
   world.post_command(1, {90000, 0, 0, 1000.0});
-  // One read decides: the in-position bit may flicker while the arrival overshoot rings down.
+  // One read decides (the bit holds once set: see InPositionComesAfterTheDwellAndDoesNotFlicker).
   bool in_position = false;
   while (!(in_position = world.table_status().in_position) && world.sim_time().count() < 60.0) {
     std::this_thread::sleep_for(5ms);
@@ -109,6 +109,36 @@ TEST(SimWorld, ArrivalOvershootsThenSettlesWithinTolerance) {
   EXPECT_GT(max_heading, 30.0);        // a damped overshoot at arrival
   EXPECT_LT(max_heading, 30.5);
   EXPECT_NEAR(world.true_angles().heading_deg, 30.0, c.heading.in_position_tolerance_deg);
+}
+
+// A real controller's in-position dwell: the bit comes only after the axes stayed settled for
+// in_position_dwell_ms of sim time, and once set it stays set until the next move, on every
+// arrival of a sweep (the overshoot passes through the tolerance window without setting it).
+TEST(SimWorld, InPositionComesAfterTheDwellAndDoesNotFlicker) {
+  sim::SimWorldConfig c;
+  c.time_scale = 1000.0;  // stepped by observing it
+  sim::SimWorld world(c);
+  const int targets_mdeg[] = {30000, 95000, 94000, 200000, 10000};
+  for (int target : targets_mdeg) {
+    SCOPED_TRACE(target);
+    world.post_command(1, {target, 0, 0, 1000.0});
+    double first_settled_s = -1.0, first_in_position_s = -1.0;
+    bool flickered = false;
+    while (world.sim_time().count() < 200.0) {
+      const auto st = world.table_status();
+      const double now = world.sim_time().count();
+      const bool inside = std::abs(world.true_angles().heading_deg - target / 1000.0) <= c.heading.in_position_tolerance_deg;
+      if (inside && first_settled_s < 0.0 && !st.moving) first_settled_s = now;
+      if (!inside) first_settled_s = -1.0;  // the overshoot left the window: the dwell starts again
+      if (st.in_position && first_in_position_s < 0.0) first_in_position_s = now;
+      if (first_in_position_s >= 0.0 && !st.in_position) flickered = true;
+      if (first_in_position_s >= 0.0 && now > first_in_position_s + 2.0) break;  // watched it hold for 2 s
+    }
+    ASSERT_GE(first_in_position_s, 0.0) << "never in position";
+    EXPECT_FALSE(flickered);
+    ASSERT_GE(first_settled_s, 0.0);
+    EXPECT_GE(first_in_position_s - first_settled_s, 0.8 * 1e-3 * c.in_position_dwell_ms);
+  }
 }
 
 TEST(SimWorld, EncoderNoiseIsAFewCountsAroundTheTruth) {

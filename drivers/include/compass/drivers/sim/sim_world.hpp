@@ -58,6 +58,10 @@ struct SimWorldConfig {
   bool start_homed = true;        ///< false: a move before home latches fault 4
   AxisAngles start_angles;        ///< initial axis positions (deg)
   int heartbeat_timeout_ms = 2000;  ///< wall time; 0 disables the watchdog
+  /// Sim time every axis must stay settled (inside its tolerance, not moving) before the
+  /// in-position bit is set, as a real controller's in-position dwell: the damped overshoot at
+  /// arrival passes through the tolerance window, and the bit must not flicker on and off.
+  int in_position_dwell_ms = 200;
   /// Sim time a command waits in the mailbox before the table takes it (one PLC cycle).
   int command_latency_ms = 5;
   double integration_step_s = 0.0005;  ///< sim time step
