@@ -1,11 +1,13 @@
 // db records <-> calib types (records.hpp).
 #include "records.hpp"
 
+#include <cmath>
 #include <cstddef>
 #include <string>
 
 #include "calibration_io.hpp"
 #include "compass/calib/attitude.hpp"
+#include "compass/calib/heading.hpp"
 
 namespace compass::rig {
 
@@ -22,6 +24,19 @@ std::array<double, 9> row_major(const Eigen::Matrix3d& m) {
 }
 
 std::array<double, 3> vec3(const Eigen::Vector3d& v) { return {v(0), v(1), v(2)}; }
+
+std::optional<double> unit_heading_error_deg(const db::Position& p, double north_offset_deg) {
+  if (std::abs(p.truth_pitch_deg) > calib::kMaxHeadingPitchDeg) return std::nullopt;
+  double sum = 0.0;
+  std::size_t n = 0;
+  for (const db::Sample& s : p.samples) {
+    if (!s.unit_heading_deg) continue;
+    sum += calib::wrap_deg_180(*s.unit_heading_deg - (p.truth_heading_deg + north_offset_deg));
+    ++n;
+  }
+  if (n == 0) return std::nullopt;
+  return sum / static_cast<double>(n);
+}
 
 std::vector<calib::Sample> to_calib_samples(const std::vector<db::Position>& positions, double north_offset_deg,
                                             std::optional<db::Phase> phase) {

@@ -33,6 +33,11 @@ std::array<double, 3> vec3(const Eigen::Vector3d& v);
 std::vector<calib::Sample> to_calib_samples(const std::vector<db::Position>& positions, double north_offset_deg,
                                             std::optional<db::Phase> phase = std::nullopt);
 
+/// Mean error of the heading the unit computed itself (Sample::unit_heading_deg) at one
+/// position, against encoder truth + north_offset_deg, wrapped to (-180, 180]; none when the
+/// unit sent no heading there or the position is steeper than calib::kMaxHeadingPitchDeg.
+std::optional<double> unit_heading_error_deg(const db::Position& position, double north_offset_deg);
+
 /// The coefficients of a stored calibration (an unknown method name reads as ellipsoid);
 /// quality and accel columns_observed keep their defaults.
 calib::Calibration from_db(const db::Calibration& record);

@@ -119,37 +119,22 @@ struct PositionRow {
 
 std::vector<PositionRow> position_rows(const std::vector<db::Position>& positions, const db::Run& run,
                                        const std::optional<db::Calibration>& calibration) {
+  std::map<int, calib::PositionError> errors;  // by position index
+  if (calibration) {
+    const calib::Calibration cal = from_db(*calibration);
+    const auto samples = to_calib_samples(positions, run.north_offset_deg);
+    for (const auto& e : calib::heading_error_stats(cal.mag, cal.accel, samples, 0.0).per_position)
+      errors.emplace(e.position_index, e);
+  }
   std::vector<PositionRow> rows;
-  std::optional<calib::Calibration> cal;
-  if (calibration) cal = from_db(*calibration);
   for (const auto& p : positions) {
     PositionRow r;
     r.position = &p;
-    const double truth = p.truth_heading_deg + run.north_offset_deg;
-    if (cal && !p.samples.empty()) {
-      const auto samples = to_calib_samples({p}, run.north_offset_deg);
-      const auto errors = calib::heading_errors_deg(cal->mag, cal->accel, samples, 0.0);
-      double sum = 0.0, peak = 0.0;
-      int n = 0;
-      for (const auto& e : errors) {
-        if (!e) continue;
-        sum += *e;
-        peak = std::max(peak, std::abs(*e));
-        ++n;
-      }
-      if (n > 0) {
-        r.error_deg = sum / n;
-        r.peak_sample_deg = peak;
-      }
+    if (const auto it = errors.find(p.index); it != errors.end()) {
+      r.error_deg = it->second.mean_error_deg;
+      r.peak_sample_deg = it->second.peak_abs_error_deg;
     }
-    double sum = 0.0;
-    int n = 0;
-    for (const auto& s : p.samples) {
-      if (!s.unit_heading_deg) continue;
-      sum += calib::wrap_deg_180(*s.unit_heading_deg - truth);
-      ++n;
-    }
-    if (n > 0) r.unit_error_deg = sum / n;
+    r.unit_error_deg = unit_heading_error_deg(p, run.north_offset_deg);
     rows.push_back(r);
   }
   return rows;

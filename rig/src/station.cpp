@@ -161,21 +161,14 @@ UnitHeadingStats unit_heading_stats(const std::vector<db::Position>& positions, 
   double sum_sq = 0.0;
   for (const db::Position& p : positions) {
     if (std::abs(p.truth_pitch_deg) > calib::kMaxHeadingPitchDeg) continue;
-    double sum = 0.0;
-    std::size_t n = 0;
-    for (const db::Sample& s : p.samples) {
-      if (!s.unit_heading_deg) {
-        ++st.missing;
-        continue;
-      }
-      sum += calib::wrap_deg_180(*s.unit_heading_deg - (p.truth_heading_deg + north_offset_deg));
-      ++n;
-    }
-    if (n == 0) continue;
-    const double mean = sum / static_cast<double>(n);
-    st.peak_abs_deg = std::max(st.peak_abs_deg, std::abs(mean));
-    sum_sq += mean * mean;
-    st.samples += n;
+    const auto with_heading = static_cast<std::size_t>(
+        std::count_if(p.samples.begin(), p.samples.end(), [](const db::Sample& s) { return s.unit_heading_deg.has_value(); }));
+    st.missing += p.samples.size() - with_heading;
+    const std::optional<double> mean = unit_heading_error_deg(p, north_offset_deg);
+    if (!mean) continue;
+    st.peak_abs_deg = std::max(st.peak_abs_deg, std::abs(*mean));
+    sum_sq += *mean * *mean;
+    st.samples += with_heading;
     ++st.positions;
   }
   if (st.positions > 0) st.rms_deg = std::sqrt(sum_sq / static_cast<double>(st.positions));
@@ -740,16 +733,8 @@ asio::awaitable<void> StationRun::do_position(db::Phase phase, int index, const 
       if (phase == db::Phase::verification && calibration_) {
         const auto cs = to_calib_samples({p}, north_offset_deg_);
         const calib::Calibration cal = from_db(*calibration_);
-        const auto errors = calib::heading_errors_deg(cal.mag, cal.accel, cs, 0.0);
-        double sum = 0.0;
-        int n = 0;
-        for (const auto& e : errors) {
-          if (e) {
-            sum += *e;
-            ++n;
-          }
-        }
-        if (n > 0) error_deg = sum / n;
+        const auto stats = calib::heading_error_stats(cal.mag, cal.accel, cs, 0.0);
+        if (!stats.per_position.empty()) error_deg = stats.per_position.front().mean_error_deg;
       }
       check_stop();
       try {
