@@ -171,7 +171,7 @@ TEST_F(RecordedUnit, ReplayStoresNewRowsAndReportsTheVerdictChange) {
 }
 
 TEST_F(RecordedUnit, ReplayDetectsSamplesChangedSinceCertification) {
-  ASSERT_TRUE(tamper_with_a_sample(file_));
+  ASSERT_NO_FATAL_FAILURE(tamper_with_a_sample(file_));
   const auto r = cli({"replay", "--db", file_.string(), "--unit", "SIM-42"});
   EXPECT_EQ(r.exit_code, 1);
   EXPECT_NE(r.out.find("SAMPLES CHANGED since certification"), std::string::npos) << r.out;

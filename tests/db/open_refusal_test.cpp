@@ -10,24 +10,15 @@
 #include <gtest/gtest.h>
 
 #include "compass/db/run_store.hpp"
+#include "raw_sqlite.hpp"
 #include "test_support.hpp"
 
 namespace compass::db {
 namespace {
 
+using test::raw_exec;
 using test::TempDir;
 namespace fs = std::filesystem;
-
-void raw_exec(const fs::path& file, const std::string& sql) {
-  sqlite3* db = nullptr;
-  ASSERT_EQ(sqlite3_open(file.c_str(), &db), SQLITE_OK);
-  char* err = nullptr;
-  const int rc = sqlite3_exec(db, sql.c_str(), nullptr, nullptr, &err);
-  const std::string msg = err ? err : "";
-  sqlite3_free(err);
-  sqlite3_close(db);
-  ASSERT_EQ(rc, SQLITE_OK) << msg;
-}
 
 /// A store holding one run of 40 positions x 50 samples, checkpointed into the main file.
 fs::path make_store(const TempDir& dir, const std::string& name) {

@@ -2,8 +2,6 @@
 // forward model, and compass-rig run in-process with its output captured.
 #pragma once
 
-#include <sqlite3.h>
-
 #include <filesystem>
 #include <iostream>
 #include <random>
@@ -16,6 +14,8 @@
 #include "compass/calib/sensor_model.hpp"
 #include "compass/db/run_store.hpp"
 #include "compass/rig/cli.hpp"
+#include "raw_sqlite.hpp"
+#include "test_support.hpp"
 
 namespace compass::db {
 
@@ -104,24 +104,16 @@ inline RunId record_unit(RunStore& store, const std::string& serial, std::uint64
 
 /// Changes one recorded sample behind the store's back (the immutability trigger dropped, as a
 /// tamperer would): the samples no longer hash to what their certificate recorded.
-inline bool tamper_with_a_sample(const std::filesystem::path& file) {
-  sqlite3* db = nullptr;
-  if (sqlite3_open(file.c_str(), &db) != SQLITE_OK) return false;
-  const int rc = sqlite3_exec(db, "DROP TRIGGER samples_no_update; UPDATE samples SET mag_x_uT = mag_x_uT + 1e-6 "
-                                  "WHERE ordinal = 0 AND position_id = (SELECT min(id) FROM positions);",
-                              nullptr, nullptr, nullptr);
-  sqlite3_close(db);
-  return rc == SQLITE_OK;
+inline void tamper_with_a_sample(const std::filesystem::path& file) {
+  test::raw_exec(file, "DROP TRIGGER samples_no_update; UPDATE samples SET mag_x_uT = mag_x_uT + 1e-6 "
+                       "WHERE ordinal = 0 AND position_id = (SELECT min(id) FROM positions);");
 }
 
-/// A unit whose only run was begun and never finished.
+/// A unit (of `model`) whose only run was begun and never finished.
 inline RunId begin_unfinished_run(RunStore& store, const std::string& serial, const std::string& model = "CMPS-3") {
-  store.upsert_station({"st1", ""});
-  store.upsert_unit({serial, model, "2.0.1"});
-  NewRun nr;
-  nr.unit_serial = serial;
-  nr.station_id = "st1";
-  return store.begin_run(nr);
+  const RunId run = test::begin_test_run(store, serial);
+  store.upsert_unit({serial, model, "1.2.0"});
+  return run;
 }
 
 }  // namespace compass::db

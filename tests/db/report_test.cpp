@@ -75,7 +75,7 @@ TEST_F(Report, AReplayIsListedAndTheOriginalCertificateStaysTheOneShown) {
 }
 
 TEST_F(Report, SamplesChangedAfterCertificationAreFlagged) {
-  ASSERT_TRUE(tamper_with_a_sample(file_));
+  ASSERT_NO_FATAL_FAILURE(tamper_with_a_sample(file_));
   const std::string html = report({"--unit", "SIM-42"});
   EXPECT_NE(html.find("DOES NOT MATCH"), std::string::npos);
   EXPECT_EQ(count_of(html, sha_), 1u);  // only as recorded; the samples now hash differently

@@ -8,6 +8,7 @@
 #include <gtest/gtest.h>
 
 #include "compass/db/run_store.hpp"
+#include "raw_sqlite.hpp"
 #include "test_support.hpp"
 
 namespace compass::db {
@@ -15,19 +16,8 @@ namespace {
 
 using test::begin_test_run;
 using test::expected_position;
+using test::raw_exec;
 using test::TempDir;
-
-/// Executes SQL on a file through a raw connection (to prepare or tamper with files).
-void raw_exec(const std::filesystem::path& file, const std::string& sql) {
-  sqlite3* db = nullptr;
-  ASSERT_EQ(sqlite3_open(file.c_str(), &db), SQLITE_OK);
-  char* err = nullptr;
-  const int rc = sqlite3_exec(db, sql.c_str(), nullptr, nullptr, &err);
-  const std::string msg = err ? err : "";
-  sqlite3_free(err);
-  sqlite3_close(db);
-  ASSERT_EQ(rc, SQLITE_OK) << msg;
-}
 
 std::int64_t raw_int(const std::filesystem::path& file, const std::string& sql) {
   sqlite3* db = nullptr;
