@@ -197,6 +197,15 @@ struct SimModbusServer::Impl {
     return ::poll(&p, 1, 0) > 0;
   }
 
+  /// Blocks until `fd` has data (or was closed); false when the server is stopping.
+  bool wait_readable(int fd) const {
+    for (;;) {
+      pollfd p[2] = {{fd, POLLIN, 0}, {wake[0], POLLIN, 0}};
+      if (::poll(p, 2, -1) >= 0) return p[1].revents == 0;
+      if (errno != EINTR) return false;
+    }
+  }
+
   /// Waits up to `delay` (wall); false when the server is stopping.
   bool wait_for(std::chrono::milliseconds delay) const {
     pollfd p{wake[0], POLLIN, 0};
@@ -326,13 +335,7 @@ struct SimModbusServer::Impl {
     if (ctx) {
       modbus_set_socket(ctx.get(), fd);
       std::uint8_t query[MODBUS_TCP_MAX_ADU_LENGTH];
-      for (;;) {
-        pollfd p[2] = {{fd, POLLIN, 0}, {wake[0], POLLIN, 0}};
-        if (::poll(p, 2, -1) < 0) {
-          if (errno == EINTR) continue;
-          break;
-        }
-        if (p[1].revents != 0) break;
+      while (wait_readable(fd)) {
         const int rc = modbus_receive(ctx.get(), query);
         if (rc < 0) break;  // closed by the peer or garbled framing
         if (rc == 0) continue;
@@ -410,13 +413,7 @@ struct SimModbusServer::Impl {
   void rtu_serve_loop(modbus_t* ctx) {
     std::uint8_t query[MODBUS_RTU_MAX_ADU_LENGTH];
     const int fd = modbus_get_socket(ctx);
-    for (;;) {
-      pollfd p[2] = {{fd, POLLIN, 0}, {wake[0], POLLIN, 0}};
-      if (::poll(p, 2, -1) < 0) {
-        if (errno == EINTR) continue;
-        return;
-      }
-      if (p[1].revents != 0) return;
+    while (wait_readable(fd)) {
       const int rc = modbus_receive(ctx, query);
       if (rc <= 0) continue;  // another unit's frame, or a garbled one (flushed)
       if (handle(ctx, query, rc) == Outcome::close && stopping()) return;
