@@ -387,7 +387,8 @@ std::string line_view_html(const db::RunStore& store, const std::string& store_n
   std::vector<double> peaks;
   double largest_limit = 0.0;
   std::string rows;
-  for (const auto& u : store.units()) {
+  const auto units = store.units();
+  for (const auto& u : units) {
     std::optional<db::Run> run;
     if (auto it = latest_completed.find(u.serial); it != latest_completed.end()) {
       run = it->second;
@@ -426,7 +427,7 @@ std::string line_view_html(const db::RunStore& store, const std::string& store_n
   std::string b = "<h1>Line view</h1>\n";
   b += "<table>\n";
   b += row("run store", escape(store_name));
-  b += row("units", fmt::format("{}", store.units().size()));
+  b += row("units", fmt::format("{}", units.size()));
   b += row("pass", fmt::format("{}", pass));
   b += row("fail", fmt::format("{}", fail));
   b += row("not certified", fmt::format("{}", uncertified));
