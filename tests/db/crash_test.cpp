@@ -14,6 +14,7 @@
 #include <set>
 #include <sstream>
 #include <thread>
+#include <vector>
 
 #include <gtest/gtest.h>
 
@@ -38,25 +39,39 @@ struct Writer {
   pid_t pid = -1;
   int stdout_fd = -1;  ///< the writer prints "run N" once its run is begun
   std::set<std::pair<int, int>> acknowledged;  ///< (phase, index) of every "pos" line read
+  RunId run = 0;                               ///< from its "run N" line
 };
 
-Writer spawn_writer(const std::filesystem::path& db, const Plan& plan) {
+/// Starts a writer process. With a `barrier` pipe, the writer waits until its write end is
+/// closed (by the test, in every process) before it opens the store.
+Writer spawn_writer(const std::filesystem::path& db, const Plan& plan, const std::string& serial = kSerial,
+                    const int* barrier = nullptr) {
   int fds[2];
   if (::pipe(fds) != 0) return {};
   const pid_t pid = ::fork();
   if (pid == 0) {
-    const std::string cal = std::to_string(plan.calibration_positions);
-    const std::string ver = std::to_string(plan.verification_positions);
-    const std::string n = std::to_string(plan.samples);
+    std::vector<std::string> args = {COMPASS_DB_WRITER,
+                                     db.string(),
+                                     serial,
+                                     std::to_string(plan.calibration_positions),
+                                     std::to_string(plan.verification_positions),
+                                     std::to_string(plan.samples)};
+    if (plan.group_commit) args.push_back("group");
+    if (barrier) {
+      ::close(barrier[1]);
+      args.push_back("wait-fd=" + std::to_string(barrier[0]));
+    }
+    std::vector<char*> argv;
+    for (auto& a : args) argv.push_back(a.data());
+    argv.push_back(nullptr);
     ::dup2(fds[1], STDOUT_FILENO);
     ::close(fds[0]);
     ::close(fds[1]);
-    ::execl(COMPASS_DB_WRITER, COMPASS_DB_WRITER, db.c_str(), kSerial, cal.c_str(), ver.c_str(), n.c_str(),
-            plan.group_commit ? "group" : static_cast<char*>(nullptr), static_cast<char*>(nullptr));
+    ::execv(COMPASS_DB_WRITER, argv.data());
     ::_exit(127);
   }
   ::close(fds[1]);
-  return {pid, fds[0], {}};
+  return {pid, fds[0], {}, 0};
 }
 
 /// Blocks until the writer prints a line starting with `prefix` ("run " once its run is begun,
@@ -75,6 +90,7 @@ bool wait_line(Writer& w, const std::string& prefix) {
       in >> phase >> index;
       w.acknowledged.insert({phase, index});
     }
+    if (line.rfind("run ", 0) == 0) w.run = std::stoll(line.substr(4));
     if (line.rfind(prefix, 0) == 0) return true;
     line.clear();
   }
@@ -263,6 +279,58 @@ TEST(RunStoreCrash, SigkilledGroupCommitWriterLosesNoAcknowledgedPosition) {
   plan.verification_positions = 30;
   plan.group_commit = true;
   kill_writers_and_resume(plan, 24);
+}
+
+// Several stations starting together on a store that does not exist yet (or is an empty file,
+// in odd rounds): exactly one of them
+// creates it, every other one opens that same file, and every run is there and complete. (A
+// creator that renamed its file over one another process had already opened left that process
+// writing into an unlinked file, sharing -wal and -shm by name with the others.)
+TEST(RunStoreCreation, EightWritersStartingTogetherOnAMissingStoreAllKeepTheirRuns) {
+  constexpr int kWriters = 8;
+  constexpr int kRounds = 6;
+  Plan plan;
+  plan.calibration_positions = 2;
+  plan.verification_positions = 1;
+  plan.samples = 5;
+  for (int round = 0; round < kRounds; ++round) {
+    SCOPED_TRACE("round " + std::to_string(round));
+    test::TempDir dir;
+    const auto db = dir / "shared.db";
+    if (round % 2 == 1) test::write_bytes(db, "");
+    int barrier[2];
+    ASSERT_EQ(::pipe(barrier), 0);
+    std::vector<Writer> writers;
+    for (int k = 0; k < kWriters; ++k)
+      writers.push_back(spawn_writer(db, plan, "ST-" + std::to_string(k), barrier));
+    ::close(barrier[0]);
+    ::close(barrier[1]);  // every writer starts now
+    std::map<std::string, RunId> run_of;
+    for (int k = 0; k < kWriters; ++k) {
+      auto& w = writers[static_cast<std::size_t>(k)];
+      EXPECT_TRUE(wait_line(w, "done")) << "writer " << k << " did not finish";
+      const int status = wait_exit(w);
+      EXPECT_TRUE(WIFEXITED(status) && WEXITSTATUS(status) == 0) << "writer " << k << " status " << status;
+      run_of["ST-" + std::to_string(k)] = w.run;
+    }
+    auto store = RunStore::open(db, RunStore::Mode::read_only);
+    EXPECT_EQ(store.integrity_check(), "ok");
+    const auto runs = store.runs();
+    EXPECT_EQ(runs.size(), static_cast<std::size_t>(kWriters));
+    for (const auto& [serial, id] : run_of) {
+      const auto run = store.run(id);
+      ASSERT_TRUE(run) << serial << ": run " << id << " is not in the store";
+      EXPECT_EQ(run->unit_serial, serial);
+      EXPECT_EQ(run->state, RunState::completed) << serial;
+      EXPECT_EQ(store.positions(id).size(), static_cast<std::size_t>(plan.total())) << serial;
+      EXPECT_EQ(store.sample_count(id), static_cast<std::size_t>(plan.total() * plan.samples)) << serial;
+    }
+    int leftovers = 0;  // nothing but the store and its WAL companions
+    for (const auto& e : std::filesystem::directory_iterator(dir.path()))
+      leftovers += e.path().filename().string().rfind("shared.db", 0) != 0;
+    EXPECT_EQ(leftovers, 0);
+    if (HasFailure()) break;
+  }
 }
 
 }  // namespace compass::db

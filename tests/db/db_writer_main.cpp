@@ -1,7 +1,8 @@
 // Writer process of the crash tests: records the positions of one run of a unit into a store,
 // resuming the unit's unfinished run if there is one, and marks the run completed.
 //
-//   test_db_writer DB SERIAL CALIBRATION_POSITIONS VERIFICATION_POSITIONS SAMPLES_PER_POSITION [group]
+//   test_db_writer DB SERIAL CALIBRATION_POSITIONS VERIFICATION_POSITIONS SAMPLES_PER_POSITION
+//                  [group] [wait-fd=N]
 //
 // Sample values are test::expected_sample(), so the test can check every stored value. It
 // prints "run N" once the run is begun, "pos PHASE INDEX" after each committed position and
@@ -13,16 +14,36 @@
 #include <set>
 #include <string>
 
+#include <unistd.h>
+
 #include "compass/db/record_writer.hpp"
 #include "compass/db/run_store.hpp"
 #include "test_support.hpp"
 
 int main(int argc, char** argv) {
   using namespace compass::db;
-  const bool group = argc == 7 && std::string(argv[6]) == "group";
-  if (argc != 6 && !group) {
-    std::fprintf(stderr, "usage: %s DB SERIAL CAL_POSITIONS VER_POSITIONS SAMPLES [group]\n", argv[0]);
+  bool group = false;
+  int wait_fd = -1;
+  bool usage = argc < 6;
+  for (int i = 6; i < argc; ++i) {
+    const std::string flag = argv[i];
+    if (flag == "group") {
+      group = true;
+    } else if (flag.rfind("wait-fd=", 0) == 0) {
+      wait_fd = std::atoi(flag.c_str() + 8);
+    } else {
+      usage = true;
+    }
+  }
+  if (usage) {
+    std::fprintf(stderr, "usage: %s DB SERIAL CAL_POSITIONS VER_POSITIONS SAMPLES [group] [wait-fd=N]\n", argv[0]);
     return 2;
+  }
+  if (wait_fd >= 0) {
+    char c = 0;
+    while (::read(wait_fd, &c, 1) > 0) {
+    }
+    ::close(wait_fd);
   }
   try {
     const std::string serial = argv[2];
