@@ -26,6 +26,7 @@ compass_add_test(test_db
     db/open_refusal_test.cpp
     db/crash_test.cpp
     db/record_writer_test.cpp
+    db/read_only_test.cpp
   LIBS compass::db SQLite::SQLite3)
 # The crash test SIGKILLs this writer process at random moments.
 add_executable(test_db_writer db/db_writer_main.cpp)

@@ -4,12 +4,14 @@
 #include "compass/db/run_store.hpp"
 
 #include <array>
+#include <cctype>
 #include <atomic>
 #include <chrono>
 #include <cmath>
 #include <cstring>
 #include <fstream>
 #include <mutex>
+#include <optional>
 #include <unordered_map>
 
 #include <fcntl.h>
@@ -87,6 +89,25 @@ std::int64_t now_utc_ms() {
 
 // ---------------------------------------------------------------- implementation state
 
+namespace {
+
+/// Identity and last change of a file: whether anything wrote it between two looks.
+struct FileStamp {
+  bool exists = false;
+  std::uint64_t device = 0, inode = 0, size = 0;
+  std::int64_t mtime_ns = 0, ctime_ns = 0;
+  bool operator==(const FileStamp&) const = default;
+};
+
+FileStamp stamp_of(const std::string& path) {
+  struct stat st {};
+  if (::stat(path.c_str(), &st) != 0) return {};
+  const auto ns = [](const timespec& t) { return std::int64_t{t.tv_sec} * 1'000'000'000 + t.tv_nsec; };
+  return {true, st.st_dev, st.st_ino, static_cast<std::uint64_t>(st.st_size), ns(st.st_mtim), ns(st.st_ctim)};
+}
+
+}  // namespace
+
 struct RunStore::Impl {
   Connection conn;
   fs::path path;
@@ -123,6 +144,28 @@ struct RunStore::Impl {
     return it->second;
   }
   const std::string& file() const { return conn.file(); }
+
+  /// Set when `conn` reads the file as immutable (no locks): what the file was when opened.
+  std::optional<FileStamp> immutable_stamp;
+  /// A connection for reading the store at `file`: see reader_access().
+  void open_reading(const std::string& file);
+  /// An immutable connection takes no locks, so a writer with more rights than this process
+  /// (one that can write the directory) could checkpoint into the file under it: a read that
+  /// overlapped such a change is not returned.
+  void check_unchanged() const {
+    if (immutable_stamp && stamp_of(file()) != *immutable_stamp)
+      throw DbError(DbErrorKind::sqlite, file() + ": the run store was changed by another process while it was read "
+                                                  "without locks (its directory is not writable here); read it again");
+  }
+  /// Runs a reader under the store's lock; see check_unchanged().
+  template <typename F>
+  auto read(F&& f) -> decltype(f()) {
+    std::lock_guard lock(mutex);
+    auto result = f();
+    check_unchanged();
+    return result;
+  }
+
   void require_writable() const {
     if (read_only)
       throw DbError(DbErrorKind::read_only, file() + ": the run store was opened read-only");
@@ -196,10 +239,13 @@ Transaction::~Transaction() {
 namespace {
 
 constexpr std::uintmax_t kQuickCheckMaxBytes = 256ull * 1024 * 1024;
+const std::string kRefuse = "; refusing to open it as a run store (the file was not modified)";
 
 std::uint32_t be32(const unsigned char* p) {
   return (std::uint32_t{p[0]} << 24) | (std::uint32_t{p[1]} << 16) | (std::uint32_t{p[2]} << 8) | p[3];
 }
+
+std::string errno_text(int err) { return std::error_code(err, std::generic_category()).message(); }
 
 void configure(const Connection& c, bool writable) {
   sqlite3_busy_timeout(c.get(), 5000);
@@ -210,26 +256,124 @@ void configure(const Connection& c, bool writable) {
   }
 }
 
+bool nonempty_file(const fs::path& p) {
+  std::error_code ec;
+  return fs::exists(p, ec) && fs::file_size(p, ec) > 0;
+}
+
+fs::path directory_of(const fs::path& path) { return path.has_parent_path() ? path.parent_path() : fs::path("."); }
+
+/// 0 if this process may write `path` (effective ids, read-only mounts included), else errno.
+int write_access_error(const fs::path& path) {
+  return ::faccessat(AT_FDCWD, path.c_str(), W_OK, AT_EACCESS) == 0 ? 0 : errno;
+}
+
+/// The store file and the companions SQLite keeps beside it, at one moment.
+struct OnDisk {
+  FileStamp main, wal, shm, journal;
+  bool wal_pending() const { return wal.exists && wal.size > 0; }  ///< committed frames not yet in the file
+  bool journal_hot() const { return journal.exists && journal.size > 0; }
+  bool operator==(const OnDisk&) const = default;
+};
+
+OnDisk on_disk(const std::string& file) {
+  return {stamp_of(file), stamp_of(file + "-wal"), stamp_of(file + "-shm"), stamp_of(file + "-journal")};
+}
+
+/// How a read-only connection reaches the file.
+enum class ReadAccess {
+  /// An ordinary read-only SQLite connection: takes its locks and reads the WAL through the
+  /// -shm index, so it sees what concurrent writers commit; SQLite creates -wal and -shm if
+  /// they are missing, and a read-only connection leaves them behind.
+  shared,
+  /// immutable=1: the main file alone, without locks; creates nothing. Exact only while the
+  /// WAL holds nothing and nothing writes the file.
+  immutable,
+};
+
+std::string file_uri(const std::string& file) {
+  static constexpr char kHex[] = "0123456789ABCDEF";
+  std::string uri = "file:";
+  for (unsigned char c : fs::absolute(file).string()) {
+    if (std::isalnum(c) || c == '/' || c == '-' || c == '.' || c == '_' || c == '~') {
+      uri.push_back(static_cast<char>(c));
+    } else {
+      uri += '%';
+      uri.push_back(kHex[c >> 4]);
+      uri.push_back(kHex[c & 0xF]);
+    }
+  }
+  return uri;
+}
+
+Connection read_connection(const std::string& file, ReadAccess access) {
+  if (access == ReadAccess::shared) return Connection(file, SQLITE_OPEN_READONLY);
+  return Connection(file, SQLITE_OPEN_READONLY | SQLITE_OPEN_URI, file_uri(file) + "?immutable=1");
+}
+
+[[noreturn]] void throw_unreadable_wal(const std::string& file) {
+  throw DbError(DbErrorKind::read_only,
+                file + ": cannot read the run store here: its write-ahead log " + file +
+                    "-wal holds transactions not yet in the file, " + file +
+                    "-shm is missing and the directory is not writable; copy the store with its -wal "
+                    "to a writable directory (or open it once where it can be written)");
+}
+
+/// Access for a reader that must see every committed transaction while writers may be at work:
+/// shared wherever SQLite can do that here; immutable only where nothing can be missed that
+/// way (no WAL content) and SQLite could not open the file otherwise (the directory is not
+/// writable, so it cannot create -wal or -shm).
+ReadAccess reader_access(const std::string& file, const OnDisk& d) {
+  if (write_access_error(directory_of(file)) == 0) return ReadAccess::shared;
+  if (d.wal.exists && d.shm.exists) return ReadAccess::shared;  // opened read-only; a writer may use them
+  if (d.wal_pending()) throw_unreadable_wal(file);            // immutable would miss transactions
+  if (d.journal_hot()) return ReadAccess::shared;             // refused: only a writer can roll it back
+  return ReadAccess::immutable;
+}
+
+/// Access for the open-time checks, which must leave a refused file exactly as they found it,
+/// with no -wal or -shm made beside it: immutable whenever the main file is all there is
+/// (inspect() then makes sure nothing wrote it meanwhile), shared otherwise (the companions
+/// are already there, or a hot journal must be reported).
+ReadAccess inspection_access(const std::string& file, const OnDisk& d) {
+  if (d.wal_pending() || (d.wal.exists && d.shm.exists) || d.journal_hot()) {
+    if (d.wal_pending() && !d.shm.exists && write_access_error(directory_of(file)) != 0) throw_unreadable_wal(file);
+    return ReadAccess::shared;
+  }
+  return ReadAccess::immutable;
+}
+
+/// What the first page says about the database, read without SQLite.
+struct Header {
+  std::int32_t application_id = 0;
+  std::int32_t user_version = 0;
+  bool empty_schema = false;  ///< sqlite_master holds nothing (page 1 is an empty table leaf)
+};
+
 /// Header-level checks on raw bytes: nothing has opened the file through SQLite yet.
-/// `hot_wal`: a non-empty -wal file lies beside it, whose frames SQLite will read first.
-void check_header(const std::string& file, std::uintmax_t size, bool hot_wal) {
-  const std::string refuse = "; refusing to open it as a run store (the file was not modified)";
-  unsigned char header[100] = {};
+/// `wal_pending`: a non-empty -wal file lies beside it, whose frames SQLite will read first.
+Header check_header(const std::string& file, std::uintmax_t size, bool wal_pending) {
+  unsigned char header[108] = {};
   {
+    errno = 0;
     std::ifstream in(file, std::ios::binary);
-    if (!in) throw DbError(DbErrorKind::sqlite, file + ": cannot read the file");
+    if (!in) {
+      const int err = errno;
+      throw DbError(err == EACCES ? DbErrorKind::read_only : DbErrorKind::sqlite,
+                    file + ": cannot read the file" + (err ? " (" + errno_text(err) + ")" : std::string()));
+    }
     in.read(reinterpret_cast<char*>(header), sizeof header);
-    if (size < 100 || in.gcount() != 100)
+    if (size < 100 || in.gcount() < 100)
       throw DbError(DbErrorKind::not_a_database,
-                    file + ": not an SQLite database (only " + std::to_string(size) + " bytes)" + refuse);
+                    file + ": not an SQLite database (only " + std::to_string(size) + " bytes)" + kRefuse);
   }
   if (std::memcmp(header, "SQLite format 3\0", 16) != 0)
-    throw DbError(DbErrorKind::not_a_database, file + ": not an SQLite database" + refuse);
+    throw DbError(DbErrorKind::not_a_database, file + ": not an SQLite database" + kRefuse);
   std::uint32_t page_size = (std::uint32_t{header[16]} << 8) | header[17];
   if (page_size == 1) page_size = 65536;
   if (page_size < 512 || (page_size & (page_size - 1)) != 0)
     throw DbError(DbErrorKind::damaged, file + ": damaged SQLite header (page size " +
-                                            std::to_string(page_size) + ")" + refuse);
+                                            std::to_string(page_size) + ")" + kRefuse);
   const std::uint32_t change_counter = be32(header + 24);
   const std::uint32_t page_count = be32(header + 28);
   const std::uint32_t valid_for = be32(header + 92);
@@ -238,11 +382,40 @@ void check_header(const std::string& file, std::uintmax_t size, bool hot_wal) {
   // during one leaves exactly that, and SQLite recovers it from the WAL. inspect() then checks
   // the recovered content.
   if (size % page_size != 0 ||
-      (!hot_wal && valid_for == change_counter && std::uintmax_t{page_count} * page_size > size))
+      (!wal_pending && valid_for == change_counter && std::uintmax_t{page_count} * page_size > size))
     throw DbError(DbErrorKind::damaged,
                   file + ": damaged or truncated SQLite file (" + std::to_string(size) +
                       " bytes, header says " + std::to_string(std::uintmax_t{page_count} * page_size) +
-                      ")" + refuse);
+                      ")" + kRefuse);
+  Header h;
+  h.user_version = static_cast<std::int32_t>(be32(header + 60));
+  h.application_id = static_cast<std::int32_t>(be32(header + 68));
+  h.empty_schema = header[100] == 0x0D && header[103] == 0 && header[104] == 0;
+  return h;
+}
+
+[[noreturn]] void throw_foreign(const std::string& file, std::int32_t app_id) {
+  throw DbError(DbErrorKind::foreign_database,
+                file + ": an SQLite database of another application (application_id " + std::to_string(app_id) +
+                    ", not compass-rig's " + std::to_string(kApplicationId) + ")" + kRefuse);
+}
+
+[[noreturn]] void throw_too_new(const std::string& file, int version) {
+  throw DbError(DbErrorKind::schema_too_new,
+                file + ": run store schema version " + std::to_string(version) +
+                    " is newer than this compass-rig supports (" + std::to_string(kSchemaVersion) +
+                    "); use a newer compass-rig" + kRefuse);
+}
+
+/// The identity refusals decided on the header alone, before SQLite reads anything (and so
+/// before it could make -wal or -shm files): valid while no WAL is pending, since the WAL may
+/// hold a newer first page.
+void check_identity(const std::string& file, const Header& h) {
+  if (h.application_id != kApplicationId) {
+    if (h.application_id == 0 && h.user_version == 0 && h.empty_schema) return;  // blank: adopted
+    throw_foreign(file, h.application_id);
+  }
+  if (h.user_version > kSchemaVersion) throw_too_new(file, h.user_version);
 }
 
 struct Inspection {
@@ -250,13 +423,12 @@ struct Inspection {
   bool empty = false;  // an SQLite file without tables, application_id or version: treat as new
 };
 
-/// Read-only inspection through SQLite; throws the refusal for anything but a run store of a
-/// version this build can handle.
-Inspection inspect(const std::string& file, std::uintmax_t size) {
-  const std::string refuse = "; refusing to open it as a run store (the file was not modified)";
+/// The read-only checks through SQLite on one connection; throws the refusal for anything but
+/// a run store of a version this build can handle.
+Inspection inspect_through(const std::string& file, std::uintmax_t size, ReadAccess access) {
   Inspection result;
   try {
-    Connection ro(file, SQLITE_OPEN_READONLY);
+    Connection ro = read_connection(file, access);
     sqlite3_busy_timeout(ro.get(), 5000);
     const auto app_id = static_cast<std::int32_t>(ro.query_int("PRAGMA application_id"));
     result.user_version = static_cast<int>(ro.query_int("PRAGMA user_version"));
@@ -266,23 +438,15 @@ Inspection inspect(const std::string& file, std::uintmax_t size) {
         result.empty = true;
         return result;
       }
-      throw DbError(DbErrorKind::foreign_database,
-                    file + ": an SQLite database of another application (application_id " +
-                        std::to_string(app_id) + ", not compass-rig's " +
-                        std::to_string(kApplicationId) + ")" + refuse);
+      throw_foreign(file, app_id);
     }
-    if (result.user_version > kSchemaVersion)
-      throw DbError(DbErrorKind::schema_too_new,
-                    file + ": run store schema version " + std::to_string(result.user_version) +
-                        " is newer than this compass-rig supports (" + std::to_string(kSchemaVersion) +
-                        "); use a newer compass-rig" + refuse);
+    if (result.user_version > kSchemaVersion) throw_too_new(file, result.user_version);
     if (result.user_version >= 1) {
       for (const auto& table : detail::required_tables()) {
         Statement s(ro, "SELECT count(*) FROM sqlite_master WHERE type = 'table' AND name = ?1", false);
         s.bind(1, table);
         if (!s.step() || s.column_int(0) != 1)
-          throw DbError(DbErrorKind::damaged,
-                        file + ": damaged run store (table '" + table + "' is missing)" + refuse);
+          throw DbError(DbErrorKind::damaged, file + ": damaged run store (table '" + table + "' is missing)" + kRefuse);
       }
     }
     if (size <= kQuickCheckMaxBytes) {
@@ -293,30 +457,40 @@ Inspection inspect(const std::string& file, std::uintmax_t size) {
         if (line != "ok") problems += (problems.empty() ? "" : "; ") + line;
       }
       if (!problems.empty())
-        throw DbError(DbErrorKind::damaged, file + ": damaged run store (" + problems + ")" + refuse);
+        throw DbError(DbErrorKind::damaged, file + ": damaged run store (" + problems + ")" + kRefuse);
     }
   } catch (const DbError& e) {
     const int code = e.sqlite_code();
     if (code == SQLITE_READONLY_ROLLBACK)
       throw DbError(DbErrorKind::damaged,
                     file + ": another program left an unfinished transaction in it (hot journal " + file +
-                        "-journal) that only a writer can roll back" + refuse,
+                        "-journal) that only a writer can roll back" + kRefuse,
                     code);
-    if (e.kind() == DbErrorKind::sqlite || e.kind() == DbErrorKind::not_a_database) {
-      const int primary = e.sqlite_code() & 0xff;
-      if (primary == SQLITE_NOTADB || primary == SQLITE_CORRUPT || e.kind() == DbErrorKind::not_a_database)
-        throw DbError(DbErrorKind::damaged, file + ": damaged or not an SQLite database (" +
-                                                std::string(e.what()) + ")" + refuse,
-                      e.sqlite_code());
-    }
+    const int primary = code & 0xff;
+    if (code != 0 && (primary == SQLITE_NOTADB || primary == SQLITE_CORRUPT))
+      throw DbError(DbErrorKind::damaged, std::string(e.what()) + kRefuse, code);
     throw;
   }
   return result;
 }
 
-bool nonempty_file(const fs::path& p) {
-  std::error_code ec;
-  return fs::exists(p, ec) && fs::file_size(p, ec) > 0;
+/// Read-only inspection through SQLite. Done on an immutable connection when the main file is
+/// all there is, so that nothing is created beside a file that is refused; since that
+/// connection takes no locks, the result counts only if nothing changed the files meanwhile
+/// (a writer that started during the checks), else the checks run again.
+Inspection inspect(const std::string& file, std::uintmax_t size) {
+  constexpr int kImmutableAttempts = 3;
+  for (int attempt = 0;; ++attempt) {
+    const OnDisk before = on_disk(file);
+    const ReadAccess access = attempt < kImmutableAttempts ? inspection_access(file, before) : ReadAccess::shared;
+    if (access == ReadAccess::shared) return inspect_through(file, size, access);
+    try {
+      const Inspection found = inspect_through(file, size, access);
+      if (on_disk(file) == before) return found;
+    } catch (const DbError&) {
+      if (on_disk(file) == before) throw;
+    }
+  }
 }
 
 void fsync_directory_of(const fs::path& path) {
@@ -328,7 +502,6 @@ void fsync_directory_of(const fs::path& path) {
   }
 }
 
-std::string errno_text(int err) { return std::error_code(err, std::generic_category()).message(); }
 
 /// Writes a complete, fully migrated, checkpointed store into `tmp` (a new file).
 void build_store_file(const fs::path& path, const fs::path& tmp) {
@@ -428,6 +601,14 @@ void create_store_file(const fs::path& path) {
 
 }  // namespace
 
+void RunStore::Impl::open_reading(const std::string& file) {
+  const OnDisk now = on_disk(file);
+  const ReadAccess access = reader_access(file, now);
+  conn = read_connection(file, access);
+  configure(conn, false);
+  if (access == ReadAccess::immutable) immutable_stamp = now.main;
+}
+
 RunStore RunStore::open(const fs::path& path, Mode mode) {
   const std::string file = path.string();
   std::error_code ec;
@@ -446,18 +627,30 @@ RunStore RunStore::open(const fs::path& path, Mode mode) {
     if (mode == Mode::read_only) throw DbError(DbErrorKind::not_found, file + ": no such run store");
     create_store_file(path);
   }
-  check_header(file, fs::file_size(path, ec), nonempty_file(file + "-wal"));
+  const bool wal_pending = nonempty_file(file + "-wal");
+  const Header header = check_header(file, fs::file_size(path, ec), wal_pending);
+  if (!wal_pending) check_identity(file, header);
   const Inspection found = inspect(file, fs::file_size(path, ec));
   const int version = found.empty ? 0 : found.user_version;
 
   if (mode == Mode::read_only) {
-    impl->conn = Connection(file, SQLITE_OPEN_READONLY);
-    configure(impl->conn, false);
+    impl->open_reading(file);
     impl->schema_version = version;
     return RunStore(std::move(impl));
   }
 
+  // A store this process cannot write is refused here, in one line, rather than by the first
+  // statement that tries (SQLite would open it read-only without a word).
+  if (const int err = write_access_error(path); err != 0)
+    throw DbError(DbErrorKind::read_only,
+                  file + ": the run store is read-only: the file is not writable (" + errno_text(err) + ")");
+  if (const int err = write_access_error(directory_of(path)); err != 0)
+    throw DbError(DbErrorKind::read_only, file + ": the run store is read-only: its directory " +
+                                              directory_of(path).string() + " is not writable (" + errno_text(err) +
+                                              "), and SQLite keeps " + file + "-wal and -shm there");
   impl->conn = Connection(file, SQLITE_OPEN_READWRITE);
+  if (sqlite3_db_readonly(impl->conn.get(), "main") == 1)
+    throw DbError(DbErrorKind::read_only, file + ": the run store is read-only: SQLite could open it for reading only");
   configure(impl->conn, true);
   if (version < kSchemaVersion) {
     impl->conn.exec("BEGIN IMMEDIATE");
@@ -475,14 +668,15 @@ RunStore RunStore::open(const fs::path& path, Mode mode) {
   return RunStore(std::move(impl));
 }
 
+RunStore RunStore::open_read_only(const fs::path& path) { return open(path, Mode::read_only); }
+
 RunStore RunStore::open_reader() const {
   if (impl_->path == ":memory:")
     throw DbError(DbErrorKind::invalid_argument, "an in-memory store has no file for a second reader");
   auto impl = std::make_unique<Impl>();
   impl->path = impl_->path;
   impl->read_only = true;
-  impl->conn = Connection(impl_->path.string(), SQLITE_OPEN_READONLY);
-  configure(impl->conn, false);
+  impl->open_reading(impl_->path.string());
   impl->schema_version = impl_->schema_version;
   return RunStore(std::move(impl));
 }
@@ -861,161 +1055,171 @@ Unit read_unit(const Statement& s) {
 }  // namespace
 
 std::optional<Station> RunStore::station(std::string_view station_id) const {
-  std::lock_guard lock(impl_->mutex);
-  StatementUse s(impl_->stmt("SELECT station_id, description FROM stations WHERE station_id = ?1"));
-  s->bind(1, station_id);
-  if (!s->step()) return std::nullopt;
-  return Station{s->column_text(0), s->column_text(1)};
+  return impl_->read([&]() -> std::optional<Station> {
+    StatementUse s(impl_->stmt("SELECT station_id, description FROM stations WHERE station_id = ?1"));
+    s->bind(1, station_id);
+    if (!s->step()) return std::nullopt;
+    return Station{s->column_text(0), s->column_text(1)};
+  });
 }
 
 std::optional<Unit> RunStore::unit(std::string_view serial) const {
-  std::lock_guard lock(impl_->mutex);
-  StatementUse s(impl_->stmt(
-      "SELECT serial, model, firmware, first_seen_utc_ms, last_seen_utc_ms FROM units WHERE serial = ?1"));
-  s->bind(1, serial);
-  if (!s->step()) return std::nullopt;
-  return read_unit(*s);
+  return impl_->read([&]() -> std::optional<Unit> {
+    StatementUse s(impl_->stmt(
+        "SELECT serial, model, firmware, first_seen_utc_ms, last_seen_utc_ms FROM units WHERE serial = ?1"));
+    s->bind(1, serial);
+    if (!s->step()) return std::nullopt;
+    return read_unit(*s);
+  });
 }
 
 std::vector<Unit> RunStore::units() const {
-  std::lock_guard lock(impl_->mutex);
-  StatementUse s(impl_->stmt(
-      "SELECT serial, model, firmware, first_seen_utc_ms, last_seen_utc_ms FROM units ORDER BY serial"));
-  std::vector<Unit> out;
-  while (s->step()) out.push_back(read_unit(*s));
-  return out;
+  return impl_->read([&]() -> std::vector<Unit> {
+    StatementUse s(impl_->stmt(
+        "SELECT serial, model, firmware, first_seen_utc_ms, last_seen_utc_ms FROM units ORDER BY serial"));
+    std::vector<Unit> out;
+    while (s->step()) out.push_back(read_unit(*s));
+    return out;
+  });
 }
 
 std::optional<Run> RunStore::run(RunId id) const {
-  std::lock_guard lock(impl_->mutex);
-  static const std::string sql = std::string("SELECT ") + kRunColumns + "WHERE r.id = ?1";
-  StatementUse s(impl_->stmt(sql));
-  s->bind(1, id);
-  if (!s->step()) return std::nullopt;
-  return read_run(*s);
+  return impl_->read([&]() -> std::optional<Run> {
+    static const std::string sql = std::string("SELECT ") + kRunColumns + "WHERE r.id = ?1";
+    StatementUse s(impl_->stmt(sql));
+    s->bind(1, id);
+    if (!s->step()) return std::nullopt;
+    return read_run(*s);
+  });
 }
 
 std::vector<Run> RunStore::runs(std::string_view unit_serial) const {
-  std::lock_guard lock(impl_->mutex);
-  static const std::string sql =
-      std::string("SELECT ") + kRunColumns + "WHERE (?1 = '' OR u.serial = ?1) ORDER BY r.id";
-  StatementUse s(impl_->stmt(sql));
-  s->bind(1, unit_serial);
-  std::vector<Run> out;
-  while (s->step()) out.push_back(read_run(*s));
-  return out;
+  return impl_->read([&]() -> std::vector<Run> {
+    static const std::string sql =
+        std::string("SELECT ") + kRunColumns + "WHERE (?1 = '' OR u.serial = ?1) ORDER BY r.id";
+    StatementUse s(impl_->stmt(sql));
+    s->bind(1, unit_serial);
+    std::vector<Run> out;
+    while (s->step()) out.push_back(read_run(*s));
+    return out;
+  });
 }
 
 std::optional<Run> RunStore::latest_run(std::string_view unit_serial,
                                         std::optional<RunState> state) const {
-  std::lock_guard lock(impl_->mutex);
-  static const std::string sql = std::string("SELECT ") + kRunColumns +
-                                 "WHERE u.serial = ?1 AND (?2 = '' OR r.state = ?2) "
-                                 "ORDER BY r.id DESC LIMIT 1";
-  StatementUse s(impl_->stmt(sql));
-  s->bind(1, unit_serial);
-  s->bind(2, state ? to_string(*state) : "");
-  if (!s->step()) return std::nullopt;
-  return read_run(*s);
+  return impl_->read([&]() -> std::optional<Run> {
+    static const std::string sql = std::string("SELECT ") + kRunColumns +
+                                   "WHERE u.serial = ?1 AND (?2 = '' OR r.state = ?2) "
+                                   "ORDER BY r.id DESC LIMIT 1";
+    StatementUse s(impl_->stmt(sql));
+    s->bind(1, unit_serial);
+    s->bind(2, state ? to_string(*state) : "");
+    if (!s->step()) return std::nullopt;
+    return read_run(*s);
+  });
 }
 
 std::optional<Run> RunStore::find_unfinished_run(std::string_view unit_serial) const {
-  std::lock_guard lock(impl_->mutex);
-  static const std::string sql = std::string("SELECT ") + kRunColumns +
-                                 "WHERE u.serial = ?1 AND r.state IN ('running', 'interrupted') "
-                                 "ORDER BY r.id DESC LIMIT 1";
-  StatementUse s(impl_->stmt(sql));
-  s->bind(1, unit_serial);
-  if (!s->step()) return std::nullopt;
-  return read_run(*s);
+  return impl_->read([&]() -> std::optional<Run> {
+    static const std::string sql = std::string("SELECT ") + kRunColumns +
+                                   "WHERE u.serial = ?1 AND r.state IN ('running', 'interrupted') "
+                                   "ORDER BY r.id DESC LIMIT 1";
+    StatementUse s(impl_->stmt(sql));
+    s->bind(1, unit_serial);
+    if (!s->step()) return std::nullopt;
+    return read_run(*s);
+  });
 }
 
 ResumePoint RunStore::resume_point(RunId run) const {
-  std::lock_guard lock(impl_->mutex);
-  if (!this->run(run))
-    throw DbError(DbErrorKind::not_found, impl_->file() + ": run " + std::to_string(run) + " does not exist");
-  ResumePoint rp;
-  rp.run_id = run;
-  StatementUse s(impl_->stmt("SELECT phase, idx FROM positions WHERE run_id = ?1 ORDER BY phase, idx"));
-  s->bind(1, run);
-  while (s->step()) {
-    const auto idx = static_cast<std::int32_t>(s->column_int(1));
-    if (phase_from_string(s->column_text(0)) == Phase::calibration)
-      rp.calibration_indices.push_back(idx);
-    else
-      rp.verification_indices.push_back(idx);
-  }
-  if (!rp.calibration_indices.empty()) rp.last_calibration_index = rp.calibration_indices.back();
-  if (!rp.verification_indices.empty()) rp.last_verification_index = rp.verification_indices.back();
-  return rp;
+  return impl_->read([&]() -> ResumePoint {
+    if (!this->run(run))
+      throw DbError(DbErrorKind::not_found, impl_->file() + ": run " + std::to_string(run) + " does not exist");
+    ResumePoint rp;
+    rp.run_id = run;
+    StatementUse s(impl_->stmt("SELECT phase, idx FROM positions WHERE run_id = ?1 ORDER BY phase, idx"));
+    s->bind(1, run);
+    while (s->step()) {
+      const auto idx = static_cast<std::int32_t>(s->column_int(1));
+      if (phase_from_string(s->column_text(0)) == Phase::calibration)
+        rp.calibration_indices.push_back(idx);
+      else
+        rp.verification_indices.push_back(idx);
+    }
+    if (!rp.calibration_indices.empty()) rp.last_calibration_index = rp.calibration_indices.back();
+    if (!rp.verification_indices.empty()) rp.last_verification_index = rp.verification_indices.back();
+    return rp;
+  });
 }
 
 std::vector<Position> RunStore::positions(RunId run, std::optional<Phase> phase) const {
-  std::lock_guard lock(impl_->mutex);
-  const char* const first = phase ? to_string(*phase) : "calibration";
-  const char* const last = phase ? to_string(*phase) : "verification";
-  std::vector<Position> out;
-  {
+  return impl_->read([&]() -> std::vector<Position> {
+    const char* const first = phase ? to_string(*phase) : "calibration";
+    const char* const last = phase ? to_string(*phase) : "verification";
+    std::vector<Position> out;
+    {
+      StatementUse s(impl_->stmt(
+          "SELECT id, phase, idx, commanded_heading_deg, commanded_pitch_deg, commanded_roll_deg, "
+          "truth_heading_deg, truth_pitch_deg, truth_roll_deg, settle_time_ms, recorded_utc_ms, sample_count "
+          "FROM positions WHERE run_id = ?1 AND phase BETWEEN ?2 AND ?3 ORDER BY phase, idx"));
+      s->bind(1, run);
+      s->bind(2, first);
+      s->bind(3, last);
+      while (s->step()) {
+        Position p;
+        p.id = s->column_int(0);
+        p.phase = phase_from_string(s->column_text(1));
+        p.index = static_cast<std::int32_t>(s->column_int(2));
+        p.commanded_heading_deg = s->column_double(3);
+        p.commanded_pitch_deg = s->column_double(4);
+        p.commanded_roll_deg = s->column_double(5);
+        p.truth_heading_deg = s->column_double(6);
+        p.truth_pitch_deg = s->column_double(7);
+        p.truth_roll_deg = s->column_double(8);
+        p.settle_time_ms = s->column_double(9);
+        p.recorded_utc_ms = s->column_int(10);
+        p.samples.reserve(static_cast<std::size_t>(std::max<std::int64_t>(0, s->column_int(11))));
+        out.push_back(std::move(p));
+      }
+    }
+    // The samples in the same (phase, idx, ordinal) order, only their own columns per row.
     StatementUse s(impl_->stmt(
-        "SELECT id, phase, idx, commanded_heading_deg, commanded_pitch_deg, commanded_roll_deg, "
-        "truth_heading_deg, truth_pitch_deg, truth_roll_deg, settle_time_ms, recorded_utc_ms, sample_count "
-        "FROM positions WHERE run_id = ?1 AND phase BETWEEN ?2 AND ?3 ORDER BY phase, idx"));
+        "SELECT s.position_id, s.sequence, s.device_time_ms, s.host_monotonic_ns, s.mag_x_uT, s.mag_y_uT, "
+        "s.mag_z_uT, s.accel_x_mps2, s.accel_y_mps2, s.accel_z_mps2, s.temperature_degC, s.unit_heading_deg "
+        "FROM positions p JOIN samples s ON s.position_id = p.id "
+        "WHERE p.run_id = ?1 AND p.phase BETWEEN ?2 AND ?3 ORDER BY p.phase, p.idx, s.ordinal"));
     s->bind(1, run);
     s->bind(2, first);
     s->bind(3, last);
+    std::size_t k = 0;
     while (s->step()) {
-      Position p;
-      p.id = s->column_int(0);
-      p.phase = phase_from_string(s->column_text(1));
-      p.index = static_cast<std::int32_t>(s->column_int(2));
-      p.commanded_heading_deg = s->column_double(3);
-      p.commanded_pitch_deg = s->column_double(4);
-      p.commanded_roll_deg = s->column_double(5);
-      p.truth_heading_deg = s->column_double(6);
-      p.truth_pitch_deg = s->column_double(7);
-      p.truth_roll_deg = s->column_double(8);
-      p.settle_time_ms = s->column_double(9);
-      p.recorded_utc_ms = s->column_int(10);
-      p.samples.reserve(static_cast<std::size_t>(std::max<std::int64_t>(0, s->column_int(11))));
-      out.push_back(std::move(p));
+      const PositionId id = s->column_int(0);
+      while (k < out.size() && out[k].id != id) ++k;
+      if (k == out.size())
+        throw DbError(DbErrorKind::damaged, impl_->file() + ": samples of run " + std::to_string(run) +
+                                                " out of position order");
+      Sample x;
+      x.sequence = s->column_int(1);
+      x.device_time_ms = s->column_int(2);
+      x.host_monotonic_ns = s->column_int(3);
+      x.mag_raw_uT = {s->column_double(4), s->column_double(5), s->column_double(6)};
+      x.accel_raw_mps2 = {s->column_double(7), s->column_double(8), s->column_double(9)};
+      x.temperature_degC = s->column_double(10);
+      x.unit_heading_deg = s->column_optional_double(11);
+      out[k].samples.push_back(x);
     }
-  }
-  // The samples in the same (phase, idx, ordinal) order, only their own columns per row.
-  StatementUse s(impl_->stmt(
-      "SELECT s.position_id, s.sequence, s.device_time_ms, s.host_monotonic_ns, s.mag_x_uT, s.mag_y_uT, "
-      "s.mag_z_uT, s.accel_x_mps2, s.accel_y_mps2, s.accel_z_mps2, s.temperature_degC, s.unit_heading_deg "
-      "FROM positions p JOIN samples s ON s.position_id = p.id "
-      "WHERE p.run_id = ?1 AND p.phase BETWEEN ?2 AND ?3 ORDER BY p.phase, p.idx, s.ordinal"));
-  s->bind(1, run);
-  s->bind(2, first);
-  s->bind(3, last);
-  std::size_t k = 0;
-  while (s->step()) {
-    const PositionId id = s->column_int(0);
-    while (k < out.size() && out[k].id != id) ++k;
-    if (k == out.size())
-      throw DbError(DbErrorKind::damaged, impl_->file() + ": samples of run " + std::to_string(run) +
-                                              " out of position order");
-    Sample x;
-    x.sequence = s->column_int(1);
-    x.device_time_ms = s->column_int(2);
-    x.host_monotonic_ns = s->column_int(3);
-    x.mag_raw_uT = {s->column_double(4), s->column_double(5), s->column_double(6)};
-    x.accel_raw_mps2 = {s->column_double(7), s->column_double(8), s->column_double(9)};
-    x.temperature_degC = s->column_double(10);
-    x.unit_heading_deg = s->column_optional_double(11);
-    out[k].samples.push_back(x);
-  }
-  return out;
+    return out;
+  });
 }
 
 std::size_t RunStore::sample_count(RunId run) const {
-  std::lock_guard lock(impl_->mutex);
-  StatementUse s(impl_->stmt(
-      "SELECT count(*) FROM samples s JOIN positions p ON p.id = s.position_id WHERE p.run_id = ?1"));
-  s->bind(1, run);
-  s->step();
-  return static_cast<std::size_t>(s->column_int(0));
+  return impl_->read([&]() -> std::size_t {
+    StatementUse s(impl_->stmt(
+        "SELECT count(*) FROM samples s JOIN positions p ON p.id = s.position_id WHERE p.run_id = ?1"));
+    s->bind(1, run);
+    s->step();
+    return static_cast<std::size_t>(s->column_int(0));
+  });
 }
 
 namespace {
@@ -1068,69 +1272,75 @@ Certificate read_certificate(const Statement& s) {
 }  // namespace
 
 std::vector<Calibration> RunStore::calibrations(RunId run) const {
-  std::lock_guard lock(impl_->mutex);
-  static const std::string sql = calibration_select() + "WHERE run_id = ?1 ORDER BY id";
-  StatementUse s(impl_->stmt(sql));
-  s->bind(1, run);
-  std::vector<Calibration> out;
-  while (s->step()) out.push_back(read_calibration(*s));
-  return out;
+  return impl_->read([&]() -> std::vector<Calibration> {
+    static const std::string sql = calibration_select() + "WHERE run_id = ?1 ORDER BY id";
+    StatementUse s(impl_->stmt(sql));
+    s->bind(1, run);
+    std::vector<Calibration> out;
+    while (s->step()) out.push_back(read_calibration(*s));
+    return out;
+  });
 }
 
 std::optional<Calibration> RunStore::calibration(CalibrationId id) const {
-  std::lock_guard lock(impl_->mutex);
-  static const std::string sql = calibration_select() + "WHERE id = ?1";
-  StatementUse s(impl_->stmt(sql));
-  s->bind(1, id);
-  if (!s->step()) return std::nullopt;
-  return read_calibration(*s);
+  return impl_->read([&]() -> std::optional<Calibration> {
+    static const std::string sql = calibration_select() + "WHERE id = ?1";
+    StatementUse s(impl_->stmt(sql));
+    s->bind(1, id);
+    if (!s->step()) return std::nullopt;
+    return read_calibration(*s);
+  });
 }
 
 std::vector<Certificate> RunStore::certificates(RunId run) const {
-  std::lock_guard lock(impl_->mutex);
-  StatementUse s(impl_->stmt(
-      "SELECT id, run_id, calibration_id, verdict, limit_deg, peak_error_deg, rms_error_deg, "
-      "mean_error_deg, samples_sha256, detail_json, source, created_utc_ms FROM certificates "
-      "WHERE run_id = ?1 ORDER BY id"));
-  s->bind(1, run);
-  std::vector<Certificate> out;
-  while (s->step()) out.push_back(read_certificate(*s));
-  return out;
+  return impl_->read([&]() -> std::vector<Certificate> {
+    StatementUse s(impl_->stmt(
+        "SELECT id, run_id, calibration_id, verdict, limit_deg, peak_error_deg, rms_error_deg, "
+        "mean_error_deg, samples_sha256, detail_json, source, created_utc_ms FROM certificates "
+        "WHERE run_id = ?1 ORDER BY id"));
+    s->bind(1, run);
+    std::vector<Certificate> out;
+    while (s->step()) out.push_back(read_certificate(*s));
+    return out;
+  });
 }
 
 std::vector<Event> RunStore::events(std::optional<RunId> run) const {
-  std::lock_guard lock(impl_->mutex);
-  StatementUse s(impl_->stmt(
-      "SELECT id, run_id, time_utc_ms, level, kind, detail FROM events "
-      "WHERE ?1 IS NULL OR run_id = ?1 ORDER BY id"));
-  s->bind(1, run);
-  std::vector<Event> out;
-  while (s->step()) {
-    Event e;
-    e.id = s->column_int(0);
-    e.run_id = s->column_optional_int(1);
-    e.time_utc_ms = s->column_int(2);
-    e.level = event_level_from_string(s->column_text(3));
-    e.kind = s->column_text(4);
-    e.detail = s->column_text(5);
-    out.push_back(std::move(e));
-  }
-  return out;
+  return impl_->read([&]() -> std::vector<Event> {
+    StatementUse s(impl_->stmt(
+        "SELECT id, run_id, time_utc_ms, level, kind, detail FROM events "
+        "WHERE ?1 IS NULL OR run_id = ?1 ORDER BY id"));
+    s->bind(1, run);
+    std::vector<Event> out;
+    while (s->step()) {
+      Event e;
+      e.id = s->column_int(0);
+      e.run_id = s->column_optional_int(1);
+      e.time_utc_ms = s->column_int(2);
+      e.level = event_level_from_string(s->column_text(3));
+      e.kind = s->column_text(4);
+      e.detail = s->column_text(5);
+      out.push_back(std::move(e));
+    }
+    return out;
+  });
 }
 
 std::string RunStore::samples_sha256(RunId run) const {
-  std::lock_guard lock(impl_->mutex);
-  if (!this->run(run))
-    throw DbError(DbErrorKind::not_found, impl_->file() + ": run " + std::to_string(run) + " does not exist");
-  return sha256_hex(canonical_samples_text(positions(run)));
+  return impl_->read([&]() -> std::string {
+    if (!this->run(run))
+      throw DbError(DbErrorKind::not_found, impl_->file() + ": run " + std::to_string(run) + " does not exist");
+    return sha256_hex(canonical_samples_text(positions(run)));
+  });
 }
 
 std::string RunStore::integrity_check() const {
-  std::lock_guard lock(impl_->mutex);
-  Statement s(impl_->conn, "PRAGMA integrity_check", false);
-  std::string result;
-  while (s.step()) result += (result.empty() ? "" : "; ") + s.column_text(0);
-  return result;
+  return impl_->read([&]() -> std::string {
+    Statement s(impl_->conn, "PRAGMA integrity_check", false);
+    std::string result;
+    while (s.step()) result += (result.empty() ? "" : "; ") + s.column_text(0);
+    return result;
+  });
 }
 
 }  // namespace compass::db

@@ -1,32 +1,86 @@
 #include "sqlite_handle.hpp"
 
+#include <cctype>
 #include <string>
 #include <utility>
+#include <vector>
 
 namespace compass::db::detail {
+
+std::string sql_summary(std::string_view sql) {
+  std::vector<std::string> words;
+  std::string word;
+  for (char c : sql) {
+    if (std::isspace(static_cast<unsigned char>(c)) || c == '(' || c == ',' || c == ';') {
+      if (!word.empty()) words.push_back(std::move(word));
+      word.clear();
+      if (c == '(' || c == ';') words.emplace_back(1, c);
+    } else {
+      word.push_back(c);
+    }
+  }
+  if (!word.empty()) words.push_back(std::move(word));
+  std::string out;
+  if (!words.empty() && (words[0] == "SELECT" || words[0] == "WITH")) {
+    out = words[0];
+    for (std::size_t k = 1; k + 1 < words.size(); ++k)
+      if (words[k] == "FROM") {
+        out += " FROM " + words[k + 1];
+        break;
+      }
+  } else {
+    for (std::size_t k = 0; k < words.size() && k < 3 && words[k] != "(" && words[k] != ";"; ++k)
+      out += (k ? " " : "") + words[k];
+  }
+  if (out.size() > 60) out = out.substr(0, 57) + "...";
+  return out;
+}
+
+namespace {
+
+const char* read_only_cause(int code) {
+  switch (code) {
+    case SQLITE_READONLY_DIRECTORY: return "its directory is not writable";
+    case SQLITE_READONLY_ROLLBACK: return "a hot journal left by another program needs rolling back";
+    case SQLITE_READONLY_DBMOVED: return "the file was moved or deleted while it was open";
+    case SQLITE_READONLY_RECOVERY:
+    case SQLITE_READONLY_CANTLOCK:
+    case SQLITE_READONLY_CANTINIT: return "its -shm index cannot be written";
+    default: return "the file is not writable, or the store was opened read-only";
+  }
+}
+
+}  // namespace
 
 void throw_sqlite(sqlite3* db, int rc, const std::string& file, std::string_view what,
                   DbErrorKind kind) {
   const int extended = db != nullptr ? sqlite3_extended_errcode(db) : rc;
   const char* msg = db != nullptr ? sqlite3_errmsg(db) : sqlite3_errstr(rc);
   const int code = (extended & 0xff) == (rc & 0xff) ? extended : rc;
+  const int primary = code & 0xff;
   if (kind == DbErrorKind::sqlite) {
-    const int primary = code & 0xff;
     if (primary == SQLITE_NOTADB) kind = DbErrorKind::not_a_database;
     if (primary == SQLITE_CORRUPT) kind = DbErrorKind::damaged;
     if (primary == SQLITE_READONLY) kind = DbErrorKind::read_only;
   }
+  if (primary == SQLITE_READONLY)
+    throw DbError(kind,
+                  file + ": the run store is read-only: " + read_only_cause(code) + " (sqlite code " +
+                      std::to_string(code) + ")",
+                  code);
   throw DbError(kind,
                 file + ": " + std::string(what) + ": " + (msg ? msg : "unknown error") +
                     " (sqlite code " + std::to_string(code) + ")",
                 code);
 }
 
-Connection::Connection(const std::string& file, int flags) : file_(file) {
+Connection::Connection(const std::string& file, int flags, const std::string& uri) : file_(file) {
   // NOMUTEX: a connection is only ever used under its owner's lock (RunStore's mutex, or one
   // thread for the opening checks), so SQLite's own per-call mutex would only cost time (a
   // lock and unlock per column read).
-  const int rc = sqlite3_open_v2(file.c_str(), &db_, flags | SQLITE_OPEN_EXRESCODE | SQLITE_OPEN_NOMUTEX, nullptr);
+  const std::string& target = uri.empty() ? file : uri;
+  const int rc =
+      sqlite3_open_v2(target.c_str(), &db_, flags | SQLITE_OPEN_EXRESCODE | SQLITE_OPEN_NOMUTEX, nullptr);
   if (rc != SQLITE_OK) {
     std::string msg = db_ ? sqlite3_errmsg(db_) : sqlite3_errstr(rc);
     sqlite3_close_v2(db_);
@@ -63,12 +117,12 @@ void Connection::exec(const char* sql) const {
   char* err = nullptr;
   const int rc = sqlite3_exec(db_, sql, nullptr, nullptr, &err);
   sqlite3_free(err);
-  if (rc != SQLITE_OK) throw_sqlite(db_, rc, file_, std::string("executing ") + sql);
+  if (rc != SQLITE_OK) throw_sqlite(db_, rc, file_, "executing " + sql_summary(sql));
 }
 
 std::int64_t Connection::query_int(const char* sql) const {
   Statement s(*this, sql, false);
-  if (!s.step()) throw DbError(DbErrorKind::sqlite, file_ + ": no result from " + sql);
+  if (!s.step()) throw DbError(DbErrorKind::sqlite, file_ + ": no result from " + sql_summary(sql));
   return s.column_int(0);
 }
 
@@ -76,7 +130,7 @@ Statement::Statement(const Connection& connection, std::string_view sql, bool pe
     : db_(connection.get()), file_(&connection.file()) {
   const int rc = sqlite3_prepare_v3(db_, sql.data(), static_cast<int>(sql.size()),
                                     persistent ? SQLITE_PREPARE_PERSISTENT : 0, &stmt_, nullptr);
-  if (rc != SQLITE_OK) throw_sqlite(db_, rc, *file_, "preparing " + std::string(sql));
+  if (rc != SQLITE_OK) throw_sqlite(db_, rc, *file_, "preparing " + sql_summary(sql));
 }
 
 Statement::Statement(Statement&& other) noexcept
@@ -124,7 +178,7 @@ bool Statement::step() {
   const int rc = sqlite3_step(stmt_);
   if (rc == SQLITE_ROW) return true;
   if (rc == SQLITE_DONE) return false;
-  throw_sqlite(db_, rc, *file_, std::string("executing ") + sqlite3_sql(stmt_));
+  throw_sqlite(db_, rc, *file_, "executing " + sql_summary(sqlite3_sql(stmt_)));
 }
 
 void Statement::run() {

@@ -13,15 +13,23 @@
 
 namespace compass::db::detail {
 
-/// Throws DbError(kind) "<file>: <what>: <sqlite message> (code N)".
+/// Throws DbError(kind) "<file>: <what>: <sqlite message> (sqlite code N)"; a read-only
+/// failure (SQLITE_READONLY and its extended codes) becomes DbError(read_only) "<file>: the run
+/// store is read-only: <cause> (sqlite code N)", without the statement.
 [[noreturn]] void throw_sqlite(sqlite3* db, int rc, const std::string& file, std::string_view what,
                                DbErrorKind kind = DbErrorKind::sqlite);
+
+/// A short one-line name of a statement for messages ("INSERT INTO positions", "SELECT FROM
+/// runs"), never the whole text.
+std::string sql_summary(std::string_view sql);
 
 class Connection {
  public:
   Connection() = default;
-  /// sqlite3_open_v2 with `flags`; throws on failure (the handle is closed again).
-  Connection(const std::string& file, int flags);
+  /// sqlite3_open_v2 with `flags`; throws on failure (the handle is closed again). `uri`, when
+  /// given, is what is opened (a file: URI with parameters, with SQLITE_OPEN_URI in `flags`);
+  /// `file` names the store in messages either way.
+  Connection(const std::string& file, int flags, const std::string& uri = {});
   Connection(Connection&& other) noexcept;
   Connection& operator=(Connection&& other) noexcept;
   Connection(const Connection&) = delete;

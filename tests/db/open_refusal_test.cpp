@@ -3,6 +3,7 @@
 #include <sqlite3.h>
 
 #include <filesystem>
+#include <map>
 
 #include <sys/wait.h>
 #include <unistd.h>
@@ -29,9 +30,24 @@ fs::path make_store(const TempDir& dir, const std::string& name) {
   return file;
 }
 
-/// Both open modes refuse `file` with `kind`, name it in the message and leave it unchanged.
+/// Every file of a directory with its bytes.
+std::map<std::string, std::string> listing(const fs::path& dir) {
+  std::map<std::string, std::string> out;
+  for (const auto& e : fs::directory_iterator(dir)) out[e.path().filename().string()] = test::read_bytes(e.path());
+  return out;
+}
+
+/// A message is one line of printable ASCII (the tests' file names are ASCII).
+bool printable_line(const std::string& message) {
+  for (unsigned char c : message)
+    if (c < 0x20 || c >= 0x7F) return false;
+  return true;
+}
+
+/// Both open modes refuse `file` with `kind`, name it in a printable one-line message, and leave
+/// its directory as it was: the file byte for byte, and no -wal, -shm or -journal made beside it.
 void expect_refused(const fs::path& file, DbErrorKind kind) {
-  const std::string before = test::read_bytes(file);
+  const auto before = listing(file.parent_path());
   for (auto mode : {RunStore::Mode::read_write, RunStore::Mode::read_only}) {
     try {
       RunStore::open(file, mode);
@@ -39,11 +55,15 @@ void expect_refused(const fs::path& file, DbErrorKind kind) {
     } catch (const DbError& e) {
       EXPECT_EQ(e.kind(), kind) << e.what();
       EXPECT_NE(std::string(e.what()).find(file.string()), std::string::npos) << e.what();
-      EXPECT_EQ(std::string(e.what()).find('\n'), std::string::npos) << "message is one line";
+      EXPECT_TRUE(printable_line(e.what())) << "not one printable line: " << e.what();
     }
-    EXPECT_EQ(test::read_bytes(file), before) << "the refused file was modified";
+    const auto after = listing(file.parent_path());
+    EXPECT_EQ(after.size(), before.size()) << "files were created or removed beside the refused file";
+    for (const auto& [name, bytes] : before) {
+      const auto it = after.find(name);
+      EXPECT_TRUE(it != after.end() && it->second == bytes) << name << " was modified or removed";
+    }
   }
-  EXPECT_FALSE(fs::exists(file.string() + "-journal"));
 }
 
 TEST(RunStoreRefusal, TextFile) {
@@ -157,6 +177,21 @@ TEST(RunStoreRefusal, GarbledHeader) {
   for (int i = 0; i < 16; ++i) bytes[static_cast<std::size_t>(i)] = static_cast<char>(0xA5);
   test::write_bytes(file, bytes);
   expect_refused(file, DbErrorKind::not_a_database);
+}
+
+// The names and statements of a garbled schema reach SQLite's messages: control characters
+// and bytes that are not UTF-8 are escaped, the message stays one printable line.
+TEST(RunStoreRefusal, GarbledSchemaIsReportedInOnePrintableLine) {
+  TempDir dir;
+  const auto file = make_store(dir, "garbled-schema.db");
+  std::string bytes = test::read_bytes(file);
+  const std::string sql = "CREATE TABLE events (";
+  const auto at = bytes.find(sql);
+  ASSERT_NE(at, std::string::npos);
+  const std::string garbage = "\x1b[2J\n\xff\xfe\x01";
+  bytes.replace(at + 13, garbage.size(), garbage);  // the table name inside the statement
+  test::write_bytes(file, bytes);
+  expect_refused(file, DbErrorKind::damaged);
 }
 
 TEST(RunStoreRefusal, Directory) {

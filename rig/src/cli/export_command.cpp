@@ -198,7 +198,7 @@ std::string c_header_of(const db::RunStore& store, const db::Run& run) {
 void run_export(const ExportOptions& o) {
   if (o.format != "csv" && o.format != "json" && o.format != "c-header")
     throw UsageError(fmt::format("unknown export format '{}' (csv, json, c-header)", o.format));
-  const auto store = db::RunStore::open(o.db, db::RunStore::Mode::read_only);
+  const auto store = db::RunStore::open_read_only(o.db);
   const db::Run run = select_run(store, o);
   const std::string text =
       o.format == "csv" ? csv_of(store, run) : o.format == "json" ? json_of(store, run) : c_header_of(store, run);

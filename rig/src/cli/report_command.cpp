@@ -32,7 +32,7 @@ struct ReportOptions {
 
 void run_report(const ReportOptions& o) {
   if (o.run && o.unit.empty()) throw UsageError("--run needs --unit");
-  const auto store = db::RunStore::open(o.db, db::RunStore::Mode::read_only);
+  const auto store = db::RunStore::open_read_only(o.db);
   const std::string html = o.unit.empty() ? line_view_html(store, o.db) : unit_report_html(store, o.unit, o.run, o.db);
   if (o.output == "-") {
     std::cout << html << std::flush;

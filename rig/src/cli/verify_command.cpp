@@ -25,7 +25,7 @@ struct VerifyOptions {
 constexpr int kExitMismatch = 3;
 
 int verify_store(const VerifyOptions& options) {
-  const db::RunStore store = db::RunStore::open(options.db_path, db::RunStore::Mode::read_only);
+  const db::RunStore store = db::RunStore::open_read_only(options.db_path);
 
   const std::string integrity = store.integrity_check();
   if (integrity != "ok") {

@@ -3,11 +3,14 @@
 // Every failure of the store throws DbError: its message names the database file and says what
 // to do; kind() classifies it for callers that react differently (e.g. a refused file versus a
 // duplicate position); sqlite_code() carries the SQLite (extended) result code when SQLite
-// reported the failure, 0 otherwise. <sqlite3.h> stays out of this header.
+// reported the failure, 0 otherwise. A message is always one printable line: whatever a damaged
+// or hostile file puts into it (control characters, bytes that are not UTF-8) is escaped.
+// <sqlite3.h> stays out of this header.
 #pragma once
 
 #include <stdexcept>
 #include <string>
+#include <string_view>
 
 namespace compass::db {
 
@@ -27,8 +30,13 @@ enum class DbErrorKind {
 /// Short stable name of a kind, e.g. "foreign_database".
 const char* to_string(DbErrorKind kind) noexcept;
 
+/// `text` as one printable line: valid UTF-8 is kept; tab, CR and LF become \t, \r, \n; other
+/// control characters, DEL and bytes that are not valid UTF-8 become \xHH.
+std::string printable_one_line(std::string_view text);
+
 class DbError : public std::runtime_error {
  public:
+  /// `message` is stored as printable_one_line(message).
   DbError(DbErrorKind kind, const std::string& message, int sqlite_code = 0);
 
   DbErrorKind kind() const noexcept { return kind_; }

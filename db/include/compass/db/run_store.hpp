@@ -232,6 +232,13 @@ class RunStore {
   /// Throws DbError (not_a_database, foreign_database, schema_too_new, damaged, sqlite), naming
   /// the file, without having modified it.
   static RunStore open(const std::filesystem::path& path, Mode mode = Mode::read_write);
+  /// Opens an existing store for reading only (export, report, verify): the same checks, and
+  /// it also works where this process cannot write the file or its directory (a read-only
+  /// mount, another user's store, an archive copy): when the WAL holds nothing, it then reads
+  /// the file as immutable, without locks or -wal/-shm files; a WAL with transactions not yet in
+  /// the file is read through an existing -shm, and without one there the open fails with
+  /// DbError(read_only) saying so, never with stale data. DbError(not_found) if it is missing.
+  static RunStore open_read_only(const std::filesystem::path& path);
   /// A private in-memory store (tests).
   static RunStore open_memory();
   /// A second, read-only connection to this store's file, for a reader on another thread (in
