@@ -146,6 +146,7 @@ void RecordWriter::run() {
       }
     }
 
+    if (options_.before_group) options_.before_group(group.size());
     std::vector<Outcome> outcomes(group.size());
     write_group(group, outcomes);
     std::size_t written = 0;

@@ -5,6 +5,7 @@
 #include <atomic>
 #include <chrono>
 #include <cmath>
+#include <condition_variable>
 #include <future>
 #include <limits>
 #include <map>
@@ -118,28 +119,47 @@ TEST(RecordWriter, CompletionComesOnlyOnceAnotherConnectionCanReadThePosition) {
   EXPECT_EQ(visible.load(), kPositions);
 }
 
+// The writer is held before the commit of its first group (of the one record queued so far)
+// until the rest is queued: those must then share one commit, whatever the machine's load.
 TEST(RecordWriter, RecordsThatWaitTogetherShareOneCommit) {
   test::TempDir dir;
-  auto store = RunStore::open(dir / "group.db");
+  const auto file = dir / "group.db";
+  auto store = RunStore::open(file);
   const RunId run = test::begin_test_run(store);
   constexpr int kPositions = 30;
-  RecordWriter writer(store);
+  std::mutex m;
+  std::condition_variable changed;
+  std::vector<std::size_t> groups;  // sizes, as the writer took them
+  bool release = false;
+  RecordWriter::Options options;
+  options.before_group = [&](std::size_t records) {
+    std::unique_lock lock(m);
+    groups.push_back(records);
+    changed.notify_all();
+    changed.wait(lock, [&] { return release; });
+  };
+  RecordWriter writer(store, options);
   std::vector<std::future<PositionId>> futures;
+  futures.push_back(writer.submit(run, test::expected_position(Phase::calibration, 0, kSamples)));
   {
-    // Hold the store while submitting: the writer takes what is queued when it wakes (the
-    // first record, or a few) and blocks on the store; the rest queue up behind, so everything
-    // must go into at most two groups.
-    Transaction hold(store);
-    for (int i = 0; i < kPositions; ++i)
-      futures.push_back(writer.submit(run, test::expected_position(Phase::calibration, i, kSamples)));
-    std::this_thread::sleep_for(std::chrono::milliseconds(20));
-    for (auto& f : futures)
-      EXPECT_EQ(f.wait_for(std::chrono::seconds(0)), std::future_status::timeout) << "completed before its commit";
-  }  // rolled back: it wrote nothing
+    std::unique_lock lock(m);
+    changed.wait(lock, [&] { return !groups.empty(); });  // the writer holds a group of one
+  }
+  for (int i = 1; i < kPositions; ++i)
+    futures.push_back(writer.submit(run, test::expected_position(Phase::calibration, i, kSamples)));
+  for (auto& f : futures)
+    EXPECT_EQ(f.wait_for(std::chrono::seconds(0)), std::future_status::timeout) << "completed before its commit";
+  EXPECT_EQ(RunStore::open(file, RunStore::Mode::read_only).positions(run).size(), 0u);
+  {
+    std::lock_guard lock(m);
+    release = true;
+  }
+  changed.notify_all();
   for (auto& f : futures) EXPECT_GT(f.get(), 0);
+  EXPECT_EQ(groups, (std::vector<std::size_t>{1, kPositions - 1}));
   const auto stats = writer.stats();
-  EXPECT_LE(stats.commits, 2u);
-  EXPECT_GE(stats.largest_group, static_cast<std::size_t>(kPositions / 2));
+  EXPECT_EQ(stats.commits, 2u);
+  EXPECT_EQ(stats.largest_group, static_cast<std::size_t>(kPositions - 1));
   EXPECT_EQ(store.positions(run).size(), static_cast<std::size_t>(kPositions));
 }
 

@@ -53,6 +53,11 @@ class RecordWriter {
     std::size_t max_records_per_commit = 256;     ///< positions + events in one group
     std::size_t max_samples_per_commit = 20'000;  ///< a group closes before it exceeds this
     std::size_t max_queued_samples = 500'000;     ///< submit() waits beyond this many queued
+    /// Called on the writer thread with the number of records of each group once it is taken
+    /// from the queue, before its transaction begins. A synchronisation point for tests (hold
+    /// the writer there, queue more, let it go); like a completion it must not call submit()
+    /// or flush().
+    std::function<void(std::size_t records)> before_group;
   };
 
   struct Stats {
