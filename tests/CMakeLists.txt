@@ -28,6 +28,8 @@ compass_add_test(test_db
     db/record_writer_test.cpp
     db/read_only_test.cpp
   LIBS compass::db SQLite::SQLite3)
+# The migration tests make stores of earlier versions with the store's own (private) migrations.
+target_include_directories(test_db PRIVATE ${PROJECT_SOURCE_DIR}/db/src)
 # The crash test SIGKILLs this writer process at random moments.
 add_executable(test_db_writer db/db_writer_main.cpp)
 target_link_libraries(test_db_writer PRIVATE compass::db compass_warnings)

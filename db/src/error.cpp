@@ -12,6 +12,7 @@ const char* to_string(DbErrorKind kind) noexcept {
     case DbErrorKind::read_only: return "read_only";
     case DbErrorKind::not_found: return "not_found";
     case DbErrorKind::duplicate_position: return "duplicate_position";
+    case DbErrorKind::duplicate_record: return "duplicate_record";
     case DbErrorKind::invalid_state: return "invalid_state";
     case DbErrorKind::invalid_argument: return "invalid_argument";
   }

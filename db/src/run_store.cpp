@@ -3,6 +3,7 @@
 // call), and the readers used by export, replay, report and verify.
 #include "compass/db/run_store.hpp"
 
+#include <algorithm>
 #include <array>
 #include <cctype>
 #include <atomic>
@@ -19,6 +20,7 @@
 #include <sys/stat.h>
 #include <unistd.h>
 
+#include "canonical_samples.hpp"
 #include "schema.hpp"
 #include "sqlite_handle.hpp"
 
@@ -909,6 +911,15 @@ CalibrationId RunStore::store_calibration(const Calibration& c) {
     return "INSERT INTO calibrations (" + cols + ") VALUES (" + vals + ")";
   }();
   Transaction tx(*this);
+  if (c.source == Source::run) {
+    StatementUse e(impl_->stmt("SELECT id FROM calibrations WHERE run_id = ?1 AND source = 'run' ORDER BY id LIMIT 1"));
+    e->bind(1, c.run_id);
+    if (e->step())
+      throw DbError(DbErrorKind::duplicate_record,
+                    file + ": run " + std::to_string(c.run_id) + " already has its own calibration (" +
+                        std::to_string(e->column_int(0)) +
+                        "); a second one is not stored (a recomputed one is stored with source replay)");
+  }
   StatementUse s(impl_->stmt(sql));
   s->bind(1, c.run_id);
   s->bind(2, c.method);
@@ -945,9 +956,22 @@ CertificateId RunStore::store_certificate(const Certificate& c) {
       c.samples_sha256.find_first_not_of("0123456789abcdef") != std::string::npos)
     throw DbError(DbErrorKind::invalid_argument,
                   file + ": samples_sha256 must be 64 lower-case hex digits");
+  if (c.signature.has_value() != c.key_fingerprint.has_value() || (c.signature && !c.payload))
+    throw DbError(DbErrorKind::invalid_argument,
+                  file + ": a certificate's signature goes with its payload and its key fingerprint");
+  if (c.signature && c.signature->size() != kEd25519SignatureBytes)
+    throw DbError(DbErrorKind::invalid_argument, file + ": an Ed25519 signature is 64 bytes, not " +
+                                                     std::to_string(c.signature->size()));
+  if (c.key_fingerprint) {
+    const std::string& f = *c.key_fingerprint;
+    const bool printable = std::all_of(f.begin(), f.end(), [](char ch) { return ch > 0x20 && ch < 0x7F; });
+    if (f.empty() || f.size() > 128 || !printable)
+      throw DbError(DbErrorKind::invalid_argument,
+                    file + ": a key fingerprint is 1 to 128 printable ASCII characters without spaces");
+  }
   Transaction tx(*this);
   {
-    StatementUse s(impl_->stmt("SELECT run_id FROM calibrations WHERE id = ?1"));
+    StatementUse s(impl_->stmt("SELECT run_id, source FROM calibrations WHERE id = ?1"));
     s->bind(1, c.calibration_id);
     if (!s->step())
       throw DbError(DbErrorKind::not_found,
@@ -956,11 +980,24 @@ CertificateId RunStore::store_certificate(const Certificate& c) {
       throw DbError(DbErrorKind::invalid_argument,
                     file + ": calibration " + std::to_string(c.calibration_id) + " belongs to run " +
                         std::to_string(s->column_int(0)) + ", not run " + std::to_string(c.run_id));
+    if (c.source == Source::run && source_from_string(s->column_text(1)) != Source::run)
+      throw DbError(DbErrorKind::invalid_argument,
+                    file + ": a run's own certificate rests on the run's own calibration, not on calibration " +
+                        std::to_string(c.calibration_id) + " (a replay)");
+  }
+  if (c.source == Source::run) {
+    StatementUse e(impl_->stmt("SELECT id FROM certificates WHERE run_id = ?1 AND source = 'run' ORDER BY id LIMIT 1"));
+    e->bind(1, c.run_id);
+    if (e->step())
+      throw DbError(DbErrorKind::duplicate_record,
+                    file + ": run " + std::to_string(c.run_id) + " already has its own certificate (" +
+                        std::to_string(e->column_int(0)) +
+                        "); a second one is not stored (a recomputed one is stored with source replay)");
   }
   StatementUse s(impl_->stmt(
       "INSERT INTO certificates (run_id, calibration_id, verdict, limit_deg, peak_error_deg, "
-      "rms_error_deg, mean_error_deg, samples_sha256, detail_json, source, created_utc_ms) "
-      "VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11)"));
+      "rms_error_deg, mean_error_deg, samples_sha256, detail_json, source, created_utc_ms, payload, signature, "
+      "key_fingerprint) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14)"));
   s->bind(1, c.run_id);
   s->bind(2, c.calibration_id);
   s->bind(3, to_string(c.verdict));
@@ -972,6 +1009,9 @@ CertificateId RunStore::store_certificate(const Certificate& c) {
   s->bind(9, c.detail_json);
   s->bind(10, to_string(c.source));
   s->bind(11, or_now(c.created_utc_ms));
+  if (c.payload) s->bind(12, *c.payload); else s->bind_null(12);
+  if (c.signature) s->bind_blob(13, c.signature->data(), c.signature->size()); else s->bind_null(13);
+  if (c.key_fingerprint) s->bind(14, *c.key_fingerprint); else s->bind_null(14);
   s->run();
   const CertificateId id = sqlite3_last_insert_rowid(impl_->conn.get());
   tx.commit();
@@ -1266,7 +1306,20 @@ Certificate read_certificate(const Statement& s) {
   c.detail_json = s.column_text(9);
   c.source = source_from_string(s.column_text(10));
   c.created_utc_ms = s.column_int(11);
+  c.payload = s.column_optional_text(12);
+  if (!s.column_is_null(13)) c.signature = std::string(s.column_bytes(13));
+  c.key_fingerprint = s.column_optional_text(14);
   return c;
+}
+
+/// The certificate columns; a version-1 store (read-only, not migrated) has no signature ones.
+const char* certificate_select(int schema_version) {
+  return schema_version >= 2
+             ? "SELECT id, run_id, calibration_id, verdict, limit_deg, peak_error_deg, rms_error_deg, mean_error_deg, "
+               "samples_sha256, detail_json, source, created_utc_ms, payload, signature, key_fingerprint "
+               "FROM certificates "
+             : "SELECT id, run_id, calibration_id, verdict, limit_deg, peak_error_deg, rms_error_deg, mean_error_deg, "
+               "samples_sha256, detail_json, source, created_utc_ms, NULL, NULL, NULL FROM certificates ";
 }
 
 }  // namespace
@@ -1294,14 +1347,35 @@ std::optional<Calibration> RunStore::calibration(CalibrationId id) const {
 
 std::vector<Certificate> RunStore::certificates(RunId run) const {
   return impl_->read([&]() -> std::vector<Certificate> {
-    StatementUse s(impl_->stmt(
-        "SELECT id, run_id, calibration_id, verdict, limit_deg, peak_error_deg, rms_error_deg, "
-        "mean_error_deg, samples_sha256, detail_json, source, created_utc_ms FROM certificates "
-        "WHERE run_id = ?1 ORDER BY id"));
+    static const std::string sql[2] = {std::string(certificate_select(1)) + "WHERE run_id = ?1 ORDER BY id",
+                                       std::string(certificate_select(2)) + "WHERE run_id = ?1 ORDER BY id"};
+    StatementUse s(impl_->stmt(sql[impl_->schema_version >= 2 ? 1 : 0]));
     s->bind(1, run);
     std::vector<Certificate> out;
     while (s->step()) out.push_back(read_certificate(*s));
     return out;
+  });
+}
+
+std::optional<Calibration> RunStore::run_calibration(RunId run) const {
+  return impl_->read([&]() -> std::optional<Calibration> {
+    static const std::string sql = calibration_select() + "WHERE run_id = ?1 AND source = 'run' ORDER BY id LIMIT 1";
+    StatementUse s(impl_->stmt(sql));
+    s->bind(1, run);
+    if (!s->step()) return std::nullopt;
+    return read_calibration(*s);
+  });
+}
+
+std::optional<Certificate> RunStore::run_certificate(RunId run) const {
+  return impl_->read([&]() -> std::optional<Certificate> {
+    static const std::string sql[2] = {
+        std::string(certificate_select(1)) + "WHERE run_id = ?1 AND source = 'run' ORDER BY id LIMIT 1",
+        std::string(certificate_select(2)) + "WHERE run_id = ?1 AND source = 'run' ORDER BY id LIMIT 1"};
+    StatementUse s(impl_->stmt(sql[impl_->schema_version >= 2 ? 1 : 0]));
+    s->bind(1, run);
+    if (!s->step()) return std::nullopt;
+    return read_certificate(*s);
   });
 }
 
@@ -1326,11 +1400,45 @@ std::vector<Event> RunStore::events(std::optional<RunId> run) const {
   });
 }
 
-std::string RunStore::samples_sha256(RunId run) const {
+std::string RunStore::samples_sha256(RunId run, std::optional<Phase> phase) const {
   return impl_->read([&]() -> std::string {
     if (!this->run(run))
       throw DbError(DbErrorKind::not_found, impl_->file() + ": run " + std::to_string(run) + " does not exist");
-    return sha256_hex(canonical_samples_text(positions(run)));
+    // The same rows, in the same order, as positions(run, phase) and canonical_samples_text(),
+    // serialized as they are stepped: no Position or Sample is built.
+    StatementUse s(impl_->stmt(
+        "SELECT p.id, p.phase, p.idx, p.truth_heading_deg, p.truth_pitch_deg, p.truth_roll_deg, s.sequence, "
+        "s.device_time_ms, s.host_monotonic_ns, s.mag_x_uT, s.mag_y_uT, s.mag_z_uT, s.accel_x_mps2, s.accel_y_mps2, "
+        "s.accel_z_mps2, s.temperature_degC, s.unit_heading_deg "
+        "FROM positions p JOIN samples s ON s.position_id = p.id "
+        "WHERE p.run_id = ?1 AND p.phase BETWEEN ?2 AND ?3 ORDER BY p.phase, p.idx, s.ordinal"));
+    s->bind(1, run);
+    s->bind(2, phase ? to_string(*phase) : "calibration");
+    s->bind(3, phase ? to_string(*phase) : "verification");
+    detail::CanonicalSamples canonical(phase);
+    PositionId current = 0;
+    std::uint32_t ordinal = 0;
+    detail::CanonicalSamples::Row row;
+    while (s->step()) {
+      const PositionId id = s->column_int(0);
+      if (id != current) {
+        current = id;
+        ordinal = 0;
+      }
+      row.phase = s->column_bytes(1) == "calibration" ? Phase::calibration : Phase::verification;
+      row.index = static_cast<std::int32_t>(s->column_int(2));
+      row.ordinal = ordinal++;
+      row.truth = {s->column_double(3), s->column_double(4), s->column_double(5)};
+      row.sequence = s->column_int(6);
+      row.device_time_ms = s->column_int(7);
+      row.host_monotonic_ns = s->column_int(8);
+      row.mag_raw_uT = {s->column_double(9), s->column_double(10), s->column_double(11)};
+      row.accel_raw_mps2 = {s->column_double(12), s->column_double(13), s->column_double(14)};
+      row.temperature_degC = s->column_double(15);
+      row.unit_heading_deg = s->column_optional_double(16);
+      canonical.add(row);
+    }
+    return canonical.sha256_hex();
   });
 }
 

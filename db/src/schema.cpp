@@ -159,15 +159,44 @@ CREATE TRIGGER certificates_no_delete BEFORE DELETE ON certificates
 )sql";
 }
 
+// Version 2: what signing a certificate needs, and one calibration and one certificate of its
+// own per run. The new columns are nullable: unsigned certificates and every row of a version-1
+// store have none. The one-per-run rules are triggers, not unique indexes, because a version-1
+// store may already hold a second 'run' row (nothing prevented its INSERT): such rows are kept
+// as they are (evidence is never rewritten), the earliest is the run's own, and only new rows
+// are refused.
+constexpr const char* kSchemaV2 = R"sql(
+ALTER TABLE certificates ADD COLUMN payload TEXT;
+ALTER TABLE certificates ADD COLUMN signature BLOB
+  CHECK (signature IS NULL OR (typeof(signature) = 'blob' AND length(signature) = 64));
+ALTER TABLE certificates ADD COLUMN key_fingerprint TEXT
+  CHECK (key_fingerprint IS NULL OR length(key_fingerprint) BETWEEN 1 AND 128);
+
+CREATE TRIGGER calibrations_one_per_run BEFORE INSERT ON calibrations
+  WHEN NEW.source = 'run' AND EXISTS (SELECT 1 FROM calibrations WHERE run_id = NEW.run_id AND source = 'run')
+  BEGIN SELECT RAISE(ABORT, 'a run has one calibration of its own'); END;
+CREATE TRIGGER certificates_one_per_run BEFORE INSERT ON certificates
+  WHEN NEW.source = 'run' AND EXISTS (SELECT 1 FROM certificates WHERE run_id = NEW.run_id AND source = 'run')
+  BEGIN SELECT RAISE(ABORT, 'a run has one certificate of its own'); END;
+CREATE TRIGGER certificates_rest_on_their_run BEFORE INSERT ON certificates
+  WHEN NOT EXISTS (SELECT 1 FROM calibrations WHERE id = NEW.calibration_id AND run_id = NEW.run_id
+                   AND (NEW.source = 'replay' OR source = 'run'))
+  BEGIN SELECT RAISE(ABORT, 'a certificate rests on a calibration of its run, a run certificate on the run calibration'); END;
+CREATE TRIGGER certificates_signed_whole BEFORE INSERT ON certificates
+  WHEN (NEW.signature IS NULL) <> (NEW.key_fingerprint IS NULL) OR (NEW.signature IS NOT NULL AND NEW.payload IS NULL)
+  BEGIN SELECT RAISE(ABORT, 'a signature goes with its payload and its key fingerprint'); END;
+)sql";
+
 }  // namespace
 
-void migrate(const Connection& connection, int from_version) {
+void migrate(const Connection& connection, int from_version, int to_version) {
   // migrations[i] takes the schema from version i to i + 1.
   const std::vector<std::function<void(const Connection&)>> migrations = {
       [](const Connection& c) { c.exec(schema_v1().c_str()); },
+      [](const Connection& c) { c.exec(kSchemaV2); },
   };
-  static_assert(kSchemaVersion == 1, "add the migration for the new schema version");
-  for (int v = from_version; v < kSchemaVersion; ++v) {
+  static_assert(kSchemaVersion == 2, "add the migration for the new schema version");
+  for (int v = from_version; v < to_version; ++v) {
     migrations.at(static_cast<std::size_t>(v))(connection);
     connection.exec(("PRAGMA user_version = " + std::to_string(v + 1)).c_str());
   }

@@ -4,6 +4,7 @@
 #include <string>
 #include <vector>
 
+#include "compass/db/run_store.hpp"
 #include "sqlite_handle.hpp"
 
 namespace compass::db::detail {
@@ -15,8 +16,9 @@ const std::vector<std::string>& calibration_coefficient_columns();
 /// Tables a store of the current version must hold (checked on open).
 const std::vector<std::string>& required_tables();
 
-/// Brings the schema from `from_version` to kSchemaVersion, each step in the caller's
-/// transaction; sets application_id and user_version.
-void migrate(const Connection& connection, int from_version);
+/// Brings the schema from `from_version` to `to_version` (kSchemaVersion; an older one only in
+/// tests that make stores of an earlier version), each step in the caller's transaction; sets
+/// application_id and user_version.
+void migrate(const Connection& connection, int from_version, int to_version = kSchemaVersion);
 
 }  // namespace compass::db::detail

@@ -173,6 +173,9 @@ void Statement::bind(int index, std::optional<std::int64_t> value) {
   if (value) bind(index, *value); else bind_null(index);
 }
 void Statement::bind_null(int index) { check_bind(sqlite3_bind_null(stmt_, index), db_, file_); }
+void Statement::bind_blob(int index, const void* data, std::size_t size) {
+  check_bind(sqlite3_bind_blob64(stmt_, index, size > 0 ? data : "", size, SQLITE_TRANSIENT), db_, file_);
+}
 
 bool Statement::step() {
   const int rc = sqlite3_step(stmt_);
@@ -208,6 +211,15 @@ std::optional<double> Statement::column_optional_double(int col) const {
 std::optional<std::int64_t> Statement::column_optional_int(int col) const {
   if (column_is_null(col)) return std::nullopt;
   return column_int(col);
+}
+std::optional<std::string> Statement::column_optional_text(int col) const {
+  if (column_is_null(col)) return std::nullopt;
+  return column_text(col);
+}
+std::string_view Statement::column_bytes(int col) const {
+  const void* p = sqlite3_column_blob(stmt_, col);
+  const int n = sqlite3_column_bytes(stmt_, col);
+  return p ? std::string_view(static_cast<const char*>(p), static_cast<std::size_t>(n)) : std::string_view();
 }
 
 }  // namespace compass::db::detail

@@ -69,6 +69,7 @@ class Statement {
   void bind(int index, std::optional<double> value);
   void bind(int index, std::optional<std::int64_t> value);
   void bind_null(int index);
+  void bind_blob(int index, const void* data, std::size_t size);
 
   /// Steps once: true if a row is available, false when done. Errors throw; the extended
   /// result code is kept in the exception.
@@ -83,6 +84,10 @@ class Statement {
   bool column_is_null(int col) const;
   std::optional<double> column_optional_double(int col) const;
   std::optional<std::int64_t> column_optional_int(int col) const;
+  std::optional<std::string> column_optional_text(int col) const;
+  /// The column's bytes, without conversion (a BLOB's bytes; NULL gives an empty view). Valid
+  /// until the next step or reset.
+  std::string_view column_bytes(int col) const;
 
  private:
   sqlite3_stmt* stmt_ = nullptr;

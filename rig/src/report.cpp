@@ -90,12 +90,11 @@ std::string matrix_html(const std::array<double, 9>& m) {
 std::string vector_html(const std::array<double, 3>& v) { return fmt::format("[{:.4f}, {:.4f}, {:.4f}]", v[0], v[1], v[2]); }
 
 /// The run's original certificate (source=run), else its latest one.
-std::optional<db::Certificate> certificate_of(const std::vector<db::Certificate>& certificates) {
-  std::optional<db::Certificate> out;
-  for (const auto& c : certificates)
-    if (c.source == db::Source::run) out = c;
-  if (!out && !certificates.empty()) out = certificates.back();
-  return out;
+std::optional<db::Certificate> certificate_of(const db::RunStore& store, db::RunId run) {
+  if (auto own = store.run_certificate(run)) return own;
+  const auto certificates = store.certificates(run);
+  if (!certificates.empty()) return certificates.back();
+  return std::nullopt;
 }
 
 std::string verdict_class(const std::optional<db::Certificate>& c) {
@@ -200,7 +199,7 @@ std::string unit_report_html(const db::RunStore& store, const std::string& seria
     if (!run) throw std::runtime_error(fmt::format("unit '{}' has no run in {}", serial, store_name));
   }
   const auto certificates = store.certificates(run->id);
-  const auto certificate = certificate_of(certificates);
+  const auto certificate = certificate_of(store, run->id);
   std::optional<db::Calibration> calibration;
   if (certificate) {
     calibration = store.calibration(certificate->calibration_id);
@@ -399,7 +398,7 @@ std::string line_view_html(const db::RunStore& store, const std::string& store_n
     std::optional<db::Calibration> cal;
     std::string evidence = "-";
     if (run) {
-      cert = certificate_of(store.certificates(run->id));
+      cert = certificate_of(store, run->id);
       if (cert) {
         cal = store.calibration(cert->calibration_id);
         const bool ok = cert->samples_sha256 == store.samples_sha256(run->id);

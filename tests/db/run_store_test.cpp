@@ -3,12 +3,14 @@
 #include <sqlite3.h>
 
 #include <cmath>
+#include <functional>
 #include <stdexcept>
 
 #include <gtest/gtest.h>
 
 #include "compass/db/run_store.hpp"
 #include "raw_sqlite.hpp"
+#include "schema.hpp"
 #include "test_support.hpp"
 
 namespace compass::db {
@@ -504,6 +506,353 @@ TEST(RunStoreSha256, DetectsASampleTamperedWithInTheFile) {
                  "UPDATE samples SET mag_y_uT = mag_y_uT + 0.001 WHERE ordinal = 6;");
   auto store = RunStore::open(file, RunStore::Mode::read_only);
   EXPECT_NE(store.samples_sha256(run), digest);
+}
+
+}  // namespace
+}  // namespace compass::db
+
+namespace compass::db {
+namespace {
+
+using test::begin_test_run;
+using test::expected_position;
+using test::TempDir;
+
+template <typename F>
+DbErrorKind kind_of(F&& f) {
+  try {
+    f();
+  } catch (const DbError& e) {
+    return e.kind();
+  }
+  ADD_FAILURE() << "no DbError thrown";
+  return DbErrorKind::sqlite;
+}
+
+Calibration test_calibration(RunId run, Source source) {
+  Calibration c;
+  c.run_id = run;
+  c.method = "reference";
+  c.mag_offset_uT = {1.5, -2.25, 3.0};
+  c.calibration_json = R"({"method":"reference"})";
+  c.source = source;
+  return c;
+}
+
+Certificate test_certificate(const RunStore& store, RunId run, CalibrationId cal, Source source) {
+  Certificate c;
+  c.run_id = run;
+  c.calibration_id = cal;
+  c.verdict = Verdict::pass;
+  c.limit_deg = 0.5;
+  c.peak_error_deg = 0.2;
+  c.rms_error_deg = 0.1;
+  c.samples_sha256 = store.samples_sha256(run);
+  c.source = source;
+  return c;
+}
+
+/// Every file of the store (main, -wal), as bytes.
+std::string store_bytes(const std::filesystem::path& file) {
+  return test::read_bytes(file) + "|" + test::read_bytes(file.string() + "-wal");
+}
+
+// ------------------------------------------------------------------ one per run
+
+TEST(RunStoreOnePerRun, ASecondRunCalibrationOrCertificateIsRefusedAndTheFileIsUnchanged) {
+  TempDir dir;
+  const auto file = dir / "one.db";
+  auto store = RunStore::open(file);
+  const RunId run = begin_test_run(store);
+  store.record_position(run, expected_position(Phase::calibration, 0, 4));
+  const CalibrationId cal = store.store_calibration(test_calibration(run, Source::run));
+  const CertificateId cert = store.store_certificate(test_certificate(store, run, cal, Source::run));
+
+  const std::string before = store_bytes(file);
+  try {
+    store.store_calibration(test_calibration(run, Source::run));
+    ADD_FAILURE() << "a second run calibration was stored";
+  } catch (const DbError& e) {
+    EXPECT_EQ(e.kind(), DbErrorKind::duplicate_record);
+    EXPECT_NE(std::string(e.what()).find("run " + std::to_string(run) + " already has its own calibration"),
+              std::string::npos)
+        << e.what();
+  }
+  EXPECT_EQ(kind_of([&] { store.store_certificate(test_certificate(store, run, cal, Source::run)); }),
+            DbErrorKind::duplicate_record);
+  EXPECT_EQ(store_bytes(file), before);
+  EXPECT_EQ(store.calibrations(run).size(), 1u);
+  EXPECT_EQ(store.certificates(run).size(), 1u);
+
+  // Replays stay separate rows, as many as there are replays.
+  for (int k = 0; k < 2; ++k) {
+    const CalibrationId again = store.store_calibration(test_calibration(run, Source::replay));
+    store.store_certificate(test_certificate(store, run, again, Source::replay));
+  }
+  EXPECT_EQ(store.calibrations(run).size(), 3u);
+  EXPECT_EQ(store.certificates(run).size(), 3u);
+  ASSERT_TRUE(store.run_calibration(run));
+  EXPECT_EQ(store.run_calibration(run)->id, cal);
+  ASSERT_TRUE(store.run_certificate(run));
+  EXPECT_EQ(store.run_certificate(run)->id, cert);
+  EXPECT_EQ(store.run_certificate(run)->source, Source::run);
+
+  // Another run has its own.
+  const RunId other = begin_test_run(store, "U-0002");
+  EXPECT_FALSE(store.run_calibration(other));
+  EXPECT_FALSE(store.run_certificate(other));
+  store.store_calibration(test_calibration(other, Source::run));
+  EXPECT_TRUE(store.run_calibration(other));
+}
+
+TEST(RunStoreOnePerRun, TheFileItselfRefusesASecondRunCertificateInsertedBehindTheStoresBack) {
+  TempDir dir;
+  const auto file = dir / "raw.db";
+  RunId run = 0;
+  CalibrationId cal = 0;
+  {
+    auto store = RunStore::open(file);
+    run = begin_test_run(store);
+    cal = store.store_calibration(test_calibration(run, Source::run));
+    store.store_certificate(test_certificate(store, run, cal, Source::run));
+  }
+  const std::string insert =
+      "INSERT INTO certificates (run_id, calibration_id, verdict, limit_deg, peak_error_deg, rms_error_deg, "
+      "mean_error_deg, samples_sha256, detail_json, source, created_utc_ms) VALUES (" +
+      std::to_string(run) + ", " + std::to_string(cal) + ", 'pass', 0.5, 0.1, 0.1, 0, '" + std::string(64, 'a') +
+      "', '{}', 'run', 1)";
+  const std::string calibration_insert =
+      "INSERT INTO calibrations SELECT NULL, run_id, method, fit_status, mag_m00, mag_m01, mag_m02, mag_m10, mag_m11, "
+      "mag_m12, mag_m20, mag_m21, mag_m22, mag_offset_x_uT, mag_offset_y_uT, mag_offset_z_uT, accel_m00, accel_m01, "
+      "accel_m02, accel_m10, accel_m11, accel_m12, accel_m20, accel_m21, accel_m22, accel_offset_x_mps2, "
+      "accel_offset_y_mps2, accel_offset_z_mps2, lambda, quality_json, calibration_json, source, created_utc_ms "
+      "FROM calibrations WHERE id = " + std::to_string(cal);
+  for (const std::string& sql : {insert, calibration_insert}) {
+    sqlite3* db = nullptr;
+    ASSERT_EQ(sqlite3_open(file.c_str(), &db), SQLITE_OK);
+    char* err = nullptr;
+    EXPECT_NE(sqlite3_exec(db, sql.c_str(), nullptr, nullptr, &err), SQLITE_OK) << sql;
+    EXPECT_NE(std::string(err ? err : "").find("a run has one"), std::string::npos) << (err ? err : "");
+    sqlite3_free(err);
+    sqlite3_close(db);
+  }
+  auto store = RunStore::open(file, RunStore::Mode::read_only);
+  EXPECT_EQ(store.certificates(run).size(), 1u);
+  EXPECT_EQ(store.calibrations(run).size(), 1u);
+}
+
+TEST(RunStoreOnePerRun, ARunCertificateRestsOnTheRunsOwnCalibration) {
+  auto store = RunStore::open_memory();
+  const RunId run = begin_test_run(store);
+  const CalibrationId replayed = store.store_calibration(test_calibration(run, Source::replay));
+  EXPECT_EQ(kind_of([&] { store.store_certificate(test_certificate(store, run, replayed, Source::run)); }),
+            DbErrorKind::invalid_argument);
+  store.store_certificate(test_certificate(store, run, replayed, Source::replay));  // a replay may
+  EXPECT_FALSE(store.run_certificate(run));
+}
+
+// ------------------------------------------------------------------ signatures
+
+TEST(RunStoreSignature, PayloadSignatureAndFingerprintRoundTripExactly) {
+  auto store = RunStore::open_memory();
+  const RunId run = begin_test_run(store);
+  const CalibrationId cal = store.store_calibration(test_calibration(run, Source::run));
+  Certificate c = test_certificate(store, run, cal, Source::run);
+  c.payload = std::string("{\"unit\":\"S\xc3\xa9rie 7\",\n\"peak\":0.2}") + std::string(1, '\0') + "tail";
+  c.signature = std::string(64, '\0');
+  for (std::size_t k = 0; k < 64; ++k) (*c.signature)[k] = static_cast<char>(k * 37 % 256);
+  c.key_fingerprint = std::string(64, 'f');
+  const CertificateId id = store.store_certificate(c);
+  const auto back = store.run_certificate(run);
+  ASSERT_TRUE(back);
+  EXPECT_EQ(back->id, id);
+  EXPECT_EQ(back->payload, c.payload);
+  EXPECT_EQ(back->signature, c.signature);
+  EXPECT_EQ(back->key_fingerprint, c.key_fingerprint);
+
+  // An unsigned certificate has none of them.
+  const CalibrationId again = store.store_calibration(test_calibration(run, Source::replay));
+  store.store_certificate(test_certificate(store, run, again, Source::replay));
+  const auto all = store.certificates(run);
+  ASSERT_EQ(all.size(), 2u);
+  EXPECT_FALSE(all[1].payload);
+  EXPECT_FALSE(all[1].signature);
+  EXPECT_FALSE(all[1].key_fingerprint);
+}
+
+TEST(RunStoreSignature, AnIncompleteOrMalformedSignatureIsRefused) {
+  auto store = RunStore::open_memory();
+  const RunId run = begin_test_run(store);
+  const CalibrationId cal = store.store_calibration(test_calibration(run, Source::replay));
+  const Certificate base = test_certificate(store, run, cal, Source::replay);
+  using Mutation = std::function<void(Certificate&)>;
+  const std::vector<std::pair<const char*, Mutation>> bad = {
+      {"signature without fingerprint", [](Certificate& c) { c.payload = "p"; c.signature = std::string(64, 'x'); }},
+      {"signature without payload", [](Certificate& c) { c.signature = std::string(64, 'x'); c.key_fingerprint = "k"; }},
+      {"fingerprint without signature", [](Certificate& c) { c.payload = "p"; c.key_fingerprint = "k"; }},
+      {"63-byte signature",
+       [](Certificate& c) { c.payload = "p"; c.signature = std::string(63, 'x'); c.key_fingerprint = "k"; }},
+      {"fingerprint with a space",
+       [](Certificate& c) { c.payload = "p"; c.signature = std::string(64, 'x'); c.key_fingerprint = "a b"; }},
+      {"empty fingerprint",
+       [](Certificate& c) { c.payload = "p"; c.signature = std::string(64, 'x'); c.key_fingerprint = ""; }},
+  };
+  for (const auto& [name, mutate] : bad) {
+    Certificate c = base;
+    mutate(c);
+    EXPECT_EQ(kind_of([&] { store.store_certificate(c); }), DbErrorKind::invalid_argument) << name;
+  }
+  EXPECT_TRUE(store.certificates(run).empty());
+  Certificate payload_only = base;  // an unsigned certificate may still record its payload
+  payload_only.payload = "{}";
+  store.store_certificate(payload_only);
+  EXPECT_EQ(store.certificates(run).size(), 1u);
+}
+
+// ------------------------------------------------------------------ migration 1 -> 2
+
+/// A version-1 store, made by the version-1 migration itself, holding run 1 with its own
+/// calibration and certificate and run 2 with two 'run' certificates (a second INSERT nothing
+/// prevented in version 1) and a replay.
+void make_version_1_store(const std::filesystem::path& file) {
+  {
+    detail::Connection c(file.string(), SQLITE_OPEN_READWRITE | SQLITE_OPEN_CREATE);
+    c.exec("PRAGMA journal_mode = WAL");
+    c.exec("BEGIN");
+    detail::migrate(c, 0, 1);
+    c.exec("COMMIT");
+  }
+  std::string coefficients, values;
+  for (const auto& col : detail::calibration_coefficient_columns()) {
+    coefficients += ", " + col;
+    values += col.find("_m00") != std::string::npos || col.find("_m11") != std::string::npos ||
+                      col.find("_m22") != std::string::npos
+                  ? ", 1"
+                  : ", 0";
+  }
+  const std::string hash(64, 'c');
+  std::string sql =
+      "INSERT INTO stations (station_id, created_utc_ms) VALUES ('st1', 1);"
+      "INSERT INTO units (serial, first_seen_utc_ms, last_seen_utc_ms) VALUES ('OLD-1', 1, 1), ('OLD-2', 1, 1);"
+      "INSERT INTO runs (unit_id, station_id, state, started_utc_ms, software_version, git_revision, config_text, "
+      "config_sha256, north_offset_deg, max_heading_error_deg) VALUES "
+      "(1, 1, 'completed', 1, '0.1', 'r', '', '', 0, 0.5), (2, 1, 'completed', 1, '0.1', 'r', '', '', 0, 0.5);";
+  for (int run : {1, 2})
+    sql += "INSERT INTO calibrations (run_id, method, fit_status" + coefficients +
+           ", quality_json, calibration_json, source, created_utc_ms) VALUES (" + std::to_string(run) +
+           ", 'cia', 'ok'" + values + ", '{}', '{}', 'run', 1);";
+  sql += "INSERT INTO calibrations (run_id, method, fit_status" + coefficients +
+         ", quality_json, calibration_json, source, created_utc_ms) VALUES (2, 'cia', 'ok'" + values +
+         ", '{}', '{}', 'replay', 2);";
+  const auto cert = [&](int run, int cal, const char* verdict, const char* source, int t) {
+    return "INSERT INTO certificates (run_id, calibration_id, verdict, limit_deg, peak_error_deg, rms_error_deg, "
+           "mean_error_deg, samples_sha256, detail_json, source, created_utc_ms) VALUES (" +
+           std::to_string(run) + ", " + std::to_string(cal) + ", '" + verdict + "', 0.5, 0.3, 0.1, 0, '" + hash +
+           "', '{}', '" + source + "', " + std::to_string(t) + ");";
+  };
+  sql += cert(1, 1, "pass", "run", 1) + cert(2, 2, "fail", "run", 1) + cert(2, 2, "pass", "run", 2) +
+         cert(2, 3, "fail", "replay", 3);
+  test::raw_exec(file, sql);
+}
+
+TEST(RunStoreMigration, AVersion1StoreMigratesKeepingEveryRowAndTheEarliestRunCertificateIsTheRuns) {
+  TempDir dir;
+  const auto file = dir / "v1.db";
+  make_version_1_store(file);
+  ASSERT_EQ(raw_int(file, "PRAGMA user_version"), 1);
+
+  {  // read-only: not migrated, still readable
+    auto store = RunStore::open(file, RunStore::Mode::read_only);
+    EXPECT_EQ(store.schema_version(), 1);
+    ASSERT_EQ(store.certificates(2).size(), 3u);
+    EXPECT_FALSE(store.certificates(2)[0].signature);
+    ASSERT_TRUE(store.run_certificate(2));
+    EXPECT_EQ(store.run_certificate(2)->id, 2);
+    EXPECT_EQ(store.run_certificate(2)->verdict, Verdict::fail);
+  }
+  EXPECT_EQ(raw_int(file, "PRAGMA user_version"), 1);
+
+  auto store = RunStore::open(file);
+  EXPECT_EQ(store.schema_version(), 2);
+  EXPECT_EQ(raw_int(file, "PRAGMA user_version"), 2);
+  EXPECT_EQ(store.integrity_check(), "ok");
+  EXPECT_EQ(raw_int(file, "SELECT count(*) FROM certificates"), 4);
+  EXPECT_EQ(raw_int(file, "SELECT count(*) FROM calibrations"), 3);
+  // The earlier of the two 'run' certificates of run 2 is the run's own (the FAIL); the later
+  // PASS stays in the store as a duplicate for verify to report.
+  const auto own = store.run_certificate(2);
+  ASSERT_TRUE(own);
+  EXPECT_EQ(own->id, 2);
+  EXPECT_EQ(own->verdict, Verdict::fail);
+  EXPECT_FALSE(own->payload);
+  EXPECT_EQ(store.run_calibration(2)->id, 2);
+  const auto all = store.certificates(2);
+  ASSERT_EQ(all.size(), 3u);
+  EXPECT_EQ(all[1].source, Source::run);
+  // From now on neither run takes another certificate of its own.
+  for (RunId run : {1, 2})
+    EXPECT_EQ(kind_of([&] { store.store_certificate(test_certificate(store, run, run, Source::run)); }),
+              DbErrorKind::duplicate_record);
+  EXPECT_EQ(kind_of([&] { store.store_calibration(test_calibration(1, Source::run)); }),
+            DbErrorKind::duplicate_record);
+}
+
+// ------------------------------------------------------------------ hashing by phase
+
+TEST(RunStoreSha256, EachPhaseHasItsOwnDigestAndTheStoreStreamsTheSameBytes) {
+  TempDir dir;
+  const auto file = dir / "phases.db";
+  auto store = RunStore::open(file);
+  const RunId run = begin_test_run(store);
+  std::vector<Position> written;
+  for (int i = 0; i < 4; ++i) written.push_back(expected_position(Phase::calibration, i, 7));
+  for (int i = 0; i < 3; ++i) written.push_back(expected_position(Phase::verification, i, 5));
+  written[2].samples[1].mag_raw_uT[0] = -0.0;
+  written[5].samples.clear();  // a position without samples adds nothing
+  for (const auto& p : written) store.record_position(run, p);
+
+  const std::string all = store.samples_sha256(run);
+  const std::string cal = store.samples_sha256(run, Phase::calibration);
+  const std::string ver = store.samples_sha256(run, Phase::verification);
+  EXPECT_EQ(all, RunStore::sha256_hex(RunStore::canonical_samples_text(written)));
+  EXPECT_EQ(cal, RunStore::sha256_hex(RunStore::canonical_samples_text(written, Phase::calibration)));
+  EXPECT_EQ(ver, RunStore::sha256_hex(RunStore::canonical_samples_text(written, Phase::verification)));
+  EXPECT_NE(all, cal);
+  EXPECT_NE(all, ver);
+  EXPECT_NE(cal, ver);
+  const std::string cal_text = RunStore::canonical_samples_text(written, Phase::calibration);
+  EXPECT_EQ(cal_text.rfind("compass-rig calibration samples v1\n", 0), 0u);
+  EXPECT_EQ(cal_text.size(), 35u + 28u * 122u);
+  EXPECT_EQ(RunStore::canonical_samples_text(written, Phase::verification).rfind("compass-rig verification samples v1\n", 0),
+            0u);
+  // A run with no verification positions yet: the verification digest is that of the domain line.
+  const RunId fresh = begin_test_run(store, "U-0002");
+  store.record_position(fresh, expected_position(Phase::calibration, 0, 3));
+  EXPECT_EQ(store.samples_sha256(fresh, Phase::verification),
+            RunStore::sha256_hex("compass-rig verification samples v1\n"));
+  EXPECT_EQ(kind_of([&] { store.samples_sha256(fresh + 100); }), DbErrorKind::not_found);
+}
+
+TEST(RunStoreSha256, TheStreamedDigestFollowsWhatTheFileHoldsAfterTampering) {
+  TempDir dir;
+  const auto file = dir / "tampered.db";
+  RunId run = 0;
+  {
+    auto store = RunStore::open(file);
+    run = begin_test_run(store);
+    for (int i = 0; i < 3; ++i) store.record_position(run, expected_position(Phase::calibration, i, 6));
+    store.record_position(run, expected_position(Phase::verification, 0, 6));
+  }
+  // A sample removed from the middle of a position, one moved to a new ordinal, a heading nulled.
+  raw_exec(file, "DROP TRIGGER samples_no_delete; DROP TRIGGER samples_no_update; "
+                 "DELETE FROM samples WHERE position_id = 2 AND ordinal = 2; "
+                 "UPDATE samples SET ordinal = 99 WHERE position_id = 1 AND ordinal = 0; "
+                 "UPDATE samples SET unit_heading_deg = NULL WHERE position_id = 4;");
+  auto store = RunStore::open(file, RunStore::Mode::read_only);
+  const auto positions = store.positions(run);
+  for (const std::optional<Phase> phase : {std::optional<Phase>(), std::optional(Phase::calibration),
+                                          std::optional(Phase::verification)})
+    EXPECT_EQ(store.samples_sha256(run, phase), RunStore::sha256_hex(RunStore::canonical_samples_text(positions, phase)));
 }
 
 }  // namespace

@@ -78,20 +78,21 @@ struct Issued {
 
 Issued issued_of(const db::RunStore& store, const db::Run& run) {
   Issued out;
-  const auto certs = store.certificates(run.id);
-  for (const auto& c : certs)
-    if (c.source == db::Source::run) out.certificate = c;
-  if (!out.certificate && !certs.empty()) out.certificate = certs.back();
+  out.certificate = store.run_certificate(run.id);
+  if (const auto certs = out.certificate ? std::vector<db::Certificate>{} : store.certificates(run.id); !certs.empty())
+    out.certificate = certs.back();
   if (out.certificate) {
     out.calibration = store.calibration(out.certificate->calibration_id).value();
+    return out;
+  }
+  if (auto own = store.run_calibration(run.id)) {
+    out.calibration = *own;
     return out;
   }
   const auto cals = store.calibrations(run.id);
   if (cals.empty())
     throw UsageError(fmt::format("run {} of unit '{}' has no calibration yet", run.id, run.unit_serial));
   out.calibration = cals.back();
-  for (const auto& c : cals)
-    if (c.source == db::Source::run) out.calibration = c;
   return out;
 }
 

@@ -71,10 +71,7 @@ RunSettings settings_of(const db::Run& run) {
 
 /// The run's original certificate (source=run), if any.
 std::optional<db::Certificate> original_certificate(const db::RunStore& store, db::RunId run) {
-  std::optional<db::Certificate> out;
-  for (const auto& c : store.certificates(run))
-    if (c.source == db::Source::run) out = c;
-  return out;
+  return store.run_certificate(run);
 }
 
 struct Tally {

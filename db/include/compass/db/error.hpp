@@ -23,6 +23,7 @@ enum class DbErrorKind {
   read_only,            ///< a write was attempted on a store opened read-only
   not_found,            ///< a run, unit, station, calibration the call refers to does not exist
   duplicate_position,   ///< (run, phase, index) already recorded: a position is never stored twice
+  duplicate_record,     ///< a run's own (source run) calibration or certificate exists already
   invalid_state,        ///< e.g. recording into a run that is no longer running
   invalid_argument,     ///< a record that cannot be stored (NaN in a field that must be finite, ...)
 };

@@ -48,7 +48,7 @@ using CertificateId = std::int64_t;
 using EventId = std::int64_t;
 
 /// Current schema version (PRAGMA user_version) this build writes; older stores are migrated.
-inline constexpr int kSchemaVersion = 1;
+inline constexpr int kSchemaVersion = 2;
 /// PRAGMA application_id of a compass-rig run store ("CMPS").
 inline constexpr std::int32_t kApplicationId = 0x434D5053;
 
@@ -179,7 +179,12 @@ struct Calibration {
   std::int64_t created_utc_ms = 0;  ///< 0: now
 };
 
+/// Length of an Ed25519 signature (RFC 8032).
+inline constexpr std::size_t kEd25519SignatureBytes = 64;
+
 /// A unit's verdict on its verification positions, and the hash of the raw data it rests on.
+/// A run has at most one certificate of its own (source run), resting on the run's own
+/// calibration; replays add rows with source replay.
 struct Certificate {
   CertificateId id = 0;  ///< filled in by the store
   RunId run_id = 0;
@@ -193,6 +198,15 @@ struct Certificate {
   std::string detail_json = "{}";
   Source source = Source::run;
   std::int64_t created_utc_ms = 0;  ///< 0: now
+  /// The exact canonical bytes the signature covers, kept verbatim (none: not recorded).
+  std::optional<std::string> payload;
+  /// Ed25519 signature over `payload` by the station's key, its 64 raw bytes (none: unsigned).
+  /// The store writes only 64-byte signatures, each with `payload` and `key_fingerprint`; it
+  /// reads back whatever the file holds (a tampered row may hold another length).
+  std::optional<std::string> signature;
+  /// Which station key signed: e.g. the lower-case hex SHA-256 of its raw public key; 1 to 128
+  /// printable ASCII characters, no spaces.
+  std::optional<std::string> key_fingerprint;
 };
 
 struct Event {
@@ -263,7 +277,13 @@ class RunStore {
   /// run is not `running`. Returns the position id.
   PositionId record_position(RunId run, const Position& position);
   EventId record_event(const Event& event);
+  /// DbError(duplicate_record) for a second source-run calibration of a run (a replay is
+  /// stored with source replay), DbError(not_found) for an unknown run.
   CalibrationId store_calibration(const Calibration& calibration);
+  /// DbError(duplicate_record) for a second source-run certificate of a run;
+  /// DbError(invalid_argument) unless it rests on a calibration of its run (a source-run
+  /// certificate on the run's own calibration), its hash is 64 lower-case hex digits and a
+  /// signature comes with its payload and key fingerprint.
   CertificateId store_certificate(const Certificate& certificate);
   /// running -> any; interrupted -> running (resume) or a final state; final states never
   /// change (DbError invalid_state). A final state sets ended_utc_ms.
@@ -292,14 +312,23 @@ class RunStore {
   std::vector<Calibration> calibrations(RunId run) const;  ///< oldest first
   std::optional<Calibration> calibration(CalibrationId id) const;
   std::vector<Certificate> certificates(RunId run) const;  ///< oldest first
+  /// The run's own calibration and certificate (source run), if it has one. A store of schema
+  /// version 1 may hold more than one (nothing prevented a second INSERT then): the earliest is
+  /// the run's own, the others are duplicates (certificates() lists them).
+  std::optional<Calibration> run_calibration(RunId run) const;
+  std::optional<Certificate> run_certificate(RunId run) const;
   std::vector<Event> events(std::optional<RunId> run = std::nullopt) const;  ///< oldest first
 
   /// SHA-256 (lower-case hex) of the run's raw samples in the canonical serialization of
-  /// docs/database.md: every position of both phases in (phase, index) order, every sample in
-  /// received order, one fixed-layout little-endian binary record each.
-  std::string samples_sha256(RunId run) const;
-  /// The canonical serialization itself (what samples_sha256 hashes).
-  static std::string canonical_samples_text(const std::vector<Position>& positions);
+  /// docs/database.md: every position of both phases (or of `phase` alone) in (phase, index)
+  /// order, every sample in received order, one fixed-layout little-endian binary record each,
+  /// after a domain line naming what is covered. Certificate::samples_sha256 is that of both
+  /// phases. Streamed from the store (no copy of the samples is built).
+  std::string samples_sha256(RunId run, std::optional<Phase> phase = std::nullopt) const;
+  /// The canonical serialization itself (what samples_sha256 hashes), of `positions` or of
+  /// those of `phase` among them.
+  static std::string canonical_samples_text(const std::vector<Position>& positions,
+                                            std::optional<Phase> phase = std::nullopt);
   static std::string sha256_hex(std::string_view bytes);
 
   /// PRAGMA integrity_check; returns "ok" or the first problems reported.
