@@ -46,3 +46,7 @@ target_link_libraries(compass_rig
 
 add_executable(compass-rig app/main.cpp)
 target_link_libraries(compass-rig PRIVATE compass::rig compass_warnings)
+
+if(COMPASS_BUILD_BENCHMARKS AND TARGET compass_db_generated_store)
+  add_subdirectory(bench)
+endif()

@@ -1,7 +1,7 @@
-// Run store benchmark: durable sample inserts on a file database, and replay throughput over a
+// Run store benchmark: durable sample inserts on a file database, and reading and hashing a
 // generated store of many units.
 //
-//   db_benchmark [--dir DIR] [--units N] [--samples-per-position K] [--insert-samples N] [--keep]
+//   db_benchmark [--dir DIR] [--units N] [--samples-per-position K] [--insert-samples N] [--keep] [--reuse]
 //
 // 1. Durable inserts (WAL, synchronous=FULL), N samples for each position size (10 to 100):
 //    a. one transaction per position, the caller waiting for each (RunStore::record_position):
@@ -11,19 +11,21 @@
 //       position is still all-or-nothing and acknowledged only once its commit is on disk.
 //    Prints samples/s, commits/s, positions per commit and acknowledgement latency; every
 //    figure is checked against the samples really on file.
-// 2. Replay: generates N units (default 10,000), each a completed run with the paper46
-//    calibration sweep and the level36+tilt30 verification sweep, K samples per position, raw
-//    readings from calib's forward sensor model with a random error model per unit, and the
-//    run's own calibration and certificate; then times `compass-rig replay --db FILE` (read
-//    samples + calibrate + certify + write, every unit) and prints units/s.
+// 2. Generates N units (default 10,000; generated_store.hpp: paper46 + level36+tilt30, K
+//    samples per position, readings from calib's forward model, each run with its own
+//    calibration and certificate), then times what a verification of every certificate
+//    costs on the store's side: the samples hash of each run, streamed (RunStore::
+//    samples_sha256) and through positions() + canonical_samples_text() for comparison, each
+//    run's certificate read and compared, and SQLite's integrity_check over the file. Prints
+//    samples/s, MB/s of canonical bytes and certificates/s. (`compass-rig replay` over the same
+//    store is timed by rig/bench/replay_benchmark, which can reuse it: --keep here, --reuse
+//    there.)
 #include <algorithm>
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
 #include <filesystem>
-#include <iostream>
 #include <random>
-#include <sstream>
 #include <stdexcept>
 #include <string>
 #include <thread>
@@ -32,13 +34,10 @@
 #include <fcntl.h>
 #include <unistd.h>
 
-#include "compass/calib/calibration.hpp"
-#include "compass/calib/certify.hpp"
-#include "compass/calib/schedule.hpp"
 #include "compass/calib/sensor_model.hpp"
 #include "compass/db/record_writer.hpp"
 #include "compass/db/run_store.hpp"
-#include "compass/rig/cli.hpp"
+#include "generated_store.hpp"
 
 namespace {
 
@@ -50,32 +49,7 @@ double seconds_since(Clock::time_point t0) {
   return std::chrono::duration<double>(Clock::now() - t0).count();
 }
 
-db::Position make_position(db::Phase phase, int index, const calib::Attitude& truth, int samples,
-                           const calib::SensorErrorModel& model, const calib::SiteField& site,
-                           std::mt19937_64& rng, std::int64_t& sequence) {
-  db::Position p;
-  p.phase = phase;
-  p.index = index;
-  p.commanded_heading_deg = truth.heading_deg;
-  p.commanded_pitch_deg = truth.pitch_deg;
-  p.commanded_roll_deg = truth.roll_deg;
-  p.truth_heading_deg = truth.heading_deg;
-  p.truth_pitch_deg = truth.pitch_deg;
-  p.truth_roll_deg = truth.roll_deg;
-  p.settle_time_ms = 400.0;
-  for (int k = 0; k < samples; ++k) {
-    const auto r = calib::simulate_reading(model, site, truth, &rng);
-    db::Sample s;
-    s.sequence = sequence++;
-    s.device_time_ms = sequence * 20;
-    s.host_monotonic_ns = sequence * 20'000'000;
-    s.mag_raw_uT = {r.mag_uT.x(), r.mag_uT.y(), r.mag_uT.z()};
-    s.accel_raw_mps2 = {r.accel_mps2.x(), r.accel_mps2.y(), r.accel_mps2.z()};
-    s.temperature_degC = 25.0;
-    p.samples.push_back(s);
-  }
-  return p;
-}
+using db::bench::make_position;
 
 /// A store with one running run of one unit, fresh at `file`.
 db::RunStore fresh_store(const fs::path& file, db::RunId& run, int runs = 1, std::vector<db::RunId>* all = nullptr) {
@@ -218,97 +192,57 @@ double fsync_latency_ms(const fs::path& dir) {
   return ms;
 }
 
-void generate(const fs::path& file, int units, int samples_per_position) {
-  fs::remove(file);
-  fs::remove(file.string() + "-wal");
-  fs::remove(file.string() + "-shm");
-  auto store = db::RunStore::open(file);
-  store.upsert_station({"bench", "generated"});
-  const auto cal_schedule = calib::paper46_schedule();
-  const auto ver_schedule = calib::level36_tilt30_schedule();
-  calib::SiteField site;
-  calib::ErrorModelBounds bounds;
-  bounds.mag_noise_sigma_rel = 0.001;
-  bounds.accel_noise_sigma_mps2 = 0.005;
-  std::mt19937_64 rng(20261213);
-  const auto t0 = Clock::now();
-  constexpr int kUnitsPerTransaction = 100;
-  for (int u0 = 0; u0 < units; u0 += kUnitsPerTransaction) {
-    db::Transaction tx(store);
-    for (int u = u0; u < std::min(units, u0 + kUnitsPerTransaction); ++u) {
-      char serial[32];
-      std::snprintf(serial, sizeof serial, "GEN-%05d", u);
-      store.upsert_unit({serial, "sim", "1.0"});
-      db::NewRun nr;
-      nr.unit_serial = serial;
-      nr.station_id = "bench";
-      nr.software_version = "bench";
-      nr.config_text = "[calibration]\nmethod = \"automatic\"\n";
-      nr.method = "automatic";
-      nr.max_heading_error_deg = 0.5;
-      const db::RunId run = store.begin_run(nr);
-      const auto model = calib::random_error_model(rng, bounds);
-      std::int64_t seq = 0;
-      std::vector<db::Position> positions;
-      for (std::size_t i = 0; i < cal_schedule.size(); ++i)
-        positions.push_back(make_position(db::Phase::calibration, static_cast<int>(i), cal_schedule[i],
-                                          samples_per_position, model, site, rng, seq));
-      for (std::size_t i = 0; i < ver_schedule.size(); ++i)
-        positions.push_back(make_position(db::Phase::verification, static_cast<int>(i), ver_schedule[i],
-                                          samples_per_position, model, site, rng, seq));
-      for (const auto& p : positions) store.record_position(run, p);
-      // The run's own calibration and certificate, as the station would have stored them.
-      std::vector<calib::Sample> cal_samples, ver_samples;
-      for (const auto& p : positions)
-        for (const auto& s : p.samples) {
-          calib::Sample c;
-          c.mag_raw_uT = {s.mag_raw_uT[0], s.mag_raw_uT[1], s.mag_raw_uT[2]};
-          c.accel_raw_mps2 = {s.accel_raw_mps2[0], s.accel_raw_mps2[1], s.accel_raw_mps2[2]};
-          c.truth = calib::Attitude{p.truth_heading_deg, p.truth_pitch_deg, p.truth_roll_deg};
-          c.position_index = p.index;
-          (p.phase == db::Phase::calibration ? cal_samples : ver_samples).push_back(c);
-        }
-      const auto outcome = calib::calibrate(cal_samples, calib::Method::automatic);
-      if (outcome.status == calib::FitStatus::ok) {
-        const auto& cal = outcome.calibration;
-        db::Calibration d;
-        d.run_id = run;
-        d.method = calib::to_string(cal.method);
-        for (int r = 0; r < 3; ++r)
-          for (int k = 0; k < 3; ++k) {
-            d.mag_matrix[static_cast<std::size_t>(3 * r + k)] = cal.mag.matrix(r, k);
-            d.accel_matrix[static_cast<std::size_t>(3 * r + k)] = cal.accel.matrix(r, k);
-          }
-        for (int r = 0; r < 3; ++r) {
-          d.mag_offset_uT[static_cast<std::size_t>(r)] = cal.mag.offset_uT(r);
-          d.accel_offset_mps2[static_cast<std::size_t>(r)] = cal.accel.offset_mps2(r);
-        }
-        d.calibration_json = "{}";
-        d.id = store.store_calibration(d);
-        const auto cert = calib::certify(cal, ver_samples, 0.0, 0.5);
-        db::Certificate c;
-        c.run_id = run;
-        c.calibration_id = d.id;
-        c.verdict = cert.pass ? db::Verdict::pass : db::Verdict::fail;
-        c.limit_deg = 0.5;
-        c.peak_error_deg = cert.errors.peak_abs_deg;
-        c.rms_error_deg = cert.errors.rms_deg;
-        c.mean_error_deg = cert.errors.mean_deg;
-        c.samples_sha256 = db::RunStore::sha256_hex(db::RunStore::canonical_samples_text(positions));
-        store.store_certificate(c);
-      }
-      store.set_run_state(run, db::RunState::completed);
+/// What verifying every certificate of the store costs on the store's side.
+void bench_hashing(const fs::path& file) {
+  const auto store = db::RunStore::open_read_only(file);
+  const auto runs = store.runs();
+  std::size_t samples = 0;
+  for (const auto& r : runs) samples += store.sample_count(r.id);
+  const double canonical_mb = static_cast<double>(samples) * 122.0 / 1e6;
+  std::printf("samples hashing over %zu runs, %zu samples (%.0f MB of canonical records; best of 3):\n", runs.size(), samples,
+              canonical_mb);
+
+  // Best of three interleaved rounds: the machine is shared, and the figure is what the code costs.
+  std::vector<std::string> streamed(runs.size());
+  double best_streamed = 1e300, best_positions = 1e300;
+  std::size_t differ = 0;
+  for (int round = 0; round < 3; ++round) {
+    auto t0 = Clock::now();
+    for (std::size_t k = 0; k < runs.size(); ++k) streamed[k] = store.samples_sha256(runs[k].id);
+    best_streamed = std::min(best_streamed, seconds_since(t0));
+    t0 = Clock::now();
+    differ = 0;
+    for (std::size_t k = 0; k < runs.size(); ++k)
+      differ += db::RunStore::sha256_hex(db::RunStore::canonical_samples_text(store.positions(runs[k].id))) != streamed[k];
+    best_positions = std::min(best_positions, seconds_since(t0));
+  }
+  std::printf("  streamed (samples_sha256):              %6.2f s  %10.0f samples/s  %6.0f MB/s  %7.0f runs/s\n",
+              best_streamed, static_cast<double>(samples) / best_streamed, canonical_mb / best_streamed,
+              static_cast<double>(runs.size()) / best_streamed);
+  std::printf("  positions() + canonical_samples_text(): %6.2f s  %10.0f samples/s  %6.0f MB/s  (%zu digests differ)\n",
+              best_positions, static_cast<double>(samples) / best_positions, canonical_mb / best_positions, differ);
+  if (differ != 0) throw std::runtime_error("the streamed digests differ from the canonical text's");
+
+  auto t0 = Clock::now();
+  std::size_t certificates = 0, ok = 0;
+  for (const auto& r : runs) {
+    const auto own = store.run_certificate(r.id);
+    const auto all = store.certificates(r.id);
+    if (all.empty()) continue;
+    const std::string now = store.samples_sha256(r.id);
+    for (const auto& c : all) {
+      ++certificates;
+      ok += c.samples_sha256 == now && own && own->samples_sha256 == now;
     }
-    tx.commit();
-    if ((u0 / kUnitsPerTransaction) % 10 == 9)
-      std::fprintf(stderr, "  generated %d units (%.0f s)\n", u0 + kUnitsPerTransaction, seconds_since(t0));
   }
   const double s = seconds_since(t0);
-  const std::size_t samples = static_cast<std::size_t>(units) * (cal_schedule.size() + ver_schedule.size()) *
-                              static_cast<std::size_t>(samples_per_position);
-  std::printf("generated %d units, %zu samples (%zu positions x %d samples per unit) in %.1f s; file %.0f MB\n",
-              units, samples, cal_schedule.size() + ver_schedule.size(), samples_per_position, s,
-              static_cast<double>(fs::file_size(file)) / 1e6);
+  std::printf("  every certificate against its samples:  %6.2f s  for %zu certificates (%.0f/s), %zu match\n", s,
+              certificates, static_cast<double>(certificates) / s, ok);
+
+  t0 = Clock::now();
+  const std::string integrity = store.integrity_check();
+  std::printf("  integrity_check of the file (%.0f MB): %6.2f s, %s\n",
+              static_cast<double>(fs::file_size(file)) / 1e6, seconds_since(t0), integrity.c_str());
 }
 
 }  // namespace
@@ -350,15 +284,8 @@ int main(int argc, char** argv) {
     if (insert_samples > 0) bench_inserts(dir, insert_samples);
     if (units > 0) {
       const fs::path file = dir / "replay.db";
-      if (!(reuse && fs::exists(file))) generate(file, units, samples_per_position);
-      std::string db = file.string();
-      std::vector<std::string> args = {"compass-rig", "replay", "--db", db};
-      std::vector<char*> cargs;
-      for (auto& s : args) cargs.push_back(s.data());
-      const auto t0 = Clock::now();
-      const int rc = compass::rig::run_cli(static_cast<int>(cargs.size()), cargs.data());
-      const double s = seconds_since(t0);
-      std::printf("replay of %d units: %.2f s, %.0f units/s (exit %d)\n", units, s, units / s, rc);
+      if (!(reuse && fs::exists(file))) db::bench::generate_store(file, units, samples_per_position);
+      bench_hashing(file);
     }
     if (!keep) fs::remove_all(dir);
   } catch (const std::exception& e) {

@@ -1,0 +1,69 @@
+// Replay benchmark: `compass-rig replay` over a generated store of many units.
+//
+//   replay_benchmark [--dir DIR] [--units N] [--samples-per-position K] [--keep] [--reuse]
+//
+// Generates N units (default 10,000; db/bench/generated_store.hpp: paper46 calibration and
+// level36+tilt30 verification sweeps, K = 10 samples per position, readings from calib's
+// forward model with a random error model per unit, each run with its own calibration and
+// certificate) into DIR/replay.db, or with --reuse takes the one already there (db_benchmark
+// --keep leaves it), then times `compass-rig replay --db DIR/replay.db` (read samples +
+// calibrate + certify + store + compare, every unit) through run_cli() and prints units/s.
+#include <chrono>
+#include <cstdio>
+#include <cstdlib>
+#include <filesystem>
+#include <string>
+#include <vector>
+
+#include <unistd.h>
+
+#include "compass/rig/cli.hpp"
+#include "generated_store.hpp"
+
+int main(int argc, char** argv) {
+  namespace fs = std::filesystem;
+  std::setvbuf(stdout, nullptr, _IOLBF, 0);
+  fs::path dir = fs::temp_directory_path() / ("compass-replay-bench-" + std::to_string(::getpid()));
+  int units = 10000;
+  int samples_per_position = 10;
+  bool keep = false;
+  bool reuse = false;
+  for (int i = 1; i < argc; ++i) {
+    const std::string a = argv[i];
+    auto next = [&]() -> std::string {
+      if (i + 1 >= argc) {
+        std::fprintf(stderr, "replay_benchmark: %s needs a value\n", a.c_str());
+        std::exit(2);
+      }
+      return argv[++i];
+    };
+    if (a == "--dir") dir = next();
+    else if (a == "--units") units = std::stoi(next());
+    else if (a == "--samples-per-position") samples_per_position = std::stoi(next());
+    else if (a == "--keep") keep = true;
+    else if (a == "--reuse") reuse = true;
+    else {
+      std::fprintf(stderr, "usage: replay_benchmark [--dir DIR] [--units N] [--samples-per-position K] [--keep] [--reuse]\n");
+      return 2;
+    }
+  }
+  try {
+    fs::create_directories(dir);
+    const fs::path file = dir / "replay.db";
+    std::printf("directory %s\n", dir.c_str());
+    if (!(reuse && fs::exists(file))) compass::db::bench::generate_store(file, units, samples_per_position);
+    std::string db = file.string();
+    std::vector<std::string> args = {"compass-rig", "replay", "--db", db};
+    std::vector<char*> cargs;
+    for (auto& s : args) cargs.push_back(s.data());
+    const auto t0 = std::chrono::steady_clock::now();
+    const int rc = compass::rig::run_cli(static_cast<int>(cargs.size()), cargs.data());
+    const double s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    std::printf("replay of %d units: %.2f s, %.0f units/s (exit %d)\n", units, s, units / s, rc);
+    if (!keep && !reuse) fs::remove_all(dir);
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "replay_benchmark: %s\n", e.what());
+    return 1;
+  }
+  return 0;
+}
