@@ -3,8 +3,14 @@ add_library(compass_db
   src/error.cpp
   src/sqlite_handle.cpp
   src/schema.cpp
-  src/sha256.cpp
+  src/names.cpp
+  src/open_checks.cpp
+  src/create_store.cpp
   src/run_store.cpp
+  src/transaction.cpp
+  src/writers.cpp
+  src/readers.cpp
+  src/canonical_samples.cpp
   src/record_writer.cpp
 )
 add_library(compass::db ALIAS compass_db)

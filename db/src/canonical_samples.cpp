@@ -1,14 +1,17 @@
 // SHA-256 (OpenSSL EVP) and the canonical binary serialization of a run's raw samples that a
-// certificate's samples_sha256 covers (docs/database.md, "Canonical sample serialization").
+// certificate's samples_sha256 covers (docs/database.md, "Canonical sample serialization"):
+// of Position records in memory, and streamed from the store's rows (RunStore::samples_sha256).
 #include <openssl/evp.h>
 
 #include <bit>
 #include <cmath>
 #include <cstring>
 #include <string>
+#include <vector>
 
 #include "canonical_samples.hpp"
 #include "compass/db/run_store.hpp"
+#include "store_impl.hpp"
 
 namespace compass::db {
 
@@ -142,6 +145,76 @@ std::string RunStore::sha256_hex(std::string_view bytes) {
   if (EVP_Digest(bytes.data(), bytes.size(), digest, &length, EVP_sha256(), nullptr) != 1)
     throw DbError(DbErrorKind::invalid_argument, "SHA-256 computation failed (OpenSSL)");
   return detail::hex(digest, length);
+}
+
+using detail::StatementUse;
+
+std::string RunStore::samples_sha256(RunId run, std::optional<Phase> phase) const {
+  return impl_->read([&]() -> std::string {
+    if (!this->run(run))
+      throw DbError(DbErrorKind::not_found, impl_->file() + ": run " + std::to_string(run) + " does not exist");
+    // The same rows, in the same order, as positions(run, phase) and canonical_samples_text(),
+    // serialized as they are stepped: no Sample is built. As in positions(), the positions
+    // first, then only the samples' own columns.
+    const char* const first = phase ? to_string(*phase) : "calibration";
+    const char* const last = phase ? to_string(*phase) : "verification";
+    struct Where {
+      PositionId id;
+      Phase phase;
+      std::int32_t index;
+      std::array<double, 3> truth;
+    };
+    std::vector<Where> where;
+    {
+      StatementUse s(impl_->stmt(
+          "SELECT id, phase, idx, truth_heading_deg, truth_pitch_deg, truth_roll_deg FROM positions "
+          "WHERE run_id = ?1 AND phase BETWEEN ?2 AND ?3 ORDER BY phase, idx"));
+      s->bind(1, run);
+      s->bind(2, first);
+      s->bind(3, last);
+      while (s->step())
+        where.push_back({s->column_int(0), s->column_bytes(1) == "calibration" ? Phase::calibration : Phase::verification,
+                         static_cast<std::int32_t>(s->column_int(2)),
+                         {s->column_double(3), s->column_double(4), s->column_double(5)}});
+    }
+    StatementUse s(impl_->stmt(
+        "SELECT s.position_id, s.sequence, s.device_time_ms, s.host_monotonic_ns, s.mag_x_uT, s.mag_y_uT, "
+        "s.mag_z_uT, s.accel_x_mps2, s.accel_y_mps2, s.accel_z_mps2, s.temperature_degC, s.unit_heading_deg "
+        "FROM positions p JOIN samples s ON s.position_id = p.id "
+        "WHERE p.run_id = ?1 AND p.phase BETWEEN ?2 AND ?3 ORDER BY p.phase, p.idx, s.ordinal"));
+    s->bind(1, run);
+    s->bind(2, first);
+    s->bind(3, last);
+    detail::CanonicalSamples canonical(phase);
+    detail::CanonicalSamples::Row row;
+    std::size_t k = 0;
+    bool started = false;
+    while (s->step()) {
+      const PositionId id = s->column_int(0);
+      if (!started || where[k].id != id) {
+        if (started) ++k;
+        while (k < where.size() && where[k].id != id) ++k;
+        if (k == where.size())
+          throw DbError(DbErrorKind::damaged,
+                        impl_->file() + ": samples of run " + std::to_string(run) + " out of position order");
+        started = true;
+        row.phase = where[k].phase;
+        row.index = where[k].index;
+        row.truth = where[k].truth;
+        row.ordinal = 0;
+      }
+      row.sequence = s->column_int(1);
+      row.device_time_ms = s->column_int(2);
+      row.host_monotonic_ns = s->column_int(3);
+      row.mag_raw_uT = {s->column_double(4), s->column_double(5), s->column_double(6)};
+      row.accel_raw_mps2 = {s->column_double(7), s->column_double(8), s->column_double(9)};
+      row.temperature_degC = s->column_double(10);
+      row.unit_heading_deg = s->column_optional_double(11);
+      canonical.add(row);
+      ++row.ordinal;
+    }
+    return canonical.sha256_hex();
+  });
 }
 
 }  // namespace compass::db
