@@ -14,9 +14,6 @@
 namespace compass::db {
 
 namespace fs = std::filesystem;
-using detail::Connection;
-using detail::Statement;
-using detail::StatementUse;
 using namespace detail;
 
 RunStore::RunStore(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}

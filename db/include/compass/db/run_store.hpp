@@ -16,7 +16,12 @@
 //
 // Safety of foreign files: open() inspects a file read-only before anything writes to it; a file
 // that is not a run store, is damaged or was written by a newer schema is refused with a DbError
-// naming the file, and left byte-for-byte unchanged. A missing or empty file is created.
+// naming the file, left byte-for-byte unchanged and with nothing created beside it. A missing or
+// empty file is created, exclusively: processes starting together on it all end up in one store.
+//
+// Evidence: recorded rows are never updated or deleted; a run has at most one calibration and
+// one certificate of its own (source run), replays add rows (source replay). A certificate can
+// carry the canonical payload a station signed, its Ed25519 signature and the key's fingerprint.
 //
 // Thread-safety: a RunStore may be shared between threads; every call (and a Transaction, for
 // its whole lifetime) holds the store's internal lock. Two processes may open the same file;
@@ -242,9 +247,10 @@ class RunStore {
  public:
   enum class Mode { read_write, read_only };
 
-  /// Opens (creating it if missing or empty, in read_write mode) the store at `path`.
-  /// Throws DbError (not_a_database, foreign_database, schema_too_new, damaged, sqlite), naming
-  /// the file, without having modified it.
+  /// Opens (creating it if missing or empty, in read_write mode) the store at `path`; read_write
+  /// migrates an older schema. Throws DbError (not_a_database, foreign_database, schema_too_new,
+  /// damaged, read_only when this process cannot write the file or its directory, sqlite),
+  /// naming the file, without having modified it.
   static RunStore open(const std::filesystem::path& path, Mode mode = Mode::read_write);
   /// Opens an existing store for reading only (export, report, verify): the same checks, and
   /// it also works where this process cannot write the file or its directory (a read-only
