@@ -13,15 +13,23 @@
 
 namespace compass::db::detail {
 
-/// Throws DbError(kind) "<file>: <what>: <sqlite message> (code N)".
+/// Throws DbError(kind) "<file>: <what>: <sqlite message> (sqlite code N)"; a read-only
+/// failure (SQLITE_READONLY and its extended codes) becomes DbError(read_only) "<file>: the run
+/// store is read-only: <cause> (sqlite code N)", without the statement.
 [[noreturn]] void throw_sqlite(sqlite3* db, int rc, const std::string& file, std::string_view what,
                                DbErrorKind kind = DbErrorKind::sqlite);
+
+/// A short one-line name of a statement for messages ("INSERT INTO positions", "SELECT FROM
+/// runs"), never the whole text.
+std::string sql_summary(std::string_view sql);
 
 class Connection {
  public:
   Connection() = default;
-  /// sqlite3_open_v2 with `flags`; throws on failure (the handle is closed again).
-  Connection(const std::string& file, int flags);
+  /// sqlite3_open_v2 with `flags`; throws on failure (the handle is closed again). `uri`, when
+  /// given, is what is opened (a file: URI with parameters, with SQLITE_OPEN_URI in `flags`);
+  /// `file` names the store in messages either way.
+  Connection(const std::string& file, int flags, const std::string& uri = {});
   Connection(Connection&& other) noexcept;
   Connection& operator=(Connection&& other) noexcept;
   Connection(const Connection&) = delete;
@@ -61,6 +69,7 @@ class Statement {
   void bind(int index, std::optional<double> value);
   void bind(int index, std::optional<std::int64_t> value);
   void bind_null(int index);
+  void bind_blob(int index, const void* data, std::size_t size);
 
   /// Steps once: true if a row is available, false when done. Errors throw; the extended
   /// result code is kept in the exception.
@@ -75,6 +84,10 @@ class Statement {
   bool column_is_null(int col) const;
   std::optional<double> column_optional_double(int col) const;
   std::optional<std::int64_t> column_optional_int(int col) const;
+  std::optional<std::string> column_optional_text(int col) const;
+  /// The column's bytes, without conversion (a BLOB's bytes; NULL gives an empty view). Valid
+  /// until the next step or reset.
+  std::string_view column_bytes(int col) const;
 
  private:
   sqlite3_stmt* stmt_ = nullptr;

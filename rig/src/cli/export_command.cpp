@@ -78,20 +78,21 @@ struct Issued {
 
 Issued issued_of(const db::RunStore& store, const db::Run& run) {
   Issued out;
-  const auto certs = store.certificates(run.id);
-  for (const auto& c : certs)
-    if (c.source == db::Source::run) out.certificate = c;
-  if (!out.certificate && !certs.empty()) out.certificate = certs.back();
+  out.certificate = store.run_certificate(run.id);
+  if (const auto certs = out.certificate ? std::vector<db::Certificate>{} : store.certificates(run.id); !certs.empty())
+    out.certificate = certs.back();
   if (out.certificate) {
     out.calibration = store.calibration(out.certificate->calibration_id).value();
+    return out;
+  }
+  if (auto own = store.run_calibration(run.id)) {
+    out.calibration = *own;
     return out;
   }
   const auto cals = store.calibrations(run.id);
   if (cals.empty())
     throw UsageError(fmt::format("run {} of unit '{}' has no calibration yet", run.id, run.unit_serial));
   out.calibration = cals.back();
-  for (const auto& c : cals)
-    if (c.source == db::Source::run) out.calibration = c;
   return out;
 }
 
@@ -198,7 +199,7 @@ std::string c_header_of(const db::RunStore& store, const db::Run& run) {
 void run_export(const ExportOptions& o) {
   if (o.format != "csv" && o.format != "json" && o.format != "c-header")
     throw UsageError(fmt::format("unknown export format '{}' (csv, json, c-header)", o.format));
-  const auto store = db::RunStore::open(o.db, db::RunStore::Mode::read_only);
+  const auto store = db::RunStore::open_read_only(o.db);
   const db::Run run = select_run(store, o);
   const std::string text =
       o.format == "csv" ? csv_of(store, run) : o.format == "json" ? json_of(store, run) : c_header_of(store, run);
