@@ -28,19 +28,57 @@ if(COMPASS_SANITIZE)
   target_compile_options(compass_warnings INTERFACE -Wno-mismatched-new-delete)
 endif()
 
+# Start-up time: a process that starts in a few milliseconds (docs/cli-packaging.md, "Start-up").
+# The dynamic loader spent most of `compass-rig --version` binding 11 shared libraries; with
+# this on, the libraries Debian ships as archives are linked in (SQLite, OpenSSL's libcrypto,
+# libserialport; libstdc++ and libgcc for the executable), toml++ and fmt are compiled in
+# header-only, and only libmodbus, libm and libc stay shared. OFF gives the plain dynamic link
+# (scripts/bench-startup.sh builds it to compare).
+option(COMPASS_STATIC_DEPS "Link the Debian libraries that ship as archives statically (fast start-up)" ON)
+
 # System packages (Debian 12). scripts/setup.sh installs them.
 find_package(Eigen3 3.4 REQUIRED NO_MODULE)
 find_package(Boost 1.74 REQUIRED)
 find_package(Threads REQUIRED)
+if(COMPASS_STATIC_DEPS)
+  # toml++'s package config keeps a target defined beforehand: the header-only build.
+  find_path(COMPASS_TOMLPP_INCLUDE_DIR toml++/toml.h REQUIRED)
+  add_library(tomlplusplus::tomlplusplus INTERFACE IMPORTED)
+  set_target_properties(tomlplusplus::tomlplusplus PROPERTIES
+    INTERFACE_INCLUDE_DIRECTORIES "${COMPASS_TOMLPP_INCLUDE_DIR}"
+    INTERFACE_COMPILE_DEFINITIONS "TOML_HEADER_ONLY=1")
+endif()
 find_package(SQLite3 REQUIRED)
 find_package(OpenSSL REQUIRED)
 find_package(tomlplusplus REQUIRED)
 find_package(CLI11 REQUIRED)
 find_package(nlohmann_json 3.10 REQUIRED)
-find_package(fmt REQUIRED)
+if(COMPASS_STATIC_DEPS)
+  # fmt's header-only mode under the name the project links (no libfmt.so).
+  find_path(COMPASS_FMT_INCLUDE_DIR fmt/format-inl.h REQUIRED)
+  add_library(fmt::fmt INTERFACE IMPORTED)
+  set_target_properties(fmt::fmt PROPERTIES
+    INTERFACE_INCLUDE_DIRECTORIES "${COMPASS_FMT_INCLUDE_DIR}"
+    INTERFACE_COMPILE_DEFINITIONS "FMT_HEADER_ONLY=1")
+else()
+  find_package(fmt REQUIRED)
+endif()
 find_package(PkgConfig REQUIRED)
 pkg_check_modules(libmodbus REQUIRED IMPORTED_TARGET libmodbus)
 pkg_check_modules(libserialport REQUIRED IMPORTED_TARGET libserialport)
+if(COMPASS_STATIC_DEPS)
+  # The archives in place of the shared objects the finders chose, with their own dependencies.
+  find_library(COMPASS_SQLITE3_ARCHIVE NAMES libsqlite3.a REQUIRED)
+  find_library(COMPASS_CRYPTO_ARCHIVE NAMES libcrypto.a REQUIRED)
+  find_library(COMPASS_SERIALPORT_ARCHIVE NAMES libserialport.a HINTS ${libserialport_LIBRARY_DIRS} REQUIRED)
+  set_target_properties(SQLite::SQLite3 PROPERTIES IMPORTED_LOCATION "${COMPASS_SQLITE3_ARCHIVE}")
+  set_property(TARGET SQLite::SQLite3 APPEND PROPERTY INTERFACE_LINK_LIBRARIES m ${CMAKE_DL_LIBS} Threads::Threads)
+  set_target_properties(OpenSSL::Crypto PROPERTIES IMPORTED_LOCATION "${COMPASS_CRYPTO_ARCHIVE}")
+  set_property(TARGET OpenSSL::Crypto APPEND PROPERTY INTERFACE_LINK_LIBRARIES ${CMAKE_DL_LIBS} Threads::Threads)
+  set_target_properties(PkgConfig::libserialport PROPERTIES INTERFACE_LINK_LIBRARIES "${COMPASS_SERIALPORT_ARCHIVE}")
+  # Only what an executable really uses becomes a DT_NEEDED entry.
+  add_link_options(LINKER:-O1,--as-needed,--hash-style=gnu)
+endif()
 
 # Dependencies point one way: rig -> {drivers, db, calib}; drivers (simulators) -> calib.
 add_subdirectory(calib)

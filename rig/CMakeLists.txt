@@ -46,3 +46,8 @@ target_link_libraries(compass_rig
 
 add_executable(compass-rig app/main.cpp)
 target_link_libraries(compass-rig PRIVATE compass::rig compass_warnings)
+if(COMPASS_STATIC_DEPS AND NOT COMPASS_SANITIZE)
+  # The C++ runtime linked in: no libstdc++.so / libgcc_s.so to map and bind at every start.
+  # Only the executable: no shared library in it is C++ (libmodbus is C), so there is one runtime.
+  target_link_options(compass-rig PRIVATE -static-libstdc++ -static-libgcc)
+endif()
