@@ -12,6 +12,7 @@
 #include <system_error>
 
 #include <fcntl.h>
+#include <sys/stat.h>
 #include <unistd.h>
 
 #include <fmt/format.h>
@@ -349,38 +350,103 @@ calib::Calibration calibration_from_json(const nlohmann::json& json, std::string
   return cal;
 }
 
-void write_file_atomically(const fs::path& path, std::string_view text) {
-  const fs::path tmp = path.string() + ".tmp-" + std::to_string(::getpid());
-  const int fd = ::open(tmp.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
-  if (fd < 0) throw InputError(fmt::format("{}: cannot create the output file ({})", path.string(), std::strerror(errno)));
-  const auto fail = [&](const char* what) {
-    const int err = errno;
-    ::close(fd);
-    std::error_code ec;
-    fs::remove(tmp, ec);
-    throw InputError(fmt::format("{}: {} ({})", path.string(), what, std::strerror(err)));
-  };
+namespace {
+
+/// Writes all of `text` to `fd`; false with errno set on a write error.
+bool write_all(int fd, std::string_view text) {
   std::size_t done = 0;
   while (done < text.size()) {
     const ssize_t n = ::write(fd, text.data() + done, text.size() - done);
     if (n < 0) {
       if (errno == EINTR) continue;
-      fail("cannot write the output file");
+      return false;
     }
     done += static_cast<std::size_t>(n);
   }
-  if (::fsync(fd) != 0) fail("cannot flush the output file");
-  if (::close(fd) != 0) {
+  return true;
+}
+
+/// The file a path finally names: symlinks followed (relative targets against the link's
+/// directory) up to 40 hops; a dangling link ends at the missing target.
+fs::path follow_symlinks(const fs::path& path, const fs::path& shown) {
+  fs::path p = path;
+  for (int hops = 0; hops < 40; ++hops) {
+    std::error_code ec;
+    if (!fs::is_symlink(fs::symlink_status(p, ec))) return p;
+    const fs::path target = fs::read_symlink(p, ec);
+    if (ec) throw InputError(fmt::format("{}: cannot read the symbolic link ({})", shown.string(), ec.message()));
+    p = target.is_absolute() ? target : p.parent_path() / target;
+  }
+  throw InputError(fmt::format("{}: too many levels of symbolic links", shown.string()));
+}
+
+/// A device, FIFO or socket: written in place, never created, truncated or replaced.
+void write_through(const fs::path& target, const fs::path& shown, std::string_view text) {
+  const int fd = ::open(target.c_str(), O_WRONLY | O_NOCTTY | O_CLOEXEC);
+  if (fd < 0) throw InputError(fmt::format("{}: cannot open the output ({})", shown.string(), std::strerror(errno)));
+  if (!write_all(fd, text)) {
+    const int err = errno;
+    ::close(fd);
+    throw InputError(fmt::format("{}: cannot write the output ({})", shown.string(), std::strerror(err)));
+  }
+  if (::close(fd) != 0 && errno != EINTR)
+    throw InputError(fmt::format("{}: cannot write the output ({})", shown.string(), std::strerror(errno)));
+}
+
+/// A new or regular file: a temporary file beside it, fsync, rename, fsync of the directory.
+void replace_atomically(const fs::path& target, const fs::path& shown, std::string_view text, mode_t mode) {
+  const fs::path tmp = target.string() + ".tmp-" + std::to_string(::getpid());
+  const int fd = ::open(tmp.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, mode);
+  if (fd < 0)
+    throw InputError(fmt::format("{}: cannot create the output file ({})", shown.string(), std::strerror(errno)));
+  ::fchmod(fd, mode);  // an existing file keeps its permissions, whatever the umask
+  const auto fail = [&](const char* what, int err) {
+    ::close(fd);
     std::error_code ec;
     fs::remove(tmp, ec);
-    throw InputError(fmt::format("{}: cannot close the output file", path.string()));
+    throw InputError(fmt::format("{}: {} ({})", shown.string(), what, std::strerror(err)));
+  };
+  if (!write_all(fd, text)) fail("cannot write the output file", errno);
+  if (::fsync(fd) != 0) fail("cannot flush the output file", errno);
+  if (::close(fd) != 0) {
+    const int err = errno;
+    std::error_code ec;
+    fs::remove(tmp, ec);
+    throw InputError(fmt::format("{}: cannot close the output file ({})", shown.string(), std::strerror(err)));
   }
   std::error_code ec;
-  fs::rename(tmp, path, ec);
+  fs::rename(tmp, target, ec);
   if (ec) {
     std::error_code ignored;
     fs::remove(tmp, ignored);
-    throw InputError(fmt::format("{}: cannot replace the output file ({})", path.string(), ec.message()));
+    throw InputError(fmt::format("{}: cannot replace the output file ({})", shown.string(), ec.message()));
+  }
+  const fs::path dir = target.has_parent_path() ? target.parent_path() : fs::path(".");
+  const int dfd = ::open(dir.c_str(), O_RDONLY | O_DIRECTORY | O_CLOEXEC);
+  if (dfd >= 0) {
+    ::fsync(dfd);  // the rename itself durable
+    ::close(dfd);
+  }
+}
+
+}  // namespace
+
+void write_file_atomically(const fs::path& path, std::string_view text) {
+  if (path.empty()) throw InputError("an output path must not be empty");
+  const fs::path target = follow_symlinks(path, path);
+  struct stat st {};
+  if (::stat(target.c_str(), &st) != 0) {
+    if (errno != ENOENT)
+      throw InputError(fmt::format("{}: cannot use as output ({})", path.string(), std::strerror(errno)));
+    replace_atomically(target, path, text, 0644);
+    return;
+  }
+  if (S_ISREG(st.st_mode)) {
+    replace_atomically(target, path, text, st.st_mode & 07777);
+  } else if (S_ISDIR(st.st_mode)) {
+    throw InputError(fmt::format("{}: is a directory, not an output file", path.string()));
+  } else {
+    write_through(target, path, text);
   }
 }
 

@@ -7,7 +7,8 @@
 // problem throws InputError whose what() is one line "FILE:LINE: reason".
 // Calibration JSON: {"method", "mag": {"matrix", "offset"}, "accel": {"matrix", "offset",
 // "columns_observed"}, "quality": {...}, ...}, row-major matrices, m_cal = matrix (m - offset).
-// Output files are written atomically (temporary file, fsync, rename).
+// Output files are written atomically (temporary file, fsync, rename); devices, FIFOs and
+// sockets are written through, never replaced.
 #pragma once
 
 #include <cstddef>
@@ -70,8 +71,12 @@ nlohmann::json calibration_to_json(const calib::Calibration& calibration);
 /// Throws InputError naming `name` on a malformed document.
 calib::Calibration calibration_from_json(const nlohmann::json& json, std::string_view name = "calibration");
 
-/// Writes `text` to `path` through a temporary file in the same directory, fsync, rename:
-/// a reader sees the old file or the complete new one, never a partial one.
+/// Writes `text` to `path` (docs/cli-calibrate.md, "Output files"). A new or regular file is
+/// replaced through a temporary file in the same directory, fsync, rename: a reader sees the old
+/// file or the complete new one, never a partial one. A symbolic link is followed: its final
+/// target is what gets written (a regular target replaced atomically in the target's directory,
+/// the link itself left as it is). A device, FIFO or socket is written in place, never created,
+/// truncated or replaced. Any failure throws InputError (one line) and leaves no temporary file.
 void write_file_atomically(const std::filesystem::path& path, std::string_view text);
 
 }  // namespace compass::rig

@@ -88,7 +88,8 @@ db::Calibration to_db(const calib::Calibration& calibration, calib::FitStatus st
   d.quality_json = doc["quality"].dump();
   doc["unit"] = std::string(unit_serial);
   doc["run_id"] = run;
-  d.calibration_json = doc.dump(2);
+  // A unit's serial need not be UTF-8: invalid bytes are stored as U+FFFD, never a throw.
+  d.calibration_json = doc.dump(2, ' ', false, nlohmann::json::error_handler_t::replace);
   d.source = source;
   return d;
 }

@@ -159,6 +159,7 @@ void add_calibrate_command(CLI::App& app, int& exit_code) {
   sub->callback([options, &exit_code] {
     exit_code = 1;
     run_calibrate(*options);
+    finish_stdout();
     exit_code = 0;
   });
 }

@@ -3,6 +3,7 @@
 
 #include <stdexcept>
 #include <string>
+#include <string_view>
 
 #include <CLI/CLI.hpp>
 
@@ -29,6 +30,16 @@ OutputMode output_mode(const OutputFlags& flags);
 /// A numeric option that must be >= `min` (> `min` when not `inclusive`), with a short
 /// one-line message (CLI11's own PositiveNumber prints the whole double range).
 CLI::Validator at_least(double min, bool inclusive = true);
+
+/// Text from the store or a device made safe for a terminal, on one line: control characters
+/// (C0, DEL, C1), bytes that are not UTF-8 and the backslash are written as \xHH (backslash as
+/// \\); printable UTF-8 is kept.
+std::string terminal_safe(std::string_view text);
+
+/// Flushes stdout and throws UsageError ("cannot write to standard output (reason)") if any
+/// write to it failed: a command whose output is its result ends with this, so that a full disk
+/// or a closed pipe is an error, not a truncated success.
+void finish_stdout();
 
 /// Each add_* installs a subcommand whose callback sets `exit_code` (0 on success) or throws.
 void add_calibrate_command(CLI::App& app, int& exit_code);

@@ -141,7 +141,9 @@ std::string json_of(const db::RunStore& store, const db::Run& run) {
         {"max_heading_error_deg", run.max_heading_error_deg}}},
       {"calibration", cal},
       {"certificate", cert}};
-  return doc.dump(2) + "\n";
+  // Stored text is not guaranteed UTF-8 (a unit reports what it likes, a store can be edited):
+  // invalid bytes become U+FFFD rather than failing the export.
+  return doc.dump(2, ' ', false, nlohmann::json::error_handler_t::replace) + "\n";
 }
 
 std::string identifier_of(const std::string& serial) {
@@ -203,7 +205,8 @@ void run_export(const ExportOptions& o) {
   const std::string text =
       o.format == "csv" ? csv_of(store, run) : o.format == "json" ? json_of(store, run) : c_header_of(store, run);
   if (o.output.empty() || o.output == "-") {
-    std::cout << text << std::flush;
+    std::cout << text;
+    finish_stdout();
   } else {
     write_file_atomically(o.output, text);
   }

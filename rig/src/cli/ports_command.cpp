@@ -23,6 +23,13 @@ std::string usb_id(int id) { return id >= 0 ? fmt::format("{:04x}", id) : std::s
 
 std::string or_dash(const std::string& text) { return text.empty() ? std::string("-") : text; }
 
+/// What the device reports, made safe for the terminal.
+drivers::SerialPortInfo printable(drivers::SerialPortInfo p) {
+  for (std::string* s : {&p.name, &p.description, &p.manufacturer, &p.product, &p.serial_number})
+    *s = terminal_safe(*s);
+  return p;
+}
+
 nlohmann::json to_json(const drivers::SerialPortInfo& p) {
   nlohmann::json j;
   j["port"] = p.name;
@@ -79,10 +86,13 @@ void add_ports_command(CLI::App& app, int& exit_code) {
       nlohmann::json out;
       out["ports"] = nlohmann::json::array();
       for (const auto& p : ports) out["ports"].push_back(to_json(p));
-      std::cout << out.dump() << '\n';
+      std::cout << out.dump(-1, ' ', false, nlohmann::json::error_handler_t::replace) << '\n';
     } else {
-      print_table(ports);
+      std::vector<drivers::SerialPortInfo> shown;
+      for (const auto& p : ports) shown.push_back(printable(p));
+      print_table(shown);
     }
+    finish_stdout();
     exit_code = 0;
   });
 }

@@ -17,6 +17,7 @@
 #include <condition_variable>
 #include <deque>
 #include <exception>
+#include <filesystem>
 #include <iostream>
 #include <mutex>
 #include <optional>
@@ -217,7 +218,7 @@ void store_and_compare(db::RunStore& store, const Job& job, const ReplayOptions&
   ++tally.runs;
   if (!job.error.empty()) {
     ++tally.failed;
-    std::cout << fmt::format("{} run {}: {}\n", run.unit_serial, run.id, job.error);
+    std::cout << terminal_safe(fmt::format("{} run {}: {}", run.unit_serial, run.id, job.error)) << '\n';
     store.record_event({0, run.id, 0, db::EventLevel::error, "replay", job.error});
     return;
   }
@@ -247,7 +248,7 @@ void store_and_compare(db::RunStore& store, const Job& job, const ReplayOptions&
                                  {"sample_rms_deg", cert.errors.sample_rms_deg},
                                  {"north_offset_deg", run.north_offset_deg},
                                  {"replay_of_certificate", original ? nlohmann::json(original->id) : nlohmann::json(nullptr)}}
-                      .dump();
+                      .dump(-1, ' ', false, nlohmann::json::error_handler_t::replace);
   c.source = db::Source::replay;
   store.store_certificate(c);
 
@@ -280,7 +281,7 @@ void store_and_compare(db::RunStore& store, const Job& job, const ReplayOptions&
   if (!diffs.empty()) {
     std::string line = fmt::format("{} run {}:", run.unit_serial, run.id);
     for (std::size_t k = 0; k < diffs.size(); ++k) line += (k ? "; " : " ") + diffs[k];
-    std::cout << line << '\n';
+    std::cout << terminal_safe(line) << '\n';  // serials and method names are stored text
   }
 }
 
@@ -288,6 +289,13 @@ void run_replay(const ReplayOptions& o, int& exit_code) {
   if (!o.method.empty() && !calib::parse_method(o.method))
     throw UsageError(fmt::format("unknown calibration method '{}' (ellipsoid, cia-linear, cia, reference)", o.method));
   if (o.run && o.unit.empty()) throw UsageError("--run needs --unit");
+  // replay adds rows to a store that `run` recorded; it never creates one (a mistyped path
+  // would otherwise become a new, empty store and "replay" nothing successfully).
+  std::error_code ec;
+  const auto status = std::filesystem::status(o.db, ec);
+  if (!std::filesystem::exists(status)) throw UsageError(fmt::format("{}: no such run store", o.db));
+  if (std::filesystem::is_regular_file(status) && std::filesystem::file_size(o.db, ec) == 0)
+    throw UsageError(fmt::format("{}: an empty file, not a run store", o.db));
   auto store = db::RunStore::open(o.db);
   std::vector<db::Run> runs;
   if (!o.unit.empty()) {
@@ -333,6 +341,7 @@ void run_replay(const ReplayOptions& o, int& exit_code) {
       tally.runs, tally.verdict_changes, tally.error_changes, o.tolerance_deg, tally.hash_mismatches,
       tally.without_original, tally.failed, tally.units_without_run);
   exit_code = tally.failed > 0 || tally.hash_mismatches > 0 ? 1 : 0;
+  finish_stdout();
   if (exit_code != 0) std::cerr << "compass-rig: replay found failed fits or changed samples (see above)\n";
 }
 

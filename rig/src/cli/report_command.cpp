@@ -35,7 +35,8 @@ void run_report(const ReportOptions& o) {
   const auto store = db::RunStore::open(o.db, db::RunStore::Mode::read_only);
   const std::string html = o.unit.empty() ? line_view_html(store, o.db) : unit_report_html(store, o.unit, o.run, o.db);
   if (o.output == "-") {
-    std::cout << html << std::flush;
+    std::cout << html;
+    finish_stdout();
   } else {
     write_file_atomically(o.output, html);
   }

@@ -44,7 +44,7 @@ int verify_store(const VerifyOptions& options) {
       const bool ok = certificate.samples_sha256 == actual;
       if (!ok) ++mismatched;
       std::cout << fmt::format("{}  unit {}  run {}  certificate {} ({}, {})  sha256 {}\n", ok ? "OK      " : "MISMATCH",
-                               run.unit_serial, run.id, certificate.id, db::to_string(certificate.verdict),
+                               terminal_safe(run.unit_serial), run.id, certificate.id, db::to_string(certificate.verdict),
                                db::to_string(certificate.source),
                                ok ? actual.substr(0, 16) + "..."
                                   : "recorded " + certificate.samples_sha256.substr(0, 16) + "... now " +
@@ -66,7 +66,10 @@ void add_verify_command(CLI::App& app, int& exit_code) {
   sub->add_option("--db", options->db_path, "run store (SQLite file)")->required();
   sub->add_option("--unit", options->unit_serial, "only this unit's certificates");
   sub->footer("Exit codes: 0 every certificate matches, 3 a mismatch or a damaged file, 1 bad input.");
-  sub->callback([options, &exit_code] { exit_code = verify_store(*options); });
+  sub->callback([options, &exit_code] {
+    exit_code = verify_store(*options);
+    finish_stdout();
+  });
 }
 
 }  // namespace compass::rig::cli
