@@ -303,8 +303,13 @@ StationConfig parse_station_config(std::string_view text, const std::string& sou
     TomlSection s = doc.section("store");
     const std::string db = s.get_string("db", c.db_path.string());
     if (db.empty()) s.fail("db", "expected a database file path, got \"\"");
-    c.db_path = db;
-    c.report_dir = s.get_string("report_dir", c.report_dir.string());
+    // Paths written in the file are relative to the file's directory, as [schedule] file is
+    // (docs/configuration.md, "Paths"); the built-in default stays in the current directory.
+    const auto beside_file = [&](const std::filesystem::path& p) {
+      return p.is_relative() && !p.empty() && !base_dir.empty() ? base_dir / p : p;
+    };
+    c.db_path = s.has("db") ? beside_file(db) : std::filesystem::path(db);
+    c.report_dir = beside_file(s.get_string("report_dir", c.report_dir.string()));
     s.check_unknown();
   }
   doc.check_unknown();
@@ -321,11 +326,7 @@ StationConfig parse_station_config(std::string_view text, const std::string& sou
 }
 
 StationConfig load_station_config(const std::filesystem::path& path) {
-  std::ifstream in(path, std::ios::binary);
-  if (!in) throw ConfigError(fmt::format("{}: cannot open the configuration file", path.string()));
-  std::ostringstream buffer;
-  buffer << in.rdbuf();
-  return parse_station_config(buffer.str(), path.string(), path.parent_path());
+  return parse_station_config(config::read_config_file(path), path.string(), path.parent_path());
 }
 
 namespace {

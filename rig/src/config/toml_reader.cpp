@@ -1,6 +1,9 @@
 #include "config/toml_reader.hpp"
 
+#include <cerrno>
 #include <cmath>
+#include <cstring>
+#include <filesystem>
 #include <fstream>
 #include <sstream>
 
@@ -187,13 +190,28 @@ TomlDocument::TomlDocument(TomlDocument&&) noexcept = default;
 TomlDocument& TomlDocument::operator=(TomlDocument&&) noexcept = default;
 TomlDocument::~TomlDocument() = default;
 
-TomlDocument TomlDocument::parse_file(const std::filesystem::path& path) {
+std::string read_config_file(const std::filesystem::path& path) {
+  // An ifstream opens a directory and reads it as empty: it would pass as an empty (all
+  // defaults) configuration.
+  std::error_code ec;
+  const auto status = std::filesystem::status(path, ec);
+  if (std::filesystem::is_directory(status))
+    throw ConfigError(fmt::format("{}: is a directory, not a configuration file", path.string()));
+  if (std::filesystem::exists(status) && !std::filesystem::is_regular_file(status))
+    throw ConfigError(fmt::format("{}: not a regular file, not a configuration file", path.string()));
   std::ifstream in(path, std::ios::binary);
-  if (!in) throw ConfigError(fmt::format("{}: cannot open the configuration file", path.string()));
+  if (!in) {
+    throw ConfigError(fmt::format("{}: cannot open the configuration file ({})", path.string(),
+                                  std::strerror(errno)));
+  }
   std::ostringstream buffer;
   buffer << in.rdbuf();
   if (in.bad()) throw ConfigError(fmt::format("{}: cannot read the configuration file", path.string()));
-  return parse_string(buffer.str(), path.string());
+  return buffer.str();
+}
+
+TomlDocument TomlDocument::parse_file(const std::filesystem::path& path) {
+  return parse_string(read_config_file(path), path.string());
 }
 
 TomlDocument TomlDocument::parse_string(std::string_view text, std::string source_name) {

@@ -120,4 +120,8 @@ class TomlDocument {
 /// Quotes and escapes a string for a TOML document (basic string).
 std::string toml_quote(std::string_view text);
 
+/// The whole text of a configuration file. Throws ConfigError (one line) for a path that is
+/// missing, a directory or anything else that is not a regular file, or cannot be read.
+std::string read_config_file(const std::filesystem::path& path);
+
 }  // namespace compass::rig::config
