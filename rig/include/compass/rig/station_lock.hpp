@@ -11,6 +11,14 @@
 // <temp>/compass-rig-locks; the directory is shared by every user, like /tmp). The kernel drops
 // it when the process ends in any way, SIGKILL included, so a crashed run never leaves a stale
 // claim behind. The file holds a line describing the holder, for the refusal message.
+//
+// A claim names what is driven, not how the configuration spells it: a TCP host is resolved
+// (`localhost`, `127.0.0.01` and `2130706433` are 127.0.0.1), every address of this host
+// (loopback or one of its interfaces) is one "local" endpoint, since a server listening on the
+// wildcard address answers on all of them, and a remote host is claimed at every address it
+// resolves to, so that a name and one of its addresses collide. A store is claimed by its
+// file's (device, inode), which hard links and symlinks share, and by its directory's (device,
+// inode) and its name, which also holds for a store that `run` is about to create.
 #pragma once
 
 #include <filesystem>
@@ -35,6 +43,8 @@ class ResourceLock {
   /// describing the holder as `holder`. Throws ResourceBusy when another open claim holds it,
   /// std::runtime_error when the lock file cannot be created.
   static ResourceLock acquire(const std::string& resource, const std::string& holder);
+  /// Same, with the lock named by `id` and the resource described as `description` in a refusal.
+  static ResourceLock acquire(const std::string& id, const std::string& holder, const std::string& description);
 
   ResourceLock(ResourceLock&& other) noexcept;
   ResourceLock& operator=(ResourceLock&& other) noexcept;
@@ -53,12 +63,27 @@ class ResourceLock {
 /// The lock directory in use (created if missing).
 std::filesystem::path lock_directory();
 
-/// The resources a run of `unit_serial` with `config` claims: the turntable's Modbus endpoint
-/// (a TCP host, port and unit id; an RTU line as a whole), the compass port (symlinks resolved)
-/// and the unit in its store (the store's absolute path).
-std::vector<std::string> station_resources(const StationConfig& config, const std::string& unit_serial);
+/// One thing a run claims: `id` names it canonically (the lock), `description` the way this
+/// configuration reaches it (the refusal message).
+struct StationResource {
+  std::string id;
+  std::string description;
+};
+
+/// The resources a run of `unit_serial` with `config` claims, in a fixed order: the turntable's
+/// Modbus endpoint (TCP: one claim per resolved address and port, with the unit id, an address
+/// of this host as "local"; RTU: the line as a whole), the compass port (symlinks resolved) and
+/// the unit in its store (by the file's device and inode when it exists, and by its directory's
+/// device and inode and its name).
+std::vector<StationResource> station_resources(const StationConfig& config, const std::string& unit_serial);
+
+/// The canonical addresses of a TCP host: numeric forms, "local" for any address of this host
+/// (loopback or an interface's), sorted and unique; the host's own text when it cannot be
+/// resolved (the connection will fail and say so).
+std::vector<std::string> canonical_host_addresses(const std::string& host);
 
 /// Claims every resource of station_resources(), or none (ResourceBusy for the first one held).
+/// A store file with more than one hard link is refused (std::runtime_error) before any claim.
 std::vector<ResourceLock> claim_station(const StationConfig& config, const std::string& unit_serial);
 
 }  // namespace compass::rig
