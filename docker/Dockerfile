@@ -6,21 +6,25 @@
 #       run --config /data/station.toml --unit SN1234 --db /data/line.db
 # (the lock directory mounted from the host: runs in other containers, or on the host, then
 # see each other's claims on the table and the port; docs/station.md)
-# Dependencies come from scripts/setup.sh, the one place the package list lives.
+# Dependencies come from scripts/setup.sh, the one place the package lists live (build and
+# runtime).
 FROM debian:12 AS build
 WORKDIR /src
 COPY scripts/setup.sh scripts/setup.sh
 RUN bash scripts/setup.sh && rm -rf /var/lib/apt/lists/*
 COPY . .
-RUN rm -rf build && bash scripts/build.sh && ctest --test-dir build --output-on-failure -j2
+# The tests include scripts/check-runtime-deps.sh: every shared library the binary loads must
+# come from setup.sh's runtime list, which is all the stage below installs.
+RUN rm -rf build && bash scripts/build.sh && ctest --test-dir build --output-on-failure -j2 \
+ && bash scripts/check-runtime-deps.sh build/rig/compass-rig
 
 FROM debian:12
-# Runtime libraries only (the -dev packages of setup.sh pull these in at build time).
-RUN apt-get update -qq \
- && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
-      libmodbus5 libserialport0 libsqlite3-0 libssl3 libfmt9 mbpoll sqlite3 \
- && rm -rf /var/lib/apt/lists/*
+# Runtime packages only, from the same list (setup.sh --runtime): libmodbus5 and the station
+# tools; SQLite, OpenSSL, libserialport, fmt, toml++ and the C++ runtime are linked in.
+COPY scripts/setup.sh /tmp/setup.sh
+RUN bash /tmp/setup.sh --runtime && rm -rf /var/lib/apt/lists/* /tmp/setup.sh
 COPY --from=build /src/build/rig/compass-rig /usr/local/bin/compass-rig
+RUN compass-rig --version
 ENV COMPASS_RIG_LOCK_DIR=/run/lock/compass-rig
 WORKDIR /data
 ENTRYPOINT ["compass-rig"]

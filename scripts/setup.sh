@@ -1,9 +1,15 @@
 #!/usr/bin/env bash
 # Installs every build, test and station dependency of compass-rig from Debian 12 packages.
-# This is the only place the list lives: .ci/run, README.md and docker/Dockerfile call it.
+# This is the only place the lists live: .ci/run, README.md and docker/Dockerfile call it.
+#   scripts/setup.sh                 everything to build, test and run (a development machine, CI)
+#   scripts/setup.sh --runtime       only what the built compass-rig needs to run (the image)
+#   scripts/setup.sh --list-runtime  print the runtime list, one package a line, install nothing
+# The runtime list is what build/rig/compass-rig links dynamically in the default build (SQLite,
+# OpenSSL, libserialport, fmt, toml++ and the C++ runtime are linked in; docs/cli-packaging.md,
+# "Start-up") plus the station tools; scripts/check-runtime-deps.sh compares it with `ldd`.
 set -euo pipefail
 
-packages=(
+build_packages=(
   # toolchain
   build-essential cmake ninja-build pkg-config git
   # libraries
@@ -11,9 +17,22 @@ packages=(
   libtomlplusplus-dev libcli11-dev nlohmann-json3-dev libfmt-dev libspdlog-dev
   # tests
   libgtest-dev libgmock-dev
+)
+
+runtime_packages=(
+  # shared libraries of compass-rig (besides libc6)
+  libmodbus5
   # station tools: a Modbus client the project did not write, the sqlite shell
   mbpoll sqlite3
 )
+
+mode="${1:-all}"
+case "$mode" in
+  all) packages=("${build_packages[@]}" "${runtime_packages[@]}") ;;
+  --runtime) packages=("${runtime_packages[@]}") ;;
+  --list-runtime) printf '%s\n' "${runtime_packages[@]}"; exit 0 ;;
+  *) echo "setup: unknown option '$mode' (use --runtime or --list-runtime)" >&2; exit 2 ;;
+esac
 
 SUDO=""
 if [ "$(id -u)" -ne 0 ]; then SUDO="sudo"; fi

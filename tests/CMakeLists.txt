@@ -55,12 +55,17 @@ compass_add_test(test_drivers_modbus
   LIBS compass::drivers PkgConfig::libmodbus util)
 
 # `compass-rig calibrate` and its file formats (samples CSV, Calibration JSON), through run_cli().
+# Output targets, stdout errors and stored text: also the compass-rig binary as a child process.
 compass_add_test(test_rig_cli
   SOURCES
     rig/calibrate_cli_test.cpp
     rig/verify_cli_test.cpp
+    rig/output_target_test.cpp
+    rig/stored_text_test.cpp
   LIBS compass::rig nlohmann_json::nlohmann_json fmt::fmt SQLite::SQLite3)
 target_include_directories(test_rig_cli PRIVATE ${PROJECT_SOURCE_DIR}/rig/src ${PROJECT_SOURCE_DIR}/tests)
+add_dependencies(test_rig_cli compass-rig)
+target_compile_definitions(test_rig_cli PRIVATE COMPASS_RIG_EXE="$<TARGET_FILE:compass-rig>")
 
 # The simulator's config file and `compass-rig sim` as a process.
 compass_add_test(test_rig_sim
@@ -79,7 +84,20 @@ compass_add_test(test_rig
     rig/station_e2e_test.cpp
     rig/cli_process_test.cpp
     rig/station_lock_test.cpp
+    rig/config_paths_test.cpp
+    rig/example_config_test.cpp
   LIBS compass::rig compass::drivers compass::db fmt::fmt nlohmann_json::nlohmann_json)
-target_include_directories(test_rig PRIVATE ${PROJECT_SOURCE_DIR}/rig/src ${PROJECT_SOURCE_DIR}/tests/rig)
+target_include_directories(test_rig PRIVATE ${PROJECT_SOURCE_DIR}/rig/src ${PROJECT_SOURCE_DIR}/tests/rig
+                           ${PROJECT_SOURCE_DIR}/tests)
 add_dependencies(test_rig compass-rig)
-target_compile_definitions(test_rig PRIVATE COMPASS_RIG_BINARY="$<TARGET_FILE:compass-rig>")
+target_compile_definitions(test_rig PRIVATE COMPASS_RIG_BINARY="$<TARGET_FILE:compass-rig>"
+                           COMPASS_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+
+# The station image installs setup.sh's runtime list only: every shared library the binary
+# loads must come from it (skipped without dpkg). The sanitizer and the fully dynamic builds
+# load more, by design.
+if(COMPASS_STATIC_DEPS AND NOT COMPASS_SANITIZE)
+  add_test(NAME runtime_packages_provide_every_shared_library
+           COMMAND bash ${PROJECT_SOURCE_DIR}/scripts/check-runtime-deps.sh $<TARGET_FILE:compass-rig>)
+  set_tests_properties(runtime_packages_provide_every_shared_library PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 60)
+endif()
