@@ -8,6 +8,7 @@
 #include <unistd.h>
 
 #include <algorithm>
+#include <cerrno>
 #include <filesystem>
 #include <fstream>
 #include <optional>
@@ -125,9 +126,23 @@ TEST_F(OutputTarget, AWriteErrorOnADeviceIsOneLineAndTheDeviceStays) {
 TEST_F(OutputTarget, AFifoGetsTheDataAndStaysAFifo) {
   const fs::path fifo = dir_ / "pipe";
   ASSERT_EQ(::mkfifo(fifo.c_str(), 0600), 0);
+  // A descriptor of our own on the FIFO, open for writing too: the reader's open never waits,
+  // and the reader sees the end once this and the writer's are closed (whatever the writer did).
+  const int keep = ::open(fifo.c_str(), O_RDWR | O_CLOEXEC);
+  ASSERT_GE(keep, 0);
+  const int read_end = ::open(fifo.c_str(), O_RDONLY | O_CLOEXEC);  // does not wait: `keep` writes
+  ASSERT_GE(read_end, 0);
   std::string received;
-  std::thread reader([&] { received = slurp(fifo); });  // the writer's open waits for this reader
+  std::thread reader([&] {
+    char buf[4096];
+    for (ssize_t n; (n = ::read(read_end, buf, sizeof buf)) != 0;) {
+      if (n > 0) received.append(buf, static_cast<std::size_t>(n));
+      else if (errno != EINTR) break;
+    }
+    ::close(read_end);
+  });
   EXPECT_NO_THROW(write_file_atomically(fifo, text_));
+  ::close(keep);
   reader.join();
   EXPECT_EQ(received, text_);
   EXPECT_TRUE(fs::is_fifo(fs::symlink_status(fifo)));

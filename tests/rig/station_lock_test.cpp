@@ -130,8 +130,9 @@ TEST_F(LockDir, EveryNameOfThisHostIsOneTable) {
     EXPECT_EQ(canonical_host_addresses(text), std::vector<std::string>{"local"}) << text;
   }
   ::freeifaddrs(list);
+}
 
-  // Claimed under one name, the table is refused under each of the others.
+TEST_F(LockDir, ATableClaimedUnderOneNameIsRefusedUnderEachAlias) {
   StationConfig config;
   config.compass.port = (dir.path / "compass-a").string();
   config.db_path = dir.path / "a.db";
@@ -192,7 +193,21 @@ TEST_F(LockDir, AStoreIsClaimedByItsFileAndByItsNameBeforeItExists) {
   ASSERT_EQ(b.size(), 4u);
   EXPECT_EQ(a[2], b[2]);  // unit SN1 in store file DEV:INO
   EXPECT_NE(a[3], b[3]);  // the names differ
-  // ... and a store with two names is not written at all: SQLite would keep two WALs for it.
+}
+
+TEST_F(LockDir, AStoreIsNotClaimedThroughASecondHardLink) {
+  StationConfig config;
+  config.db_path = dir.path / "line.db";
+  config.compass.port = (dir.path / "compass-a").string();
+  db::RunStore::open(config.db_path);
+  const auto held = claim_station(config, "SN1");
+  std::filesystem::create_hard_link(config.db_path, dir.path / "alias.db");
+  StationConfig linked = config;
+  linked.db_path = dir.path / "alias.db";
+  linked.turntable.link.port = 1600;
+  linked.compass.port = (dir.path / "compass-b").string();
+  EXPECT_THROW(claim_station(linked, "SN1"), std::runtime_error);  // the same unit through the other name
+  // Not even for another unit: SQLite would keep two WALs for the one file.
   try {
     claim_station(linked, "SN9");
     ADD_FAILURE() << "a hard-linked store was claimed";
