@@ -78,6 +78,13 @@ if(COMPASS_STATIC_DEPS)
   set_target_properties(PkgConfig::libserialport PROPERTIES INTERFACE_LINK_LIBRARIES "${COMPASS_SERIALPORT_ARCHIVE}")
   # Only what an executable really uses becomes a DT_NEEDED entry.
   add_link_options(LINKER:-O1,--as-needed,--hash-style=gnu)
+  # The position-independent executable's ~23,000 relative relocations as a compact bitmap
+  # (DT_RELR, glibc >= 2.36): a 560 KB table the loader no longer reads.
+  include(CheckLinkerFlag)
+  check_linker_flag(CXX "LINKER:-z,pack-relative-relocs" COMPASS_HAVE_RELR)
+  if(COMPASS_HAVE_RELR)
+    add_link_options(LINKER:-z,pack-relative-relocs)
+  endif()
 endif()
 
 # Dependencies point one way: rig -> {drivers, db, calib}; drivers (simulators) -> calib.
