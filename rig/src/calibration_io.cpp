@@ -433,21 +433,23 @@ void replace_atomically(const fs::path& target, const fs::path& shown, std::stri
 
 void write_file_atomically(const fs::path& path, std::string_view text) {
   if (path.empty()) throw InputError("an output path must not be empty");
-  const fs::path target = follow_symlinks(path, path);
   struct stat st {};
-  if (::stat(target.c_str(), &st) != 0) {
-    if (errno != ENOENT)
-      throw InputError(fmt::format("{}: cannot use as output ({})", path.string(), std::strerror(errno)));
-    replace_atomically(target, path, text, 0644);
+  if (::stat(path.c_str(), &st) == 0) {  // symlinks followed, /proc/self/fd/N included
+    if (S_ISDIR(st.st_mode)) throw InputError(fmt::format("{}: is a directory, not an output file", path.string()));
+    if (!S_ISREG(st.st_mode)) {
+      write_through(path, path, text);  // /dev/stdout on a pipe or a terminal, a FIFO, a device
+      return;
+    }
+    std::error_code ec;
+    fs::path target = fs::canonical(path, ec);  // the regular file a symlink leads to
+    if (ec) target = follow_symlinks(path, path);
+    replace_atomically(target, path, text, st.st_mode & 07777);
     return;
   }
-  if (S_ISREG(st.st_mode)) {
-    replace_atomically(target, path, text, st.st_mode & 07777);
-  } else if (S_ISDIR(st.st_mode)) {
-    throw InputError(fmt::format("{}: is a directory, not an output file", path.string()));
-  } else {
-    write_through(target, path, text);
-  }
+  if (errno != ENOENT)
+    throw InputError(fmt::format("{}: cannot use as output ({})", path.string(), std::strerror(errno)));
+  // A new file, or the missing target of a dangling symlink.
+  replace_atomically(follow_symlinks(path, path), path, text, 0644);
 }
 
 }  // namespace compass::rig

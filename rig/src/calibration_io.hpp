@@ -73,10 +73,10 @@ calib::Calibration calibration_from_json(const nlohmann::json& json, std::string
 
 /// Writes `text` to `path` (docs/cli-calibrate.md, "Output files"). A new or regular file is
 /// replaced through a temporary file in the same directory, fsync, rename: a reader sees the old
-/// file or the complete new one, never a partial one. A symbolic link is followed: its final
-/// target is what gets written (a regular target replaced atomically in the target's directory,
-/// the link itself left as it is). A device, FIFO or socket is written in place, never created,
-/// truncated or replaced. Any failure throws InputError (one line) and leaves no temporary file.
+/// file or the complete new one, never a partial one. A symbolic link is followed: what it leads
+/// to is what gets written (a regular file replaced atomically in its own directory, the link
+/// left as it is; a dangling link's target created). A device, FIFO or socket (also through
+/// /dev/stdout) is written in place, never created, truncated or replaced. Any failure throws InputError (one line) and leaves no temporary file.
 void write_file_atomically(const std::filesystem::path& path, std::string_view text);
 
 }  // namespace compass::rig

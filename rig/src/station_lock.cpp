@@ -87,8 +87,9 @@ std::string numeric(const sockaddr* sa) {
   return buf;
 }
 
+/// Loopback, or the unspecified address (a connection to it reaches this host too).
 bool loopback(const std::string& address) {
-  return address.rfind("127.", 0) == 0 || address == "::1";
+  return address.rfind("127.", 0) == 0 || address == "::1" || address == "0.0.0.0" || address == "::";
 }
 
 /// The numeric addresses of this host's interfaces.

@@ -43,12 +43,12 @@ struct Exit {
   std::string err;
 };
 
-/// Runs the compass-rig binary with stdout on `stdout_path` (opened for writing, not created).
-Exit run_binary(const std::vector<std::string>& args, const fs::path& stdout_path, const fs::path& dir) {
+/// Runs the compass-rig binary with stdout on `stdout_fd`.
+Exit run_binary_fd(const std::vector<std::string>& args, int stdout_fd, const fs::path& dir) {
   const fs::path err = dir / "stderr.txt";
   const pid_t pid = ::fork();
   if (pid == 0) {
-    const int o = ::open(stdout_path.c_str(), O_WRONLY | O_CLOEXEC);
+    const int o = ::dup(stdout_fd);
     const int e = ::open(err.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
     if (o < 0 || e < 0) ::_exit(126);
     ::dup2(o, 1);
@@ -64,6 +64,15 @@ Exit run_binary(const std::vector<std::string>& args, const fs::path& stdout_pat
   int status = 0;
   ::waitpid(pid, &status, 0);
   return {WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status), slurp(err)};
+}
+
+/// Runs the compass-rig binary with stdout on `stdout_path` (opened for writing, not created).
+Exit run_binary(const std::vector<std::string>& args, const fs::path& stdout_path, const fs::path& dir) {
+  const int fd = ::open(stdout_path.c_str(), O_WRONLY | O_CLOEXEC);
+  if (fd < 0) return {-1, "cannot open " + stdout_path.string()};
+  Exit r = run_binary_fd(args, fd, dir);
+  ::close(fd);
+  return r;
 }
 
 bool is_char_device(const fs::path& p, dev_t rdev) {
@@ -176,6 +185,27 @@ TEST_F(OutputTarget, ASymlinkToADeviceWritesTheDevice) {
   EXPECT_NO_THROW(write_file_atomically(link, text_));
   EXPECT_TRUE(fs::is_symlink(fs::symlink_status(link)));
   EXPECT_TRUE(is_char_device(*null, makedev(1, 3)));
+}
+
+TEST_F(OutputTarget, DevStdoutOnAPipeIsThePipe) {
+  int fds[2];
+  ASSERT_EQ(::pipe(fds), 0);
+  std::string received;
+  std::thread reader([&] {
+    char buf[4096];
+    for (ssize_t n; (n = ::read(fds[0], buf, sizeof buf)) != 0;) {
+      if (n > 0) received.append(buf, static_cast<std::size_t>(n));
+      else if (errno != EINTR) break;
+    }
+  });
+  // /dev/stdout -> /proc/self/fd/1 -> "pipe:[N]", which is no path: the pipe is written.
+  const Exit r = run_binary_fd({"calibrate", "--generate-example", "/dev/stdout"}, fds[1], dir_.path());
+  ::close(fds[1]);
+  reader.join();
+  ::close(fds[0]);
+  EXPECT_EQ(r.code, 0) << r.err;
+  EXPECT_EQ(received.rfind("heading_deg,pitch_deg,roll_deg,mx,my,mz,ax,ay,az\n", 0), 0u) << received.substr(0, 200);
+  EXPECT_EQ(std::count(received.begin(), received.end(), '\n'), 461);  // header + paper46 x 10
 }
 
 TEST_F(OutputTarget, ARegularFileIsReplacedAtomicallyAndADirectoryRefused) {

@@ -118,7 +118,7 @@ TEST_F(LockDir, ResourcesNameTheTableEndpointTheResolvedPortAndTheUnitInItsStore
 }
 
 TEST_F(LockDir, EveryNameOfThisHostIsOneTable) {
-  for (const char* alias : {"127.0.0.1", "localhost", "127.0.0.01", "2130706433", "127.1", "0x7f.0.0.1", "127.0.0.2"})
+  for (const char* alias : {"127.0.0.1", "localhost", "127.0.0.01", "2130706433", "127.1", "0x7f.0.0.1", "127.0.0.2", "0.0.0.0"})
     EXPECT_EQ(canonical_host_addresses(alias), std::vector<std::string>{"local"}) << alias;
   // An address of one of this host's interfaces reaches the same server as loopback does.
   ifaddrs* list = nullptr;
