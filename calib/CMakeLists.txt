@@ -6,9 +6,11 @@ add_library(compass_calib
   src/certify.cpp
   src/ellipsoid.cpp
   src/heading.cpp
+  src/heading_bound.cpp
   src/schedule.cpp
   src/sensor_model.cpp
   src/cia.cpp
+  src/cia_joint.cpp
   src/reference_fit.cpp
 )
 add_library(compass::calib ALIAS compass_calib)

@@ -17,6 +17,8 @@ compass_add_test(test_calib
     calib/heading_test.cpp
     calib/sensor_model_test.cpp
     calib/cia_test.cpp
+    calib/cia_joint_test.cpp
+    calib/heading_bound_test.cpp
     calib/reference_fit_test.cpp
   LIBS compass::calib)
 

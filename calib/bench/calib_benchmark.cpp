@@ -9,24 +9,32 @@
 // accelerometer axis. Each method calibrates through calibrate(); the result is verified on a
 // noise-free sweep: 36 level headings, and 12 headings at pitch +30 and at -30 (tilted).
 // Printed: median and 90th percentile over seeds of the peak heading error per sweep, the
-// compute time per calibration, and the ellipsoid fit time against the number of samples.
+// Cramer-Rao bound on the level heading error (heading_bound.hpp) and each method's efficiency
+// (bound / achieved), robustness to gross outliers, how often clean data lose a sample, the
+// compute time per calibration at 46 and 1e5 samples, and the ellipsoid fit time against the
+// number of samples.
 //
 // Usage: calib_benchmark [--seeds N] [--timing-repeats N] [--max-ellipsoid-samples N]
-// Seeds start at a fixed base, so runs are reproducible.
+//                        [--clean-runs N] [--bound-draws N] [--large-samples N] [--only SECTION]
+// SECTION: accuracy, outliers, clean, timing. Seeds start at a fixed base, so runs are
+// reproducible.
 #include <algorithm>
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
 #include <functional>
+#include <cmath>
 #include <random>
 #include <string>
 #include <vector>
 
 #include "compass/calib/calibration.hpp"
 #include "compass/calib/cia.hpp"
+#include "compass/calib/cia_joint.hpp"
 #include "compass/calib/ellipsoid.hpp"
 #include "compass/calib/heading.hpp"
+#include "compass/calib/heading_bound.hpp"
 #include "compass/calib/reference_fit.hpp"
 #include "compass/calib/schedule.hpp"
 #include "compass/calib/sensor_model.hpp"
@@ -96,6 +104,46 @@ double median_time_us(const std::function<void()>& f, int repeats) {
   return percentile(t, 0.5);
 }
 
+// Samples cycling through the schedule: `count` samples, noise from rng.
+std::vector<Sample> sample_cycling(const Unit& u, const std::vector<Attitude>& schedule, std::size_t count,
+                                   std::mt19937_64& rng) {
+  std::vector<Sample> samples;
+  samples.reserve(count);
+  const std::size_t per = std::max<std::size_t>(1, count / schedule.size());
+  for (std::size_t i = 0; i < count; ++i) {
+    const std::size_t p = std::min(i / per, schedule.size() - 1);
+    const RawReading r = simulate_reading(u.model, u.site, schedule[p], &rng);
+    samples.push_back(Sample{r.mag_uT, r.accel_mps2, schedule[p], static_cast<int>(p)});
+  }
+  return samples;
+}
+
+double level_peak(const CalibrationOutcome& out, const std::vector<Sample>& verify) {
+  return heading_error_stats(out.calibration.mag, out.calibration.accel, verify, 0.0).peak_abs_deg;
+}
+
+// Spikes of "up to 5 %": each chosen row gets, on one random axis of one sensor, a spike of
+// random sign and a size log-uniform between 0.2 and 100 times the field (or g).
+void add_spikes(std::vector<Sample>& samples, double fraction, const Unit& u, std::mt19937_64& rng) {
+  std::vector<std::size_t> rows(samples.size());
+  for (std::size_t i = 0; i < rows.size(); ++i) rows[i] = i;
+  std::shuffle(rows.begin(), rows.end(), rng);
+  const auto count = static_cast<std::size_t>(std::round(fraction * static_cast<double>(samples.size())));
+  std::uniform_int_distribution<int> axis(0, 5);
+  std::uniform_real_distribution<double> log_size(std::log(0.2), std::log(100.0));
+  std::bernoulli_distribution sign(0.5);
+  for (std::size_t k = 0; k < count; ++k) {
+    Sample& s = samples[rows[k]];
+    const int a = axis(rng);
+    const double size = std::exp(log_size(rng)) * (sign(rng) ? 1.0 : -1.0);
+    if (a < 3) {
+      s.mag_raw_uT(a) += size * u.site.magnitude_uT;
+    } else {
+      s.accel_raw_mps2(a - 3) += size * u.site.gravity_mps2;
+    }
+  }
+}
+
 int parse_int(const char* flag, const char* value) {
   char* end = nullptr;
   const long v = value != nullptr ? std::strtol(value, &end, 10) : 0;
@@ -112,6 +160,10 @@ int main(int argc, char** argv) {
   int seeds = 200;
   int repeats = 200;
   int max_ellipsoid = 1000000;
+  int clean_runs = 1000;
+  int bound_draws = 20;
+  int large_samples = 100000;
+  std::string only;
   for (int i = 1; i < argc; ++i) {
     const char* next = i + 1 < argc ? argv[i + 1] : nullptr;
     if (std::strcmp(argv[i], "--seeds") == 0) {
@@ -123,11 +175,26 @@ int main(int argc, char** argv) {
     } else if (std::strcmp(argv[i], "--max-ellipsoid-samples") == 0) {
       max_ellipsoid = parse_int(argv[i], next);
       ++i;
+    } else if (std::strcmp(argv[i], "--clean-runs") == 0) {
+      clean_runs = parse_int(argv[i], next);
+      ++i;
+    } else if (std::strcmp(argv[i], "--bound-draws") == 0) {
+      bound_draws = parse_int(argv[i], next);
+      ++i;
+    } else if (std::strcmp(argv[i], "--large-samples") == 0) {
+      large_samples = parse_int(argv[i], next);
+      ++i;
+    } else if (std::strcmp(argv[i], "--only") == 0 && next != nullptr) {
+      only = next;
+      ++i;
     } else {
-      std::fprintf(stderr, "usage: calib_benchmark [--seeds N] [--timing-repeats N] [--max-ellipsoid-samples N]\n");
+      std::fprintf(stderr,
+                   "usage: calib_benchmark [--seeds N] [--timing-repeats N] [--max-ellipsoid-samples N] "
+                   "[--clean-runs N] [--bound-draws N] [--large-samples N] [--only accuracy|outliers|clean|timing]\n");
       return 2;
     }
   }
+  auto section = [&](const char* name) { return only.empty() || only == name; };
 
   const std::vector<Variant> variants{
       {"ellipsoid", Method::ellipsoid, [](CalibrationOptions&) {}},
@@ -140,6 +207,7 @@ int main(int argc, char** argv) {
          o.cia_linear.normalize_h = false;
        }},
       {"cia", Method::cia, [](CalibrationOptions&) {}},
+      {"cia-joint", Method::cia_joint, [](CalibrationOptions&) {}},
       {"reference", Method::reference, [](CalibrationOptions&) {}},
   };
   const std::vector<Scenario> scenarios{
@@ -153,14 +221,41 @@ int main(int argc, char** argv) {
   std::vector<Attitude> tilted;
   for (const Attitude& a : level36_tilt30_schedule()) (a.pitch_deg == 0.0 ? level : tilted).push_back(a);
 
+  if (section("accuracy")) {
   std::printf("## Peak heading error over %d seeds (deg): median / 90th percentile\n\n", seeds);
+  std::printf("Efficiency: the Cramer-Rao bound over the achieved figure (1 = efficient), for the median peak\n"
+              "level error and for the RMS level error (root mean square over seeds and headings).\n\n");
   for (const Scenario& sc : scenarios) {
+    // The bound per seed: the same unit, schedule and noise; its median peak from draws of
+    // N(0, P), pooled over seeds; its RMS exact.
+    std::vector<double> bound_peaks;
+    double bound_ms = 0.0;
+    double bound_mag_ms = 0.0;
+    double bound_acc_ms = 0.0;
+    for (int s = 0; s < seeds; ++s) {
+      const std::uint64_t seed = kSeedBase + static_cast<std::uint64_t>(s);
+      const Unit unit = random_unit(seed, sc.sigma);
+      HeadingBoundOptions bo;
+      bo.mag_noise_sigma_uT = sc.sigma * unit.site.magnitude_uT;
+      bo.accel_noise_sigma_mps2 = sc.sigma * unit.site.gravity_mps2;
+      const HeadingBound b = level_heading_bound(unit.model, unit.site, sc.schedule, bo);
+      std::mt19937_64 draw_rng(seed ^ 0x5bd1e995ULL);
+      const std::vector<double> peaks = peak_draws(b, bound_draws, draw_rng);
+      bound_peaks.insert(bound_peaks.end(), peaks.begin(), peaks.end());
+      bound_ms += b.rms_deg * b.rms_deg;
+      bound_mag_ms += b.mag_rms_deg * b.mag_rms_deg;
+      bound_acc_ms += b.accel_rms_deg * b.accel_rms_deg;
+    }
+    const double bound_median = percentile(bound_peaks, 0.5);
+    const double bound_rms = std::sqrt(bound_ms / seeds);
     std::printf("### %s\n\n", sc.name.c_str());
-    std::printf("| method | level median | level p90 | tilted +-30 median | tilted p90 | failed |\n");
-    std::printf("|---|---|---|---|---|---|\n");
+    std::printf("| method | level median | level p90 | tilted +-30 median | tilted p90 | failed | level RMS | "
+                "efficiency (median) | efficiency (RMS) |\n");
+    std::printf("|---|---|---|---|---|---|---|---|---|\n");
     for (const Variant& v : variants) {
       std::vector<double> level_peak;
       std::vector<double> tilted_peak;
+      double level_ms = 0.0;
       int failed = 0;
       for (int s = 0; s < seeds; ++s) {
         const std::uint64_t seed = kSeedBase + static_cast<std::uint64_t>(s);
@@ -176,17 +271,130 @@ int main(int argc, char** argv) {
         }
         const auto verify_level = sample_schedule(unit, level, nullptr);
         const auto verify_tilted = sample_schedule(unit, tilted, nullptr);
-        level_peak.push_back(
-            heading_error_stats(out.calibration.mag, out.calibration.accel, verify_level, 0.0).peak_abs_deg);
+        const HeadingErrorStats ls = heading_error_stats(out.calibration.mag, out.calibration.accel, verify_level, 0.0);
+        level_peak.push_back(ls.peak_abs_deg);
+        level_ms += ls.rms_deg * ls.rms_deg;
         tilted_peak.push_back(
             heading_error_stats(out.calibration.mag, out.calibration.accel, verify_tilted, 0.0).peak_abs_deg);
       }
-      std::printf("| %s | %.3f | %.3f | %.3f | %.3f | %d |\n", v.name.c_str(), percentile(level_peak, 0.5),
-                  percentile(level_peak, 0.9), percentile(tilted_peak, 0.5), percentile(tilted_peak, 0.9), failed);
+      const double median = percentile(level_peak, 0.5);
+      const double rms = level_peak.empty() ? 0.0 : std::sqrt(level_ms / static_cast<double>(level_peak.size()));
+      std::printf("| %s | %.3f | %.3f | %.3f | %.3f | %d | %.3f | %.2f | %.2f |\n", v.name.c_str(), median,
+                  percentile(level_peak, 0.9), percentile(tilted_peak, 0.5), percentile(tilted_peak, 0.9), failed, rms,
+                  median > 0.0 ? bound_median / median : 0.0, rms > 0.0 ? bound_rms / rms : 0.0);
+    }
+    std::printf("| Cramer-Rao bound | %.3f | %.3f | | | | %.3f | 1 | 1 |\n\n", bound_median,
+                percentile(bound_peaks, 0.9), bound_rms);
+    std::printf("Bound RMS level error %.4f deg: magnetometer %.4f, accelerometer %.4f (as RMS).\n\n", bound_rms,
+                std::sqrt(bound_mag_ms / seeds), std::sqrt(bound_acc_ms / seeds));
+  }
+  }
+
+  if (section("outliers")) {
+    // paper46 x 10 samples (460 rows, as on the rig), sigma 0.002.
+    const std::vector<Attitude> schedule = paper46_schedule();
+    std::vector<Attitude> ten;
+    for (const Attitude& a : schedule) {
+      for (int k = 0; k < 10; ++k) ten.push_back(a);
+    }
+    struct Corruption {
+      std::string name;
+      std::function<void(std::vector<Sample>&, const Unit&, std::mt19937_64&)> apply;
+    };
+    const std::vector<Corruption> corruptions{
+        {"clean", [](std::vector<Sample>&, const Unit&, std::mt19937_64&) {}},
+        {"row 101 mx = 5000", [](std::vector<Sample>& c, const Unit&, std::mt19937_64&) { c[101].mag_raw_uT.x() = 5000.0; }},
+        {"row 101 mx = 200", [](std::vector<Sample>& c, const Unit&, std::mt19937_64&) { c[101].mag_raw_uT.x() = 200.0; }},
+        {"row 101 mx = 1e30", [](std::vector<Sample>& c, const Unit&, std::mt19937_64&) { c[101].mag_raw_uT.x() = 1e30; }},
+        {"1 % spikes", [](std::vector<Sample>& c, const Unit& u, std::mt19937_64& r) { add_spikes(c, 0.01, u, r); }},
+        {"5 % spikes", [](std::vector<Sample>& c, const Unit& u, std::mt19937_64& r) { add_spikes(c, 0.05, u, r); }},
+    };
+    std::printf("## Gross outliers: paper46 x 10 samples (460 rows), sigma 0.002, %d seeds\n\n", seeds);
+    std::printf("Median peak level heading error (deg) / runs not ok / median samples rejected. Spikes: on one\n"
+                "random axis, random sign, log-uniform 0.2-100 x the field (or g).\n\n");
+    std::printf("| method |");
+    for (const auto& c : corruptions) std::printf(" %s |", c.name.c_str());
+    std::printf("\n|---|");
+    for (std::size_t k = 0; k < corruptions.size(); ++k) std::printf("---|");
+    std::printf("\n");
+    for (const Variant& v : variants) {
+      if (v.name.find('(') != std::string::npos) continue;
+      std::printf("| %s |", v.name.c_str());
+      for (const auto& c : corruptions) {
+        std::vector<double> peaks;
+        std::vector<double> rejected;
+        int not_ok = 0;
+        for (int s = 0; s < seeds; ++s) {
+          const std::uint64_t seed = kSeedBase + static_cast<std::uint64_t>(s);
+          const Unit unit = random_unit(seed, 0.002);
+          std::mt19937_64 noise(seed ^ 0x9e3779b97f4a7c15ULL);
+          std::vector<Sample> cal = sample_schedule(unit, ten, &noise);
+          std::mt19937_64 spike_rng(seed ^ 0x2545f4914f6cdd1dULL);
+          c.apply(cal, unit, spike_rng);
+          const CalibrationOutcome out = calibrate(cal, v.method);
+          if (out.status != FitStatus::ok) {
+            ++not_ok;
+            continue;
+          }
+          peaks.push_back(level_peak(out, sample_schedule(unit, level, nullptr)));
+          rejected.push_back(static_cast<double>(out.calibration.quality.samples_rejected));
+        }
+        std::printf(" %.3f / %d / %.0f |", percentile(peaks, 0.5), not_ok, percentile(rejected, 0.5));
+      }
+      std::printf("\n");
     }
     std::printf("\n");
   }
 
+  if (section("clean")) {
+    // How often clean Gaussian data lose a good sample.
+    struct CleanCase {
+      std::string name;
+      std::vector<Attitude> schedule;
+      int per_position;
+      double sigma;
+    };
+    const std::vector<CleanCase> cases{{"paper46 x 10, sigma 0.002", paper46_schedule(), 10, 0.002},
+                                       {"paper46 x 10, sigma 0.005", paper46_schedule(), 10, 0.005},
+                                       {"three-axis x 10, sigma 0.002", three_axis_schedule(), 10, 0.002},
+                                       {"paper46 x 1, sigma 0.002", paper46_schedule(), 1, 0.002}};
+    std::printf("## Clean Gaussian data: runs that rejected at least one sample, of %d runs\n\n", clean_runs);
+    std::printf("| method |");
+    for (const auto& c : cases) std::printf(" %s |", c.name.c_str());
+    std::printf("\n|---|");
+    for (std::size_t k = 0; k < cases.size(); ++k) std::printf("---|");
+    std::printf("\n");
+    for (const Variant& v : variants) {
+      if (v.name.find('(') != std::string::npos) continue;
+      std::printf("| %s |", v.name.c_str());
+      for (const auto& c : cases) {
+        std::vector<Attitude> rows;
+        for (const Attitude& a : c.schedule) {
+          for (int k = 0; k < c.per_position; ++k) rows.push_back(a);
+        }
+        int runs_with_rejection = 0;
+        int not_ok = 0;
+        for (int s = 0; s < clean_runs; ++s) {
+          const std::uint64_t seed = kSeedBase + 1000003ULL * static_cast<std::uint64_t>(s + 1);
+          const Unit unit = random_unit(seed, c.sigma);
+          std::mt19937_64 noise(seed ^ 0x9e3779b97f4a7c15ULL);
+          const CalibrationOutcome out = calibrate(sample_schedule(unit, rows, &noise), v.method);
+          if (out.status != FitStatus::ok) {
+            ++not_ok;
+          } else if (out.calibration.quality.samples_rejected > 0) {
+            ++runs_with_rejection;
+          }
+        }
+        std::printf(" %d", runs_with_rejection);
+        if (not_ok > 0) std::printf(" (%d not ok)", not_ok);
+        std::printf(" |");
+      }
+      std::printf("\n");
+    }
+    std::printf("\n");
+  }
+
+  if (!section("timing")) return 0;
   // Compute time for one calibration of the 46 paper positions.
   const Unit unit = random_unit(kSeedBase, 0.002);
   std::mt19937_64 noise(kSeedBase);
@@ -211,11 +419,45 @@ int main(int argc, char** argv) {
       step = median_time_us([&] { sink = sink + solve_cia_linear(h, g).R(0, 0); }, repeats);
     } else if (v.method == Method::cia) {
       step = median_time_us([&] { sink = sink + solve_cia_so3(h, g).R(0, 0); }, repeats);
+    } else if (v.method == Method::cia_joint) {
+      const CalibrationOutcome c = calibrate(cal, Method::cia);
+      CiaJointStart start;
+      start.mag_matrix = c.calibration.mag.matrix;
+      start.mag_offset_uT = c.calibration.mag.offset_uT;
+      start.accel_matrix = c.calibration.accel.matrix;
+      start.accel_offset_mps2 = c.calibration.accel.offset_mps2;
+      start.accel_columns_observed = c.calibration.accel.columns_observed;
+      std::vector<Eigen::Vector3d> m_raw;
+      std::vector<Eigen::Vector3d> a_raw;
+      for (const Sample& smp : cal) {
+        m_raw.push_back(smp.mag_raw_uT);
+        a_raw.push_back(smp.accel_raw_mps2);
+      }
+      step = median_time_us(
+          [&] {
+            sink = sink + fit_cia_joint(m_raw, a_raw, start, c.calibration.quality.field_magnitude_mean_uT,
+                                        kStandardGravity_mps2)
+                              .mag_matrix(0, 0);
+          },
+          repeats);
     } else if (v.method == Method::reference) {
       step = median_time_us([&] { sink = sink + fit_reference(cal).Q(0, 0); }, repeats);
     }
     std::printf("| %s | %.1f | %s |\n", v.name.c_str(), total,
                 v.method == Method::ellipsoid ? "-" : std::to_string(static_cast<int>(step + 0.5)).c_str());
+  }
+
+  // Compute time at a large sample count (paper46 positions cycled), in process.
+  {
+    std::mt19937_64 big_rng(kSeedBase + 7);
+    const std::vector<Sample> big = sample_cycling(unit, paper46_schedule(), static_cast<std::size_t>(large_samples), big_rng);
+    std::printf("\n## Compute time, %d samples (median of 11 runs, milliseconds)\n\n| method | calibrate() total |\n|---|---|\n",
+                large_samples);
+    for (const Variant& v : variants) {
+      if (v.name.find('(') != std::string::npos) continue;
+      const double us = median_time_us([&] { sink = sink + calibrate(big, v.method).calibration.mag.matrix(0, 0); }, 11);
+      std::printf("| %s | %.1f |\n", v.name.c_str(), us / 1000.0);
+    }
   }
 
   // Ellipsoid fit time against the number of samples (random attitudes, sigma 0.002).

@@ -123,20 +123,30 @@ Ellipse2 fit_ellipse_2d(const std::vector<Eigen::Vector2d>& points) {
   return out;
 }
 
+// Index of the bin nearest in angle to unit u among the 26 directions (i, j, k) / |.|,
+// i, j, k in {-1, 0, 1} not all 0, numbered with x outermost and z innermost. The dot product
+// with a bin of n nonzero components is (sum of |u| over them) / sqrt(n), largest when those are
+// the n largest |u_j| with their signs: the best of three candidates, no search over 26.
+std::size_t nearest_bin(const Eigen::Vector3d& u) {
+  const Eigen::Vector3d a = u.cwiseAbs();
+  std::array<int, 3> order{0, 1, 2};
+  if (a(order[0]) < a(order[1])) std::swap(order[0], order[1]);
+  if (a(order[1]) < a(order[2])) std::swap(order[1], order[2]);
+  if (a(order[0]) < a(order[1])) std::swap(order[0], order[1]);
+  const double d1 = a(order[0]);
+  const double d2 = (a(order[0]) + a(order[1])) / std::sqrt(2.0);
+  const double d3 = (a(0) + a(1) + a(2)) / std::sqrt(3.0);
+  const int used = d3 > d2 && d3 > d1 ? 3 : (d2 > d1 ? 2 : 1);
+  std::array<int, 3> c{0, 0, 0};
+  for (int k = 0; k < used; ++k) c[static_cast<std::size_t>(order[static_cast<std::size_t>(k)])] = u(order[static_cast<std::size_t>(k)]) < 0.0 ? -1 : 1;
+  const int index = (c[0] + 1) * 9 + (c[1] + 1) * 3 + (c[2] + 1);
+  return static_cast<std::size_t>(index > 13 ? index - 1 : index);
+}
+
 }  // namespace
 
 DirectionCoverage direction_coverage(std::span<const Eigen::Vector3d> vectors) {
   DirectionCoverage coverage;
-  std::array<Eigen::Vector3d, 26> bins;
-  int b = 0;
-  for (int i = -1; i <= 1; ++i) {
-    for (int j = -1; j <= 1; ++j) {
-      for (int k = -1; k <= 1; ++k) {
-        if (i == 0 && j == 0 && k == 0) continue;
-        bins[static_cast<std::size_t>(b++)] = Eigen::Vector3d(i, j, k).normalized();
-      }
-    }
-  }
   std::array<bool, 26> hit{};
   Eigen::Matrix3d t = Eigen::Matrix3d::Zero();
   std::size_t count = 0;
@@ -144,20 +154,12 @@ DirectionCoverage direction_coverage(std::span<const Eigen::Vector3d> vectors) {
     const double norm = v.norm();
     if (!(norm > 0.0) || !std::isfinite(norm)) continue;
     const Eigen::Vector3d u = v / norm;
-    t.noalias() += u * u.transpose();
+    t.selfadjointView<Eigen::Lower>().rankUpdate(u);
     ++count;
-    std::size_t best = 0;
-    double best_dot = -2.0;
-    for (std::size_t i = 0; i < bins.size(); ++i) {
-      const double d = bins[i].dot(u);
-      if (d > best_dot) {
-        best_dot = d;
-        best = i;
-      }
-    }
-    hit[best] = true;
+    hit[nearest_bin(u)] = true;
   }
   if (count == 0) return coverage;
+  t = Eigen::Matrix3d(t.selfadjointView<Eigen::Lower>());
   t /= static_cast<double>(count);
   const Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> eig(t);
   coverage.isotropy = std::clamp(3.0 * eig.eigenvalues()(0), 0.0, 1.0);

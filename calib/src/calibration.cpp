@@ -4,6 +4,8 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstdio>
+#include <limits>
 #include <numbers>
 #include <string>
 
@@ -11,6 +13,7 @@
 
 #include "compass/calib/accel.hpp"
 #include "compass/calib/attitude.hpp"
+#include "compass/calib/cia_joint.hpp"
 #include "compass/calib/ellipsoid.hpp"
 
 namespace compass::calib {
@@ -136,13 +139,15 @@ FitAttempt fit_once(std::span<const Sample> samples, Method method, const Calibr
       break;
     }
     case Method::cia_linear:
-    case Method::cia: {
+    case Method::cia:
+    case Method::cia_joint: {
       std::vector<Eigen::Vector3d> h(n);
       for (std::size_t i = 0; i < n; ++i) h[i] = G * (mag[i] - ellipsoid.center);
       const CiaResult r = method == Method::cia_linear ? solve_cia_linear(h, g_body, options.cia_linear)
                                                        : solve_cia_so3(h, g_body, options.cia_so3);
       if (r.status != FitStatus::ok) {
-        return failure(r.status, std::string("constant intersection angle (") + to_string(method) +
+        return failure(r.status, std::string("constant intersection angle (") +
+                                     to_string(method == Method::cia_linear ? method : Method::cia) +
                                      ") failed: " + to_string(r.status));
       }
       cal.mag.matrix = scale * r.R * G;
@@ -158,6 +163,37 @@ FitAttempt fit_once(std::span<const Sample> samples, Method method, const Calibr
       if (method == Method::cia) {
         for (int k = 0; k < 3; ++k) {
           q.extra.emplace_back(std::string("cia_rotation_sigma_") + "xyz"[k] + "_deg", r.rotation_sigma_deg(k));
+        }
+      }
+      if (method == Method::cia_joint) {
+        CiaJointStart start;
+        start.mag_matrix = cal.mag.matrix;
+        start.mag_offset_uT = cal.mag.offset_uT;
+        start.accel_matrix = cal.accel.matrix;
+        start.accel_offset_mps2 = cal.accel.offset_mps2;
+        start.accel_columns_observed = cal.accel.columns_observed;
+        const CiaJointResult j = fit_cia_joint(mag, acc, start, scale, g, options.cia_joint);
+        if (j.status != FitStatus::ok) {
+          return failure(j.status, std::string("joint fit (cia-joint) failed: ") + to_string(j.status));
+        }
+        cal.mag.matrix = j.mag_matrix;
+        cal.mag.offset_uT = j.mag_offset_uT;
+        cal.accel.matrix = j.accel_matrix;
+        cal.accel.offset_mps2 = j.accel_offset_mps2;
+        q.rotation_angle_deg = rotation_angle_deg(nearest_rotation(j.mag_matrix * G.inverse()));
+        q.iterations += j.iterations;
+        q.extra.emplace_back("cia_joint_dip_deg", j.dip_deg);
+        q.extra.emplace_back("cia_joint_iterations", j.iterations);
+        q.extra.emplace_back("cia_joint_parameters", j.parameters);
+        q.extra.emplace_back("cia_joint_cost", j.cost);
+        q.extra.emplace_back("cia_joint_start_cost", j.start_cost);
+        q.extra.emplace_back("cia_joint_mag_sigma_rel", j.mag_sigma_rel);
+        q.extra.emplace_back("cia_joint_accel_sigma_rel", j.accel_sigma_rel);
+        for (std::size_t i = 0; i < n; ++i) {
+          const Eigen::Vector3d a = apply(cal.accel, acc[i]);
+          const double norm = a.norm();
+          if (!(norm > 0.0)) return failure(FitStatus::invalid_input, "a calibrated accelerometer sample is zero");
+          g_body[i] = -a / norm;
         }
       }
       break;
@@ -290,7 +326,158 @@ std::vector<double> outlier_scores(const Channels& channels, const std::vector<b
   return score;
 }
 
+// Robust centre of the raw magnetometer readings: a sphere fitted by iteratively reweighted
+// least squares (Cauchy weights on the radial residual, scale from its MAD), started from the
+// componentwise median after dropping readings more than 3 median radii away. The componentwise
+// median alone can be 40 uT off on a two-axis schedule (the field points down most of the
+// time); the sphere centre is within the few uT that soft iron and scale errors allow.
+// Large inputs are subsampled (every k-th reading, at most ~2048): it is only a start.
+Eigen::Vector3d robust_sphere_centre(std::span<const Sample> samples) {
+  const std::size_t stride = std::max<std::size_t>(1, samples.size() / 2048);
+  std::vector<Eigen::Vector3d> m;
+  for (std::size_t i = 0; i < samples.size(); i += stride) m.push_back(samples[i].mag_raw_uT);
+  std::vector<double> x(m.size()), y(m.size()), z(m.size());
+  for (std::size_t i = 0; i < m.size(); ++i) {
+    x[i] = m[i].x();
+    y[i] = m[i].y();
+    z[i] = m[i].z();
+  }
+  Eigen::Vector3d centre(median_of(x), median_of(y), median_of(z));
+  std::vector<double> r(m.size());
+  for (std::size_t i = 0; i < m.size(); ++i) r[i] = (m[i] - centre).stableNorm();
+  const double r0 = median_of(r);
+  if (!(r0 > 0.0) || !std::isfinite(r0)) return centre;
+  std::vector<Eigen::Vector3d> near;
+  for (std::size_t i = 0; i < m.size(); ++i) {
+    if (r[i] <= 3.0 * r0) near.push_back((m[i] - centre) / r0);  // scaled to ~unit radius
+  }
+  if (near.size() < 10) return centre;
+  // |y|^2 = 2 c . y + k, k = R^2 - |c|^2, weighted.
+  std::vector<double> w(near.size(), 1.0);
+  std::vector<double> e(near.size());
+  Eigen::Vector3d c = Eigen::Vector3d::Zero();
+  for (int it = 0; it < 4; ++it) {
+    Eigen::Matrix4d normal = Eigen::Matrix4d::Zero();
+    Eigen::Vector4d rhs = Eigen::Vector4d::Zero();
+    for (std::size_t i = 0; i < near.size(); ++i) {
+      const Eigen::Vector4d row(2.0 * near[i].x(), 2.0 * near[i].y(), 2.0 * near[i].z(), 1.0);
+      normal += w[i] * row * row.transpose();
+      rhs += w[i] * near[i].squaredNorm() * row;
+    }
+    const Eigen::Vector4d sol = normal.ldlt().solve(rhs);
+    const double radius_sq = sol(3) + sol.head<3>().squaredNorm();
+    if (!sol.allFinite() || !(radius_sq > 0.0)) break;
+    c = sol.head<3>();
+    const double radius = std::sqrt(radius_sq);
+    for (std::size_t i = 0; i < near.size(); ++i) e[i] = (near[i] - c).norm() - radius;
+    std::vector<double> abs_e(e.size());
+    for (std::size_t i = 0; i < e.size(); ++i) abs_e[i] = std::abs(e[i]);
+    const double scale = std::max(1.4826 * median_of(abs_e), 1e-3);
+    for (std::size_t i = 0; i < near.size(); ++i) {
+      const double u = e[i] / (2.5 * scale);
+      w[i] = 1.0 / (1.0 + u * u);
+    }
+  }
+  return centre + r0 * c;
+}
+
+// Robust start: samples whose raw magnetometer distance from the robust centre, or raw
+// accelerometer magnitude, is more than `fraction` away from the median of those are gross
+// (a spike of hundreds of uT, 1e30) and stay out of the first fit. Real data (soft iron and
+// scale errors of a few percent) stay within about 10 % of the median radius; the rounds that
+// follow judge every sample against a fit again.
+std::vector<bool> robust_start(std::span<const Sample> samples, double fraction, double accel_fraction,
+                               std::size_t max_rejected) {
+  const std::size_t n = samples.size();
+  std::vector<bool> kept(n, true);
+  if (!(fraction > 0.0) || !(accel_fraction > 0.0) || max_rejected == 0) return kept;
+  const Eigen::Vector3d centre = robust_sphere_centre(samples);
+  std::vector<double> radius(n), accel(n);
+  for (std::size_t i = 0; i < n; ++i) {
+    radius[i] = (samples[i].mag_raw_uT - centre).stableNorm();
+    accel[i] = samples[i].accel_raw_mps2.stableNorm();
+  }
+  const double radius_median = median_of(radius);
+  const double accel_median = median_of(accel);
+  if (!(radius_median > 0.0) || !(accel_median > 0.0) || !std::isfinite(radius_median) || !std::isfinite(accel_median)) {
+    return kept;
+  }
+  std::vector<std::pair<double, std::size_t>> gross;
+  for (std::size_t i = 0; i < n; ++i) {
+    const double score = std::max(std::abs(radius[i] / radius_median - 1.0) / fraction,
+                                  std::abs(accel[i] / accel_median - 1.0) / accel_fraction);
+    if (!(score <= 1.0)) gross.emplace_back(std::isfinite(score) ? score : std::numeric_limits<double>::max(), i);
+  }
+  std::sort(gross.begin(), gross.end(), [](const auto& a, const auto& b) { return a.first > b.first; });
+  if (gross.size() > max_rejected) gross.resize(max_rejected);
+  for (const auto& g : gross) kept[g.second] = false;
+  return kept;
+}
+
+std::string format_line(const char* format, double a, double b, double c = 0.0) {
+  char buffer[256];
+  std::snprintf(buffer, sizeof buffer, format, a, b, c);
+  return buffer;
+}
+
+double extra_value(const Quality& q, const std::string& name, double fallback = 0.0) {
+  for (const auto& [key, value] : q.extra) {
+    if (key == name) return value;
+  }
+  return fallback;
+}
+
+// Empty when the fit is plausible; else one line saying which figure is beyond its threshold.
+std::string implausibility(const Calibration& cal, const PlausibilityOptions& o) {
+  if (!o.enabled) return {};
+  const Quality& q = cal.quality;
+  const double field_sd = q.field_magnitude_mean_uT > 0.0 ? q.field_magnitude_std_uT / q.field_magnitude_mean_uT
+                                                          : std::numeric_limits<double>::infinity();
+  if (!(field_sd <= o.max_field_sd_rel)) {
+    return format_line("calibrated field magnitude varies by %.3g %% (sd/mean), more than %.3g %%", 100.0 * field_sd,
+                       100.0 * o.max_field_sd_rel);
+  }
+  const double gravity_sd =
+      q.gravity_mean_mps2 > 0.0 ? q.gravity_std_mps2 / q.gravity_mean_mps2 : std::numeric_limits<double>::infinity();
+  if (!(gravity_sd <= o.max_gravity_sd_rel)) {
+    return format_line("calibrated gravity magnitude varies by %.3g %% (sd/mean), more than %.3g %%", 100.0 * gravity_sd,
+                       100.0 * o.max_gravity_sd_rel);
+  }
+  // The ellipsoid method leaves the misalignment rotation in: its dip spread is not a residual.
+  if (cal.method != Method::ellipsoid && !(q.dip_std_deg <= o.max_dip_sd_deg)) {
+    return format_line("dip angle varies by %.3g deg (sd), more than %.3g deg", q.dip_std_deg, o.max_dip_sd_deg);
+  }
+  if (cal.method == Method::reference) {
+    const double noise_uT = std::max(q.mag_residual_rms, o.noise_floor_rel) * q.field_magnitude_mean_uT;
+    const double residual_uT = extra_value(q, "reference_residual_rms_uT");
+    if (!(residual_uT <= o.max_reference_residual_ratio * noise_uT)) {
+      return format_line(
+          "residual against encoder truth %.3g uT is %.3g times the noise (%.3g uT): the attitudes do not describe "
+          "the data",
+          residual_uT, residual_uT / noise_uT, noise_uT);
+    }
+    if (!(q.predicted_heading_sigma_deg <= o.max_predicted_heading_sigma_deg)) {
+      return format_line("predicted heading sigma %.3g deg exceeds %.3g deg", q.predicted_heading_sigma_deg,
+                         o.max_predicted_heading_sigma_deg);
+    }
+  }
+  return {};
+}
+
 CalibrationOutcome calibrate_with(std::span<const Sample> samples, Method method, const CalibrationOptions& options) {
+  // cia-joint weighs every residual by the noise: a spike left in would pull all parameters at
+  // once. Its samples are therefore those the robust cia procedure keeps; its own rounds then
+  // judge every sample again against the joint fit.
+  std::vector<bool> start_kept;
+  if (method == Method::cia_joint && options.outliers.enabled) {
+    CalibrationOptions cia_options = options;
+    cia_options.plausibility.enabled = false;
+    const CalibrationOutcome cia = calibrate_with(samples, Method::cia, cia_options);
+    if (cia.status == FitStatus::ok) {
+      start_kept.resize(samples.size());
+      for (std::size_t i = 0; i < samples.size(); ++i) start_kept[i] = !cia.rejected[i];
+    }
+  }
   CalibrationOutcome outcome;
   const std::size_t n = samples.size();
   outcome.rejected.assign(n, false);
@@ -301,15 +488,30 @@ CalibrationOutcome calibrate_with(std::span<const Sample> samples, Method method
       static_cast<std::size_t>(std::floor(std::clamp(options.outliers.max_rejected_fraction, 0.0, 1.0) *
                                           static_cast<double>(n)));
   std::vector<bool> kept(n, true);
+  bool concentrated = false;
+  if (!start_kept.empty()) {
+    kept = start_kept;
+    concentrated = true;  // already done by the cia pass
+  } else if (options.outliers.enabled) {
+    kept = robust_start(samples, options.outliers.gross_fraction, options.outliers.accel_gross_fraction, max_rejected);
+  }
+  const bool screened = std::find(kept.begin(), kept.end(), false) != kept.end();
   FitAttempt best;
   const int rounds = options.outliers.enabled ? std::max(0, options.outliers.max_rounds) : 0;
-  for (int round = 0;; ++round) {
-    std::vector<Sample> subset;
-    subset.reserve(n);
+  std::vector<Sample> subset;
+  subset.reserve(n);
+  const auto fit_kept = [&](const std::vector<bool>& which) {
+    subset.clear();
     for (std::size_t i = 0; i < n; ++i) {
-      if (kept[i]) subset.push_back(samples[i]);
+      if (which[i]) subset.push_back(samples[i]);
     }
-    FitAttempt attempt = fit_once(subset, method, options);
+    return fit_once(subset, method, options);
+  };
+  const auto scores_of = [&](const FitAttempt& fit, const std::vector<bool>& which) {
+    return outlier_scores(residual_channels(fit, samples, method, options), which, options.outliers.k_sigma);
+  };
+  for (int round = 0;; ++round) {
+    FitAttempt attempt = fit_kept(kept);
     if (attempt.status != FitStatus::ok) {
       if (round == 0) {
         outcome.status = attempt.status;
@@ -323,32 +525,77 @@ CalibrationOutcome calibrate_with(std::span<const Sample> samples, Method method
     if (round >= rounds || max_rejected == 0) break;
     // Every sample, rejected ones included, is judged against the current fit, so a sample
     // rejected because an outlier distorted the first fit comes back once the fit is clean.
-    const std::vector<double> score =
-        outlier_scores(residual_channels(best, samples, method, options), kept, options.outliers.k_sigma);
+    std::vector<double> score = scores_of(best, kept);
     std::vector<std::size_t> order;
     for (std::size_t i = 0; i < n; ++i) {
-      if (score[i] > 1.0) order.push_back(i);
+      if (!(score[i] <= 1.0)) order.push_back(i);
+    }
+    if (!concentrated && (screened || !order.empty())) {
+      // Contaminated data: several outliers bend the first fit and inflate the MAD of every
+      // residual, so some hide below the threshold. Concentration steps (as in least trimmed
+      // squares) refit on the samples with the lowest scores, leaving out as many as may be
+      // rejected, until that set is stable; the rounds below then start from a clean fit and
+      // bring every good sample back. Clean data (nothing over the threshold) never get here.
+      concentrated = true;
+      // Leave out twice as many as look bad now (the screened ones and those over the
+      // threshold), within the cap: enough for what hides below the inflated threshold, while
+      // the high-leverage positions a bent fit scores badly (pitch +-90) mostly stay in.
+      const std::size_t suspect = static_cast<std::size_t>(std::count(kept.begin(), kept.end(), false)) + order.size();
+      const std::size_t trim = std::min(max_rejected, 2 * suspect + 1);
+      for (double& v : score) {
+        if (std::isnan(v)) v = std::numeric_limits<double>::infinity();
+      }
+      for (int step = 0; step < 4; ++step) {
+        std::vector<std::size_t> by_score(n);
+        for (std::size_t i = 0; i < n; ++i) by_score[i] = i;
+        std::stable_sort(by_score.begin(), by_score.end(), [&](std::size_t a, std::size_t b) { return score[a] < score[b]; });
+        std::vector<bool> core(n, false);
+        for (std::size_t k = 0; k < n - trim; ++k) core[by_score[k]] = true;
+        if (core == kept) break;
+        FitAttempt trimmed = fit_kept(core);
+        if (trimmed.status != FitStatus::ok) break;
+        kept = std::move(core);
+        best = std::move(trimmed);
+        score = scores_of(best, kept);
+        for (double& v : score) {
+          if (std::isnan(v)) v = std::numeric_limits<double>::infinity();
+        }
+      }
+      order.clear();
+      for (std::size_t i = 0; i < n; ++i) {
+        if (!(score[i] <= 1.0)) order.push_back(i);
+      }
     }
     std::sort(order.begin(), order.end(), [&](std::size_t a, std::size_t b) { return score[a] > score[b]; });
     if (order.size() > max_rejected) order.resize(max_rejected);
     std::vector<bool> next(n, true);
     for (std::size_t i : order) next[i] = false;
-    if (next == kept) break;
+    if (next == kept) {
+      for (std::size_t i = 0; i < n; ++i) outcome.rejected[i] = !kept[i];
+      break;
+    }
     kept = std::move(next);
   }
-  outcome.status = FitStatus::ok;
   outcome.calibration = std::move(best.calibration);
   Quality& q = outcome.calibration.quality;
   q.samples_total = n;
   q.samples_rejected = static_cast<std::size_t>(std::count(outcome.rejected.begin(), outcome.rejected.end(), true));
   q.samples_used = n - q.samples_rejected;
+  const std::string why = implausibility(outcome.calibration, options.plausibility);
+  if (!why.empty()) {
+    outcome.status = FitStatus::implausible;
+    outcome.message = std::string(to_string(method)) + " fit is implausible: " + why;
+    return outcome;
+  }
+  outcome.status = FitStatus::ok;
   return outcome;
 }
 
 }  // namespace
 
 std::optional<Method> parse_method(std::string_view name) {
-  for (Method m : {Method::ellipsoid, Method::cia_linear, Method::cia, Method::reference, Method::automatic}) {
+  for (Method m : {Method::ellipsoid, Method::cia_linear, Method::cia, Method::cia_joint, Method::reference,
+                   Method::automatic}) {
     if (name == to_string(m)) return m;
   }
   if (name == "auto") return Method::automatic;
@@ -400,14 +647,35 @@ CalibrationOutcome calibrate(std::span<const Sample> samples, Method method, con
     return outcome;
   }
   if (method == Method::automatic) {
+    // reference when the encoder truth describes the data (plausible fit), else the
+    // reference-free cia-joint (and cia if that fails); implausible when nothing is plausible.
+    CalibrationOutcome reference;
     if (all_truth) {
-      CalibrationOutcome reference = calibrate_with(samples, Method::reference, options);
+      reference = calibrate_with(samples, Method::reference, options);
       if (reference.status == FitStatus::ok) return reference;
-      CalibrationOutcome cia = calibrate_with(samples, Method::cia, options);
-      cia.calibration.quality.extra.emplace_back("reference_fallback", 1.0);
-      return cia;
     }
-    return calibrate_with(samples, Method::cia, options);
+    CalibrationOutcome free = calibrate_with(samples, Method::cia_joint, options);
+    if (free.status != FitStatus::ok && free.status != FitStatus::implausible) {
+      CalibrationOutcome cia = calibrate_with(samples, Method::cia, options);
+      if (cia.status == FitStatus::ok || cia.status == FitStatus::implausible) {
+        cia.calibration.quality.extra.emplace_back("cia_joint_fallback", 1.0);
+        free = std::move(cia);
+      }
+    }
+    if (all_truth) {
+      free.calibration.quality.extra.emplace_back("reference_fallback", 1.0);
+      if (reference.status == FitStatus::implausible) {
+        free.calibration.quality.extra.emplace_back("reference_implausible", 1.0);
+        free.calibration.quality.extra.emplace_back("reference_residual_rms_uT",
+                                                    extra_value(reference.calibration.quality, "reference_residual_rms_uT"));
+        free.calibration.quality.extra.emplace_back("reference_predicted_heading_sigma_deg",
+                                                    reference.calibration.quality.predicted_heading_sigma_deg);
+      }
+      if (free.status == FitStatus::implausible && reference.status == FitStatus::implausible) {
+        free.message = "no method gives a plausible fit: " + reference.message + "; " + free.message;
+      }
+    }
+    return free;
   }
   return calibrate_with(samples, method, options);
 }

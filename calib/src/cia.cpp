@@ -99,33 +99,34 @@ std::pair<double, double> dot_stats(std::span<const Eigen::Vector3d> h, const st
   return {mean, std::sqrt(ss / n)};
 }
 
-// Tikhonov filter quantities for one lambda, from the SVD of Phi and beta = U^T y.
+// Tikhonov filter quantities for one lambda, from the singular values s of Phi and
+// z = V^T Phi^T y (= s * beta with beta = U^T y): the SVD of Phi itself is never formed (the
+// normal matrix Phi^T Phi = V diag(s^2) V^T gives s and V in O(N) time and memory).
+// |Phi x - y|^2 = |y|^2 - sum (2 f - f^2) beta^2 with the filter factors f = s^2 / (s^2 + l^2).
 struct TikhonovEval {
   double residual_sq;  // |Phi x - y|^2
   double solution_sq;  // |x|^2
   double dof;          // N - trace(A_lambda)
 };
 
-TikhonovEval tikhonov_eval(const Eigen::VectorXd& s, const Eigen::VectorXd& beta, double y_perp_sq, double n,
-                           double lambda) {
+TikhonovEval tikhonov_eval(const Eigen::VectorXd& s, const Eigen::VectorXd& z, double y_sq, double n, double lambda) {
   const double l2 = lambda * lambda;
-  TikhonovEval e{y_perp_sq, 0.0, n};
+  TikhonovEval e{y_sq, 0.0, n};
   for (Eigen::Index i = 0; i < s.size(); ++i) {
     const double s2 = s(i) * s(i);
-    const double f = s2 / (s2 + l2);
-    const double r = (1.0 - f) * beta(i);
-    e.residual_sq += r * r;
-    if (s(i) > 0.0) {
-      const double xi = f * beta(i) / s(i);
-      e.solution_sq += xi * xi;
-    }
-    e.dof -= f;
+    const double d = s2 + l2;
+    if (!(d > 0.0)) continue;
+    const double z2 = z(i) * z(i);
+    e.residual_sq -= z2 * (2.0 / d - s2 / (d * d));
+    e.solution_sq += z2 / (d * d);
+    e.dof -= s2 / d;
   }
+  e.residual_sq = std::max(e.residual_sq, 0.0);
   return e;
 }
 
-double gcv_value(const Eigen::VectorXd& s, const Eigen::VectorXd& beta, double y_perp_sq, double n, double lambda) {
-  const TikhonovEval e = tikhonov_eval(s, beta, y_perp_sq, n, lambda);
+double gcv_value(const Eigen::VectorXd& s, const Eigen::VectorXd& z, double y_sq, double n, double lambda) {
+  const TikhonovEval e = tikhonov_eval(s, z, y_sq, n, lambda);
   if (!(e.dof > 0.0)) return std::numeric_limits<double>::max();
   return e.residual_sq / (e.dof * e.dof);
 }
@@ -135,10 +136,10 @@ double gcv_value(const Eigen::VectorXd& s, const Eigen::VectorXd& beta, double y
 // ill-posed problems", 1998, ch. 7) is where it turns from the flat branch (residual falling,
 // solution norm steady) to the steep one (solution norm growing on noise): the point of
 // largest curvature with the corner's orientation.
-double l_curve_curvature(const Eigen::VectorXd& s, const Eigen::VectorXd& beta, double y_perp_sq, double n, double t) {
+double l_curve_curvature(const Eigen::VectorXd& s, const Eigen::VectorXd& z, double y_sq, double n, double t) {
   constexpr double kH = 0.02;
   auto point = [&](double tt) {
-    const TikhonovEval e = tikhonov_eval(s, beta, y_perp_sq, n, std::pow(10.0, tt));
+    const TikhonovEval e = tikhonov_eval(s, z, y_sq, n, std::pow(10.0, tt));
     return Eigen::Vector2d(0.5 * std::log(std::max(e.residual_sq, 1e-300)), 0.5 * std::log(std::max(e.solution_sq, 1e-300)));
   };
   const Eigen::Vector2d p0 = point(t - kH);
@@ -157,15 +158,38 @@ double search_log_lambda(F&& objective, double lo, double hi) {
   return detail::minimize_on_grid_then_golden(objective, lo, hi, 120, 40);
 }
 
-// Rows kron(g_i, h_i): x[3j + k] = R(j, k).
-Eigen::MatrixXd design_matrix(std::span<const Eigen::Vector3d> h, const std::vector<Eigen::Vector3d>& g) {
-  Eigen::MatrixXd phi(static_cast<Eigen::Index>(h.size()), 9);
+// Normal equations of the rows kron(g_i, h_i) (x[3j + k] = R(j, k)) with right-hand side 1:
+// Phi^T Phi, Phi^T y and their eigendecomposition (s = sqrt of the eigenvalues, descending).
+struct LinearSystem {
+  Eigen::VectorXd s;  // singular values of Phi, descending
+  Eigen::MatrixXd v;  // right singular vectors (columns)
+  Eigen::VectorXd z;  // V^T Phi^T y
+  double y_sq = 0.0;  // |y|^2 = N
+};
+
+LinearSystem linear_system(std::span<const Eigen::Vector3d> h, const std::vector<Eigen::Vector3d>& g) {
+  using Matrix9d = Eigen::Matrix<double, 9, 9>;
+  using Vector9d = Eigen::Matrix<double, 9, 1>;
+  Matrix9d normal = Matrix9d::Zero();
+  Vector9d rhs = Vector9d::Zero();
+  Vector9d row;
   for (std::size_t i = 0; i < h.size(); ++i) {
-    for (int j = 0; j < 3; ++j) {
-      for (int k = 0; k < 3; ++k) phi(static_cast<Eigen::Index>(i), 3 * j + k) = g[i](j) * h[i](k);
-    }
+    for (int j = 0; j < 3; ++j) row.segment<3>(3 * j) = g[i](j) * h[i];
+    normal.selfadjointView<Eigen::Lower>().rankUpdate(row);
+    rhs += row;
   }
-  return phi;
+  normal = Matrix9d(normal.selfadjointView<Eigen::Lower>());
+  const Eigen::SelfAdjointEigenSolver<Matrix9d> eig(normal);
+  LinearSystem sys;
+  sys.s.resize(9);
+  sys.v.resize(9, 9);
+  for (int i = 0; i < 9; ++i) {
+    sys.s(i) = std::sqrt(std::max(0.0, eig.eigenvalues()(8 - i)));
+    sys.v.col(i) = eig.eigenvectors().col(8 - i);
+  }
+  sys.z = sys.v.transpose() * rhs;
+  sys.y_sq = static_cast<double>(h.size());
+  return sys;
 }
 
 Eigen::Matrix3d reshape_row_major(const Eigen::VectorXd& x) {
@@ -179,9 +203,8 @@ Eigen::Matrix3d reshape_row_major(const Eigen::VectorXd& x) {
 // Rank-truncated linear solution (no regulariser): keep the singular values above the largest
 // relative gap. Used only as an alternative starting point for the SO(3) solver.
 Eigen::Matrix3d truncated_linear_start(std::span<const Eigen::Vector3d> h, const std::vector<Eigen::Vector3d>& g) {
-  const Eigen::MatrixXd phi = design_matrix(h, g);
-  const Eigen::JacobiSVD<Eigen::MatrixXd> svd(phi, Eigen::ComputeThinU | Eigen::ComputeThinV);
-  const Eigen::VectorXd& s = svd.singularValues();
+  const LinearSystem sys = linear_system(h, g);
+  const Eigen::VectorXd& s = sys.s;
   Eigen::Index keep = s.size();
   double best_gap = 1.0;
   for (Eigen::Index i = 0; i + 1 < s.size(); ++i) {
@@ -191,11 +214,9 @@ Eigen::Matrix3d truncated_linear_start(std::span<const Eigen::Vector3d> h, const
       keep = i + 1;
     }
   }
-  const Eigen::VectorXd y = Eigen::VectorXd::Ones(phi.rows());
-  const Eigen::VectorXd beta = svd.matrixU().transpose() * y;
   Eigen::VectorXd x = Eigen::VectorXd::Zero(9);
   for (Eigen::Index i = 0; i < keep; ++i) {
-    if (s(i) > 0.0) x += (beta(i) / s(i)) * svd.matrixV().col(i);
+    if (s(i) > 0.0) x += (sys.z(i) / (s(i) * s(i))) * sys.v.col(i);
   }
   return nearest_rotation(reshape_row_major(x));
 }
@@ -208,19 +229,39 @@ struct So3Run {
   int iterations = 0;
 };
 
-void residuals_and_jacobian(std::span<const Eigen::Vector3d> h, const std::vector<Eigen::Vector3d>& g,
-                            const Eigen::Matrix3d& r, double c, Eigen::VectorXd& res, Eigen::MatrixXd& jac) {
-  const auto n = static_cast<Eigen::Index>(h.size());
-  res.resize(n);
-  jac.resize(n, 4);
-  for (Eigen::Index i = 0; i < n; ++i) {
-    const Eigen::Vector3d rh = r * h[static_cast<std::size_t>(i)];
-    const Eigen::Vector3d& gi = g[static_cast<std::size_t>(i)];
-    res(i) = gi.dot(rh) - c;
+// Gauss-Newton normal equations J^T J and J^T r of the residuals g^T R h - c, accumulated
+// without forming the N x 4 Jacobian.
+void normal_equations(std::span<const Eigen::Vector3d> h, const std::vector<Eigen::Vector3d>& g,
+                      const Eigen::Matrix3d& r, double c, Eigen::Matrix4d& hess, Eigen::Vector4d& grad) {
+  hess.setZero();
+  grad.setZero();
+  Eigen::Vector4d row;
+  for (std::size_t i = 0; i < h.size(); ++i) {
+    const Eigen::Vector3d rh = r * h[i];
+    const Eigen::Vector3d& gi = g[i];
     // d/d delta of g^T Exp(delta) R h at delta = 0: g^T (delta x Rh) = delta . (Rh x g).
-    jac.block<1, 3>(i, 0) = rh.cross(gi).transpose();
-    jac(i, 3) = -1.0;
+    row.head<3>() = rh.cross(gi);
+    row(3) = -1.0;
+    hess.selfadjointView<Eigen::Lower>().rankUpdate(row);
+    grad += (gi.dot(rh) - c) * row;
   }
+  hess = Eigen::Matrix4d(hess.selfadjointView<Eigen::Lower>());
+}
+
+// Singular values (descending) and right singular vectors of the Jacobian from J^T J.
+struct JacobianSpectrum {
+  Eigen::Vector4d s;
+  Eigen::Matrix4d v;
+};
+
+JacobianSpectrum spectrum_of(const Eigen::Matrix4d& hess) {
+  const Eigen::SelfAdjointEigenSolver<Eigen::Matrix4d> eig(hess);
+  JacobianSpectrum out;
+  for (int i = 0; i < 4; ++i) {
+    out.s(i) = std::sqrt(std::max(0.0, eig.eigenvalues()(3 - i)));
+    out.v.col(i) = eig.eigenvectors().col(3 - i);
+  }
+  return out;
 }
 
 double cost_of(std::span<const Eigen::Vector3d> h, const std::vector<Eigen::Vector3d>& g, const Eigen::Matrix3d& r,
@@ -240,13 +281,11 @@ So3Run run_levenberg_marquardt(std::span<const Eigen::Vector3d> h, const std::ve
   run.c = dot_stats(h, g, start).first;
   run.cost = cost_of(h, g, run.R, run.c);
   double mu = 1e-6;
-  Eigen::VectorXd res;
-  Eigen::MatrixXd jac;
+  Eigen::Matrix4d hess;
+  Eigen::Vector4d grad;
   for (int it = 1; it <= options.max_iterations; ++it) {
     run.iterations = it;
-    residuals_and_jacobian(h, g, run.R, run.c, res, jac);
-    const Eigen::Matrix4d hess = jac.transpose() * jac;
-    const Eigen::Vector4d grad = jac.transpose() * res;
+    normal_equations(h, g, run.R, run.c, hess, grad);
     bool accepted = false;
     while (!accepted && mu < 1e16) {
       Eigen::Matrix4d damped = hess;
@@ -313,9 +352,8 @@ CiaResult solve_cia_linear(std::span<const Eigen::Vector3d> h_input, std::span<c
     return result;
   }
 
-  const Eigen::MatrixXd phi = design_matrix(h_sphere, g);
-  const Eigen::JacobiSVD<Eigen::MatrixXd> svd(phi, Eigen::ComputeThinU | Eigen::ComputeThinV);
-  const Eigen::VectorXd& s = svd.singularValues();
+  const LinearSystem sys = linear_system(h_sphere, g);
+  const Eigen::VectorXd& s = sys.s;
   result.singular_values = s;
   result.condition_number = condition_of(s);
   const double smax = s(0);
@@ -328,10 +366,9 @@ CiaResult solve_cia_linear(std::span<const Eigen::Vector3d> h_input, std::span<c
     return result;
   }
 
-  const auto n = static_cast<double>(phi.rows());
-  const Eigen::VectorXd y = Eigen::VectorXd::Ones(phi.rows());
-  const Eigen::VectorXd beta = svd.matrixU().transpose() * y;
-  const double y_perp_sq = std::max(0.0, y.squaredNorm() - beta.squaredNorm());
+  const auto n = sys.y_sq;
+  const Eigen::VectorXd& z = sys.z;
+  const double y_sq = sys.y_sq;
 
   // lambda search range: from well below the smallest useful singular value to the largest.
   const double lo = std::log10(smax) - 9.0;
@@ -343,11 +380,11 @@ CiaResult solve_cia_linear(std::span<const Eigen::Vector3d> h_input, std::span<c
       break;
     case LambdaRule::gcv:
       lambda = std::pow(10.0, search_log_lambda(
-                                  [&](double t) { return gcv_value(s, beta, y_perp_sq, n, std::pow(10.0, t)); }, lo, hi));
+                                  [&](double t) { return gcv_value(s, z, y_sq, n, std::pow(10.0, t)); }, lo, hi));
       break;
     case LambdaRule::l_curve:
       lambda = std::pow(10.0, search_log_lambda(
-                                  [&](double t) { return kLCurveSign * l_curve_curvature(s, beta, y_perp_sq, n, t); },
+                                  [&](double t) { return kLCurveSign * l_curve_curvature(s, z, y_sq, n, t); },
                                   lo, hi));
       break;
   }
@@ -357,7 +394,7 @@ CiaResult solve_cia_linear(std::span<const Eigen::Vector3d> h_input, std::span<c
   const double l2 = lambda * lambda;
   for (Eigen::Index i = 0; i < s.size(); ++i) {
     const double denom = s(i) * s(i) + l2;
-    if (denom > 0.0) x += (s(i) * beta(i) / denom) * svd.matrixV().col(i);
+    if (denom > 0.0) x += (z(i) / denom) * sys.v.col(i);
   }
   result.unprojected = reshape_row_major(x);
   if (!result.unprojected.allFinite() || !(result.unprojected.norm() > 1e-12)) {
@@ -411,11 +448,10 @@ CiaResult solve_cia_so3(std::span<const Eigen::Vector3d> h_input, std::span<cons
 
   // Structural observability: the Jacobian at the start must have full rank 4.
   {
-    Eigen::VectorXd res;
-    Eigen::MatrixXd jac;
-    residuals_and_jacobian(h_sphere, g, start, dot_stats(h_sphere, g, start).first, res, jac);
-    const Eigen::JacobiSVD<Eigen::MatrixXd> svd(jac);
-    const Eigen::VectorXd& s = svd.singularValues();
+    Eigen::Matrix4d hess;
+    Eigen::Vector4d grad;
+    normal_equations(h_sphere, g, start, dot_stats(h_sphere, g, start).first, hess, grad);
+    const Eigen::VectorXd s = spectrum_of(hess).s;
     if (!(s(3) > options.degeneracy_tolerance * s(0))) {
       result.singular_values = s;
       result.condition_number = condition_of(s);
@@ -435,11 +471,11 @@ CiaResult solve_cia_so3(std::span<const Eigen::Vector3d> h_input, std::span<cons
     }
   }
 
-  Eigen::VectorXd res;
-  Eigen::MatrixXd jac;
-  residuals_and_jacobian(h_sphere, g, best.R, best.c, res, jac);
-  const Eigen::JacobiSVD<Eigen::MatrixXd> svd(jac, Eigen::ComputeThinV);
-  const Eigen::VectorXd& s = svd.singularValues();
+  Eigen::Matrix4d hess;
+  Eigen::Vector4d grad;
+  normal_equations(h_sphere, g, best.R, best.c, hess, grad);
+  const JacobianSpectrum spectrum = spectrum_of(hess);
+  const Eigen::VectorXd s = spectrum.s;
   result.singular_values = s;
   result.condition_number = condition_of(s);
   result.rank = static_cast<int>((s.array() > options.degeneracy_tolerance * s(0)).count());
@@ -453,7 +489,7 @@ CiaResult solve_cia_so3(std::span<const Eigen::Vector3d> h_input, std::span<cons
   const double sigma2 = best.cost / std::max(1.0, n - 4.0);
   Eigen::Matrix4d inv_hess = Eigen::Matrix4d::Zero();
   for (Eigen::Index i = 0; i < 4; ++i) {
-    inv_hess += svd.matrixV().col(i) * svd.matrixV().col(i).transpose() / (s(i) * s(i));
+    inv_hess += spectrum.v.col(i) * spectrum.v.col(i).transpose() / (s(i) * s(i));
   }
   result.covariance = sigma2 * inv_hess;
   result.rotation_sigma_deg = result.covariance.diagonal().head<3>().cwiseMax(0.0).cwiseSqrt() * kDegPerRad;

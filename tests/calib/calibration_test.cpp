@@ -1,10 +1,14 @@
 #include "compass/calib/calibration.hpp"
 
+#include <algorithm>
+#include <array>
 #include <cmath>
 #include <cstdio>
+#include <string>
 #include <limits>
 #include <random>
 
+#include <Eigen/Geometry>
 #include <Eigen/LU>
 #include <gtest/gtest.h>
 
@@ -51,13 +55,16 @@ double peak_error(const Calibration& cal, const std::vector<Sample>& verificatio
 }
 
 TEST(Method, NamesRoundTrip) {
-  for (Method m : {Method::ellipsoid, Method::cia_linear, Method::cia, Method::reference, Method::automatic}) {
+  for (Method m : {Method::ellipsoid, Method::cia_linear, Method::cia, Method::cia_joint, Method::reference,
+                   Method::automatic}) {
     ASSERT_TRUE(parse_method(to_string(m)).has_value());
     EXPECT_EQ(*parse_method(to_string(m)), m);
   }
   EXPECT_EQ(parse_method("auto"), Method::automatic);
   EXPECT_EQ(parse_method("cia_linear"), std::nullopt);
   EXPECT_EQ(parse_method(""), std::nullopt);
+  EXPECT_EQ(parse_method("cia-joint"), Method::cia_joint);
+  EXPECT_STREQ(to_string(Method::cia_joint), "cia-joint");
   for (const char* name : kMethodNames) EXPECT_TRUE(parse_method(name).has_value());
 }
 
@@ -164,7 +171,7 @@ TEST(Calibrate, MethodsRankAsInTheReproductionAtSigma0002) {
 
 TEST(Calibrate, ReferenceFreeMethodsNeverReadTruth) {
   const Dataset d = make_dataset(5, 0.002, 3);
-  for (Method m : {Method::ellipsoid, Method::cia_linear, Method::cia}) {
+  for (Method m : {Method::ellipsoid, Method::cia_linear, Method::cia, Method::cia_joint}) {
     const CalibrationOutcome with = calibrate(d.calibration, m);
     const CalibrationOutcome without = calibrate(without_truth(d.calibration), m);
     ASSERT_EQ(with.status, FitStatus::ok);
@@ -174,14 +181,14 @@ TEST(Calibrate, ReferenceFreeMethodsNeverReadTruth) {
   }
 }
 
-TEST(Calibrate, AutomaticPicksReferenceWithTruthAndCiaWithout) {
+TEST(Calibrate, AutomaticPicksReferenceWithTruthAndCiaJointWithout) {
   const Dataset d = make_dataset(6, 0.002, 2);
   const CalibrationOutcome with = calibrate(d.calibration, Method::automatic);
   ASSERT_EQ(with.status, FitStatus::ok);
   EXPECT_EQ(with.calibration.method, Method::reference);
   const CalibrationOutcome without = calibrate(without_truth(d.calibration));
   ASSERT_EQ(without.status, FitStatus::ok);
-  EXPECT_EQ(without.calibration.method, Method::cia);
+  EXPECT_EQ(without.calibration.method, Method::cia_joint);
 }
 
 TEST(Calibrate, BadInputGivesStatusAndMessage) {
@@ -267,10 +274,216 @@ TEST(Outliers, RejectionIsCappedAndCanBeDisabled) {
   EXPECT_GT(out.calibration.quality.samples_rejected, 0u);
   CalibrationOptions off;
   off.outliers.enabled = false;
+  // A third of the samples off by ~5 uT: kept, they make the fit implausible.
+  EXPECT_EQ(calibrate(corrupted, Method::cia, off).status, FitStatus::implausible);
+  off.plausibility.enabled = false;
   const CalibrationOutcome all = calibrate(corrupted, Method::cia, off);
   ASSERT_EQ(all.status, FitStatus::ok);
   EXPECT_EQ(all.calibration.quality.samples_rejected, 0u);
   EXPECT_EQ(all.calibration.quality.samples_used, corrupted.size());
+}
+
+constexpr std::array<Method, 5> kAllMethods{Method::ellipsoid, Method::cia_linear, Method::cia, Method::cia_joint,
+                                           Method::reference};
+
+double extra_of(const Quality& q, const std::string& name) {
+  for (const auto& [key, value] : q.extra) {
+    if (key == name) return value;
+  }
+  return std::nan("");
+}
+
+// Issue: one row of 460 with mx = 5000 gave ellipsoid/cia status ok with a 336 uT field;
+// mx = 200 gave not_positive_definite, 1e30 degenerate_coverage for every method.
+TEST(Outliers, OneGrossSpikeIsRejectedByEveryMethod) {
+  for (int seed = 0; seed < 3; ++seed) {
+    const Dataset d = make_dataset(500 + seed, 0.002);
+    for (const double spike : {5000.0, 200.0, 1e30, -1e30, 1e300}) {
+      auto corrupted = d.calibration;
+      corrupted[101].mag_raw_uT.x() = spike;
+      for (Method m : kAllMethods) {
+        const CalibrationOutcome clean = calibrate(d.calibration, m);
+        const CalibrationOutcome out = calibrate(corrupted, m);
+        ASSERT_EQ(out.status, FitStatus::ok) << to_string(m) << " mx = " << spike << ": " << out.message;
+        EXPECT_TRUE(out.rejected[101]) << to_string(m) << " mx = " << spike;
+        EXPECT_LE(out.calibration.quality.samples_rejected, 1u + clean.calibration.quality.samples_rejected);
+        EXPECT_NEAR(out.calibration.quality.field_magnitude_mean_uT, clean.calibration.quality.field_magnitude_mean_uT,
+                    0.05);
+        EXPECT_LT((out.calibration.mag.offset_uT - clean.calibration.mag.offset_uT).norm(), 0.05) << to_string(m);
+        EXPECT_NEAR(peak_error(out.calibration, d.verification), peak_error(clean.calibration, d.verification), 0.02)
+            << to_string(m) << " mx = " << spike;
+      }
+    }
+    // A gross accelerometer spike too.
+    auto corrupted = d.calibration;
+    corrupted[250].accel_raw_mps2.z() = -500.0;
+    for (Method m : kAllMethods) {
+      const CalibrationOutcome out = calibrate(corrupted, m);
+      ASSERT_EQ(out.status, FitStatus::ok) << to_string(m) << ": " << out.message;
+      EXPECT_TRUE(out.rejected[250]) << to_string(m);
+    }
+  }
+}
+
+// Spikes at 5 % of the rows (one axis, random sign, 0.2 to 100 times the field or g) leave the
+// median heading error within 10 % of the clean figure.
+TEST(Outliers, FivePercentSpikesLeaveTheMedianErrorWithinTenPercent) {
+  for (Method m : {Method::cia, Method::cia_joint, Method::reference}) {
+    std::vector<double> clean_errors;
+    std::vector<double> spiked_errors;
+    for (int seed = 0; seed < 40; ++seed) {
+      const Dataset d = make_dataset(600 + seed, 0.002);
+      auto corrupted = d.calibration;
+      std::mt19937_64 rng(static_cast<std::uint64_t>(seed) + 77);
+      std::vector<std::size_t> rows(corrupted.size());
+      for (std::size_t i = 0; i < rows.size(); ++i) rows[i] = i;
+      std::shuffle(rows.begin(), rows.end(), rng);
+      std::uniform_int_distribution<int> axis(0, 5);
+      std::uniform_real_distribution<double> log_size(std::log(0.2), std::log(100.0));
+      for (std::size_t k = 0; k < 23; ++k) {
+        const int a = axis(rng);
+        const double size = std::exp(log_size(rng)) * (k % 2 == 0 ? 1.0 : -1.0);
+        if (a < 3) {
+          corrupted[rows[k]].mag_raw_uT(a) += 50.0 * size;
+        } else {
+          corrupted[rows[k]].accel_raw_mps2(a - 3) += kStandardGravity_mps2 * size;
+        }
+      }
+      const CalibrationOutcome clean = calibrate(d.calibration, m);
+      const CalibrationOutcome out = calibrate(corrupted, m);
+      ASSERT_EQ(clean.status, FitStatus::ok) << clean.message;
+      ASSERT_EQ(out.status, FitStatus::ok) << to_string(m) << " seed " << seed << ": " << out.message;
+      for (std::size_t k = 0; k < 23; ++k) EXPECT_TRUE(out.rejected[rows[k]]) << to_string(m) << " seed " << seed;
+      clean_errors.push_back(peak_error(clean.calibration, d.verification));
+      spiked_errors.push_back(peak_error(out.calibration, d.verification));
+    }
+    EXPECT_LE(median(spiked_errors), 1.1 * median(clean_errors)) << to_string(m);
+  }
+}
+
+// The documented rule: a sample is an outlier when a residual channel is more than k_sigma
+// robust sigmas (1.4826 MAD over the kept samples, floored) from the median. On noise-free data
+// the sigma is the floor, so a sample with a known residual sits at a known multiple of it.
+TEST(Outliers, ThresholdIsPinnedFromBothSides) {
+  // 460 samples with noise far below the floors (1e-5 of the field and of g): the robust sigma
+  // is the floor, and the fits behave as with real noise.
+  Dataset d;
+  {
+    std::mt19937_64 rng(11);
+    ErrorModelBounds bounds;
+    bounds.mag_noise_sigma_rel = 1e-5;
+    bounds.accel_noise_sigma_mps2 = 1e-5 * kStandardGravity_mps2;
+    d.model = random_error_model(rng, bounds);
+    d.calibration = simulate_samples(d.model, SiteField{}, paper46_schedule(), 10, &rng);
+  }
+  ASSERT_EQ(d.calibration.size(), 460u);
+  CalibrationOptions options;
+  options.outliers.min_sigma_rel = 1e-3;   // field and gravity magnitude channels
+  options.outliers.min_sigma_deg = 0.05;   // dip channel
+  const double k = options.outliers.k_sigma;
+  ASSERT_EQ(k, 6.0);  // the documented default
+  for (Method m : kAllMethods) {
+    auto data = d.calibration;
+    // Field magnitude: scale the raw reading about the offset (the calibrated magnitude scales
+    // with it): 0.95 k sigma is kept, 1.05 k sigma is rejected.
+    const auto scale_mag = [&](std::size_t i, double rel) {
+      data[i].mag_raw_uT = d.model.mag_offset_uT + (1.0 + rel) * (data[i].mag_raw_uT - d.model.mag_offset_uT);
+    };
+    scale_mag(20, 0.95 * k * 1e-3);
+    scale_mag(140, -1.05 * k * 1e-3);
+    // Gravity magnitude likewise.
+    const auto scale_acc = [&](std::size_t i, double rel) {
+      data[i].accel_raw_mps2 =
+          d.model.accel_bias_mps2 + (1.0 + rel) * (data[i].accel_raw_mps2 - d.model.accel_bias_mps2);
+    };
+    scale_acc(60, -0.95 * k * 1e-3);
+    scale_acc(80, 1.05 * k * 1e-3);
+    const CalibrationOutcome out = calibrate(data, m, options);
+    ASSERT_EQ(out.status, FitStatus::ok) << to_string(m) << ": " << out.message;
+    EXPECT_FALSE(out.rejected[20]) << to_string(m) << ": field residual 0.95 k sigma must be kept";
+    EXPECT_TRUE(out.rejected[140]) << to_string(m) << ": field residual 1.05 k sigma must be rejected";
+    EXPECT_FALSE(out.rejected[60]) << to_string(m) << ": gravity residual 0.95 k sigma must be kept";
+    EXPECT_TRUE(out.rejected[80]) << to_string(m) << ": gravity residual 1.05 k sigma must be rejected";
+    EXPECT_EQ(out.calibration.quality.samples_rejected, 2u) << to_string(m);
+  }
+  // Dip channel (reference-free methods): rotate a calibrated field reading towards or away
+  // from gravity by a known angle, in the plane of both.
+  for (Method m : {Method::cia, Method::cia_joint}) {
+    auto data = d.calibration;
+    const Eigen::Matrix3d q = d.model.true_mag_calibration();
+    const auto tilt_dip = [&](std::size_t i, double angle_deg) {
+      const Eigen::Vector3d g = -(d.model.true_accel_calibration() * (data[i].accel_raw_mps2 - d.model.accel_bias_mps2)).normalized();
+      const Eigen::Vector3d m_cal = q * (data[i].mag_raw_uT - d.model.mag_offset_uT);
+      const Eigen::Vector3d axis = m_cal.cross(g).normalized();
+      const Eigen::Vector3d turned = Eigen::AngleAxisd(angle_deg * 3.141592653589793 / 180.0, axis) * m_cal;
+      data[i].mag_raw_uT = d.model.mag_matrix * turned + d.model.mag_offset_uT;
+    };
+    tilt_dip(30, 0.95 * k * 0.05);
+    tilt_dip(130, -1.05 * k * 0.05);
+    const CalibrationOutcome out = calibrate(data, m, options);
+    ASSERT_EQ(out.status, FitStatus::ok) << to_string(m) << ": " << out.message;
+    EXPECT_FALSE(out.rejected[30]) << to_string(m) << ": dip residual 0.95 k sigma must be kept";
+    EXPECT_TRUE(out.rejected[130]) << to_string(m) << ": dip residual 1.05 k sigma must be rejected";
+    EXPECT_EQ(out.calibration.quality.samples_rejected, 1u) << to_string(m);
+  }
+}
+
+// Issue: a three-axis CSV without its roll column gave status ok and a 177 deg heading error
+// (reference residual 21.7 uT, predicted heading sigma 86 deg).
+TEST(Plausibility, ReferenceAgainstWrongTruthIsImplausibleAndAutomaticFallsBack) {
+  for (int seed = 0; seed < 5; ++seed) {
+    const Dataset d = make_dataset(700 + seed, 0.002, 10, three_axis_schedule());
+    auto no_roll = d.calibration;
+    for (auto& s : no_roll) s.truth->roll_deg = 0.0;
+    const CalibrationOutcome reference = calibrate(no_roll, Method::reference);
+    EXPECT_NE(reference.status, FitStatus::ok) << "seed " << seed;
+    if (reference.status == FitStatus::implausible) {
+      EXPECT_NE(reference.message.find("implausible"), std::string::npos) << reference.message;
+    }
+    const CalibrationOutcome automatic = calibrate(no_roll, Method::automatic);
+    ASSERT_EQ(automatic.status, FitStatus::ok) << automatic.message;
+    EXPECT_EQ(automatic.calibration.method, Method::cia_joint);
+    EXPECT_EQ(extra_of(automatic.calibration.quality, "reference_fallback"), 1.0);
+    EXPECT_LT(peak_error(automatic.calibration, d.verification), 1.0) << "seed " << seed;
+    // With the right truth the reference fit is plausible and chosen.
+    const CalibrationOutcome right = calibrate(d.calibration, Method::automatic);
+    ASSERT_EQ(right.status, FitStatus::ok);
+    EXPECT_EQ(right.calibration.method, Method::reference);
+  }
+}
+
+TEST(Plausibility, NoPlausibleMethodIsMarked) {
+  // Magnetometer and accelerometer from unrelated attitudes: no constant dip, and the encoder
+  // truth describes neither.
+  const Dataset d = make_dataset(12, 0.002, 10);
+  auto scrambled = d.calibration;
+  std::mt19937_64 rng(5);
+  std::vector<std::size_t> order(scrambled.size());
+  for (std::size_t i = 0; i < order.size(); ++i) order[i] = i;
+  std::shuffle(order.begin(), order.end(), rng);
+  for (std::size_t i = 0; i < scrambled.size(); ++i) scrambled[i].mag_raw_uT = d.calibration[order[i]].mag_raw_uT;
+  for (Method m : {Method::cia, Method::cia_joint, Method::reference}) {
+    const CalibrationOutcome out = calibrate(scrambled, m);
+    EXPECT_NE(out.status, FitStatus::ok) << to_string(m);
+  }
+  const CalibrationOutcome automatic = calibrate(scrambled, Method::automatic);
+  EXPECT_EQ(automatic.status, FitStatus::implausible);
+  EXPECT_NE(automatic.message.find("no method gives a plausible fit"), std::string::npos) << automatic.message;
+  CalibrationOptions off;
+  off.plausibility.enabled = false;
+  EXPECT_EQ(calibrate(scrambled, Method::cia, off).status, FitStatus::ok);
+}
+
+TEST(Plausibility, CleanFitsOfEveryMethodArePlausible) {
+  for (int seed = 0; seed < 10; ++seed) {
+    for (double sigma : {0.0, 0.002, 0.01}) {
+      const Dataset d = make_dataset(800 + seed, sigma, 1);
+      for (Method m : kAllMethods) {
+        const CalibrationOutcome out = calibrate(d.calibration, m);
+        EXPECT_EQ(out.status, FitStatus::ok) << to_string(m) << " sigma " << sigma << ": " << out.message;
+      }
+    }
+  }
 }
 
 }  // namespace

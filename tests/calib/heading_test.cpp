@@ -147,6 +147,64 @@ TEST(Certify, PassesWithinLimitAndFailsBeyondIt) {
   EXPECT_NE(bad.reason.find("exceeds"), std::string::npos);
 }
 
+// Rolled and pitched attitudes: a sign error anywhere in the tilt compensation (roll or pitch)
+// turns these exact zeros into degrees.
+std::vector<Attitude> rolled_attitudes(std::mt19937_64& rng, int count) {
+  std::uniform_real_distribution<double> heading(0.0, 360.0);
+  std::uniform_real_distribution<double> pitch(-70.0, 70.0);
+  std::uniform_real_distribution<double> roll(-75.0, 75.0);
+  std::vector<Attitude> out;
+  for (int i = 0; i < count; ++i) {
+    Attitude a{heading(rng), pitch(rng), roll(rng)};
+    if (std::abs(a.roll_deg) < 10.0) a.roll_deg += a.roll_deg < 0.0 ? -10.0 : 10.0;
+    out.push_back(a);
+  }
+  return out;
+}
+
+TEST(HeadingErrors, ExactCalibrationGivesZeroErrorAtRolledAndPitchedAttitudes) {
+  for (int seed = 0; seed < 50; ++seed) {
+    std::mt19937_64 rng(static_cast<std::uint64_t>(seed) + 1000);
+    const SensorErrorModel model = random_error_model(rng);
+    const auto attitudes = rolled_attitudes(rng, 40);
+    const auto samples = simulate_samples(model, SiteField{}, attitudes, 2, nullptr);
+    const Calibration cal = exact_calibration(model);
+    const HeadingErrorStats stats = heading_error_stats(cal.mag, cal.accel, samples, 0.0);
+    EXPECT_LT(stats.peak_abs_deg, 1e-9) << "seed " << seed;
+    EXPECT_LT(stats.sample_peak_abs_deg, 1e-9);
+    EXPECT_EQ(stats.per_position.size(), 40u);
+    EXPECT_EQ(stats.count, 80u);
+    EXPECT_EQ(stats.excluded, 0u);
+    // A surveyed north offset shifts every rolled position's error by exactly that much.
+    const HeadingErrorStats shifted = heading_error_stats(cal.mag, cal.accel, samples, 1.5);
+    for (const PositionError& p : shifted.per_position) EXPECT_NEAR(p.mean_error_deg, -1.5, 1e-9);
+    EXPECT_NEAR(shifted.rms_deg, 1.5, 1e-9);
+    EXPECT_NEAR(shifted.mean_deg, -1.5, 1e-9);
+  }
+}
+
+TEST(Certify, JudgesRolledAndPitchedVerificationSweeps) {
+  std::mt19937_64 rng(33);
+  const SensorErrorModel model = random_error_model(rng);
+  const auto verify = simulate_samples(model, SiteField{}, rolled_attitudes(rng, 30), 1, nullptr);
+  const Calibration cal = exact_calibration(model);
+  const Certificate good = certify(cal, verify, 0.0, 0.5);
+  EXPECT_TRUE(good.pass) << good.reason;
+  EXPECT_LT(good.errors.peak_abs_deg, 1e-9);
+  EXPECT_EQ(good.errors.per_position.size(), 30u);
+  // Encoder zero 0.6 deg off magnetic north: every rolled position is 0.6 deg off.
+  const Certificate off = certify(cal, verify, 0.6, 0.5);
+  EXPECT_FALSE(off.pass);
+  EXPECT_NEAR(off.errors.peak_abs_deg, 0.6, 1e-9);
+  EXPECT_TRUE(certify(cal, verify, 0.4, 0.5).pass);
+  // The three-axis schedule (roll every 45 deg) with its vertical positions left out.
+  const auto three = simulate_samples(model, SiteField{}, three_axis_schedule(), 1, nullptr);
+  const Certificate t = certify(cal, three, 0.0, 0.5);
+  EXPECT_TRUE(t.pass);
+  EXPECT_LT(t.errors.peak_abs_deg, 1e-9);
+  EXPECT_EQ(t.errors.excluded, 2u);
+}
+
 TEST(Certify, FailsWithoutUsableSamplesOrWithInvalidLimit) {
   const std::vector<Sample> none;
   EXPECT_FALSE(certify({}, none, 0.0, 0.5).pass);

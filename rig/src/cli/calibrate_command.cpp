@@ -87,7 +87,7 @@ void run_calibrate(const CalibrateOptions& o) {
   if (o.output.empty()) throw UsageError("calibrate: --output FILE.json is required");
   const std::optional<calib::Method> method = calib::parse_method(o.method);
   if (!method) {
-    throw UsageError(fmt::format("unknown method '{}' (use ellipsoid, cia-linear, cia or reference)", o.method));
+    throw UsageError(fmt::format("unknown method '{}' (use ellipsoid, cia-linear, cia, cia-joint or reference)", o.method));
   }
   if (o.field_uT != 0.0 && !(o.field_uT > 0.0 && o.field_uT < 1e4)) {
     throw UsageError(fmt::format("--field-uT must be a positive field in uT, got {}", o.field_uT));
@@ -137,7 +137,7 @@ void add_calibrate_command(CLI::App& app, int& exit_code) {
                   "Samples CSV (header: heading_deg,pitch_deg,roll_deg,mx,my,mz,ax,ay,az; angles only for reference)");
   sub->add_option("--output,-o", options->output, "Calibration JSON to write (atomically)");
   sub->add_option("--method,-m", options->method,
-                  "ellipsoid | cia-linear | cia | reference (default: the best one for the data)");
+                  "ellipsoid | cia-linear | cia | cia-joint | reference (default: the best one for the data)");
   sub->add_option("--field-uT", options->field_uT,
                   "Known site field magnitude in uT (scales the calibrated field; default: volume-preserving)");
   sub->add_option("--north-offset-deg", options->north_offset_deg,

@@ -286,7 +286,7 @@ void store_and_compare(db::RunStore& store, const Job& job, const ReplayOptions&
 
 void run_replay(const ReplayOptions& o, int& exit_code) {
   if (!o.method.empty() && !calib::parse_method(o.method))
-    throw UsageError(fmt::format("unknown calibration method '{}' (ellipsoid, cia-linear, cia, reference)", o.method));
+    throw UsageError(fmt::format("unknown calibration method '{}' (ellipsoid, cia-linear, cia, cia-joint, reference)", o.method));
   if (o.run && o.unit.empty()) throw UsageError("--run needs --unit");
   auto store = db::RunStore::open(o.db);
   std::vector<db::Run> runs;
@@ -345,7 +345,7 @@ void add_replay_command(CLI::App& app, int& exit_code) {
   sub->add_option("--db", opts->db, "Run store (SQLite file)")->required();
   sub->add_option("--unit", opts->unit, "Serial number of one unit (default: every unit)");
   auto* run_opt = sub->add_option("--run", opts->run_id, "Run id of that unit (default: its latest completed run)");
-  sub->add_option("--method", opts->method, "Calibration method (default: the run's own): ellipsoid, cia-linear, cia, reference");
+  sub->add_option("--method", opts->method, "Calibration method (default: the run's own): ellipsoid, cia-linear, cia, cia-joint, reference");
   sub->add_option("--tolerance-deg", opts->tolerance_deg, "Report peak/rms error changes larger than this")
       ->check(at_least(0.0));
   sub->add_option("--batch", opts->batch, "Runs fitted together and stored in one transaction (default 200)")

@@ -295,7 +295,7 @@ StationConfig parse_station_config(std::string_view text, const std::string& sou
   }
   {
     TomlSection s = doc.section("calibration");
-    c.method = s.get_choice("method", c.method, {"automatic", "auto", "ellipsoid", "cia-linear", "cia", "reference"});
+    c.method = s.get_choice("method", c.method, {"automatic", "auto", "ellipsoid", "cia-linear", "cia", "cia-joint", "reference"});
     if (c.method == "auto") c.method = "automatic";
     s.check_unknown();
   }

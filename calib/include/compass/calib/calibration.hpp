@@ -4,8 +4,11 @@
 // (Li & Griffiths 2004) -> G; accelerometer calibration (accel.hpp); then the rotation step of
 // the chosen method: none (ellipsoid, Q = s G), the constant intersection angle solved linearly
 // with Tikhonov (cia-linear, the paper) or on SO(3) (cia) giving Q = s R G, or the full model
-// fitted against encoder truth (reference). Samples whose residuals are outliers are rejected
-// and the fit is repeated (robust sigma from the MAD). Quality metrics come with every result.
+// fitted against encoder truth (reference), or both sensors refined jointly under both
+// reference-free constraints (cia-joint, cia_joint.hpp). Gross outliers are screened out
+// before the first fit (robust start); samples whose residuals are outliers are rejected and
+// the fit is repeated (robust sigma from the MAD). A fit whose quality is far beyond the noise
+// reports `implausible`, never ok. Quality metrics come with every result.
 //
 // Units: m_cal = mag.matrix * (m_raw - mag.offset_uT) in uT, a_cal = accel.matrix *
 // (a_raw - accel.offset_mps2) in m/s^2, body frame FRD. Pure functions, thread-safe.
@@ -23,6 +26,7 @@
 #include <Eigen/Core>
 
 #include "compass/calib/cia.hpp"
+#include "compass/calib/cia_joint.hpp"
 #include "compass/calib/fit_status.hpp"
 #include "compass/calib/reference_fit.hpp"
 #include "compass/calib/sample.hpp"
@@ -34,16 +38,18 @@ enum class Method {
   ellipsoid,   ///< classical: Q = G, misalignment rotation left uncorrected
   cia_linear,  ///< the paper: CIA by Tikhonov least squares, projected to SO(3)
   cia,         ///< CIA solved on SO(3)
+  cia_joint,   ///< both sensors and the dip jointly under both constraints, started from cia
   reference,   ///< full model fitted against encoder truth
-  automatic,   ///< reference when every sample has truth and the fit succeeds, else cia
+  automatic,   ///< reference when every sample has truth and the fit is plausible, else cia-joint
 };
 
-/// "ellipsoid", "cia-linear", "cia", "reference", "automatic".
+/// "ellipsoid", "cia-linear", "cia", "cia-joint", "reference", "automatic".
 constexpr const char* to_string(Method method) noexcept {
   switch (method) {
     case Method::ellipsoid: return "ellipsoid";
     case Method::cia_linear: return "cia-linear";
     case Method::cia: return "cia";
+    case Method::cia_joint: return "cia-joint";
     case Method::reference: return "reference";
     case Method::automatic: return "automatic";
   }
@@ -54,7 +60,7 @@ constexpr const char* to_string(Method method) noexcept {
 std::optional<Method> parse_method(std::string_view name);
 
 /// The names a user may pass (without "automatic").
-inline constexpr std::array<const char*, 4> kMethodNames{"ellipsoid", "cia-linear", "cia", "reference"};
+inline constexpr std::array<const char*, 5> kMethodNames{"ellipsoid", "cia-linear", "cia", "cia-joint", "reference"};
 
 struct MagCalibration {
   Eigen::Matrix3d matrix = Eigen::Matrix3d::Identity();  ///< Q
@@ -125,7 +131,12 @@ struct Calibration {
   Quality quality;
 };
 
-/// Outlier rejection (docs/calibration.md): after a fit, a sample is rejected when one of its
+/// Outlier rejection (docs/calibration.md). Robust start: before the first fit, samples whose
+/// raw magnetometer distance from a robust sphere centre, or raw accelerometer magnitude, is
+/// more than gross_fraction (accel_gross_fraction) away from the median of those are left out,
+/// so that a gross spike cannot bend the first fit; if anything was left out or the first fit
+/// finds outliers, concentration steps refit on the best-scoring samples before the rounds.
+/// Then, after a fit, a sample is rejected when one of its
 /// residuals (calibrated field magnitude, gravity magnitude, dip angle; against truth for the
 /// reference method) is more than k_sigma robust sigmas (1.4826 * MAD over the kept samples,
 /// floored) from the median. The fit is repeated on the kept samples; each round judges every
@@ -135,11 +146,36 @@ struct Calibration {
 struct OutlierOptions {
   bool enabled = true;
   double k_sigma = 6.0;
+  /// Robust start: relative distance from the median radius (magnetometer, about a robust
+  /// sphere centre) and from the median magnitude (accelerometer) beyond which a raw sample is
+  /// gross.
+  double gross_fraction = 0.5;
+  double accel_gross_fraction = 0.25;
   double max_rejected_fraction = 0.2;
   int max_rounds = 5;
   /// Floors of the robust sigma, so that noise-free data reject nothing.
   double min_sigma_rel = 2e-4;   ///< magnitudes, fraction of the mean
   double min_sigma_deg = 0.01;   ///< dip angle
+};
+
+/// Plausibility of a finished fit (docs/calibration.md, "Plausibility"): beyond any of these
+/// the fit reports FitStatus::implausible instead of ok (the automatic method then falls back
+/// from reference to cia-joint). The noise figure is the magnetometer ellipsoid's RMS residual
+/// (relative), floored at noise_floor_rel.
+struct PlausibilityOptions {
+  bool enabled = true;
+  /// Calibrated field magnitude: standard deviation / mean.
+  double max_field_sd_rel = 0.03;
+  /// Calibrated gravity magnitude: standard deviation / mean.
+  double max_gravity_sd_rel = 0.03;
+  /// Spread of the dip angle between calibrated field and gravity (deg).
+  double max_dip_sd_deg = 2.0;
+  /// Reference method: RMS residual against the encoder's prediction over the noise
+  /// (field x ellipsoid residual); about 1 when truth and data agree.
+  double max_reference_residual_ratio = 3.0;
+  /// Reference method: predicted 1-sigma level heading error (deg).
+  double max_predicted_heading_sigma_deg = 1.0;
+  double noise_floor_rel = 5e-4;
 };
 
 struct CalibrationOptions {
@@ -154,8 +190,10 @@ struct CalibrationOptions {
   double accel_min_isotropy = 0.3;
   double accel_min_bins = 0.6;
   OutlierOptions outliers;
+  PlausibilityOptions plausibility;
   CiaLinearOptions cia_linear;
   CiaSo3Options cia_so3;
+  CiaJointOptions cia_joint;
   ReferenceFitOptions reference;
 };
 

@@ -10,6 +10,7 @@ enum class FitStatus {
   not_positive_definite,  ///< the fitted quadric is not an ellipsoid
   did_not_converge,       ///< an iteration reached its limit without meeting its tolerance
   invalid_input,          ///< NaN/Inf or otherwise unusable numbers in the input
+  implausible,            ///< the fit ran but its quality is far beyond the noise (calibration.md)
 };
 
 /// Short stable name, e.g. "not_positive_definite" (used in JSON and messages).
@@ -21,6 +22,7 @@ constexpr const char* to_string(FitStatus status) noexcept {
     case FitStatus::not_positive_definite: return "not_positive_definite";
     case FitStatus::did_not_converge: return "did_not_converge";
     case FitStatus::invalid_input: return "invalid_input";
+    case FitStatus::implausible: return "implausible";
   }
   return "unknown";
 }
