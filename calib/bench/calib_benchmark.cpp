@@ -229,6 +229,8 @@ int main(int argc, char** argv) {
     // The bound per seed: the same unit, schedule and noise; its median peak from draws of
     // N(0, P), pooled over seeds; its RMS exact.
     std::vector<double> bound_peaks;
+    std::vector<double> free_peaks;
+    double free_ms = 0.0;
     double bound_ms = 0.0;
     double bound_mag_ms = 0.0;
     double bound_acc_ms = 0.0;
@@ -243,15 +245,23 @@ int main(int argc, char** argv) {
       const std::vector<double> peaks = peak_draws(b, bound_draws, draw_rng);
       bound_peaks.insert(bound_peaks.end(), peaks.begin(), peaks.end());
       bound_ms += b.rms_deg * b.rms_deg;
+      HeadingBoundOptions fo = bo;
+      fo.attitudes_unknown = true;
+      const HeadingBound fb = level_heading_bound(unit.model, unit.site, sc.schedule, fo);
+      const std::vector<double> fpeaks = peak_draws(fb, bound_draws, draw_rng);
+      free_peaks.insert(free_peaks.end(), fpeaks.begin(), fpeaks.end());
+      free_ms += fb.rms_deg * fb.rms_deg;
       bound_mag_ms += b.mag_rms_deg * b.mag_rms_deg;
       bound_acc_ms += b.accel_rms_deg * b.accel_rms_deg;
     }
     const double bound_median = percentile(bound_peaks, 0.5);
     const double bound_rms = std::sqrt(bound_ms / seeds);
+    const double free_median = percentile(free_peaks, 0.5);
+    const double free_rms = std::sqrt(free_ms / seeds);
     std::printf("### %s\n\n", sc.name.c_str());
     std::printf("| method | level median | level p90 | tilted +-30 median | tilted p90 | failed | level RMS | "
-                "efficiency (median) | efficiency (RMS) |\n");
-    std::printf("|---|---|---|---|---|---|---|---|---|\n");
+                "efficiency (median) | efficiency (RMS) | vs reference-free bound (RMS) |\n");
+    std::printf("|---|---|---|---|---|---|---|---|---|---|\n");
     for (const Variant& v : variants) {
       std::vector<double> level_peak;
       std::vector<double> tilted_peak;
@@ -279,12 +289,15 @@ int main(int argc, char** argv) {
       }
       const double median = percentile(level_peak, 0.5);
       const double rms = level_peak.empty() ? 0.0 : std::sqrt(level_ms / static_cast<double>(level_peak.size()));
-      std::printf("| %s | %.3f | %.3f | %.3f | %.3f | %d | %.3f | %.2f | %.2f |\n", v.name.c_str(), median,
+      std::printf("| %s | %.3f | %.3f | %.3f | %.3f | %d | %.3f | %.2f | %.2f | %s |\n", v.name.c_str(), median,
                   percentile(level_peak, 0.9), percentile(tilted_peak, 0.5), percentile(tilted_peak, 0.9), failed, rms,
-                  median > 0.0 ? bound_median / median : 0.0, rms > 0.0 ? bound_rms / rms : 0.0);
+                  median > 0.0 ? bound_median / median : 0.0, rms > 0.0 ? bound_rms / rms : 0.0,
+                  v.method == Method::reference || !(rms > 0.0) ? "-" : std::to_string(free_rms / rms).substr(0, 4).c_str());
     }
-    std::printf("| Cramer-Rao bound | %.3f | %.3f | | | | %.3f | 1 | 1 |\n\n", bound_median,
+    std::printf("| Cramer-Rao bound, attitudes known | %.3f | %.3f | | | | %.3f | 1 | 1 | |\n", bound_median,
                 percentile(bound_peaks, 0.9), bound_rms);
+    std::printf("| Cramer-Rao bound, attitudes unknown | %.3f | %.3f | | | | %.3f | | | 1 |\n\n", free_median,
+                percentile(free_peaks, 0.9), free_rms);
     std::printf("Bound RMS level error %.4f deg: magnetometer %.4f, accelerometer %.4f (as RMS).\n\n", bound_rms,
                 std::sqrt(bound_mag_ms / seeds), std::sqrt(bound_acc_ms / seeds));
   }

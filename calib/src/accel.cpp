@@ -8,8 +8,6 @@
 #include <Eigen/Cholesky>
 #include <Eigen/Eigenvalues>
 #include <Eigen/LU>
-#include <Eigen/QR>
-#include <Eigen/SVD>
 
 #include "compass/calib/attitude.hpp"
 #include "compass/calib/ellipsoid.hpp"
@@ -215,22 +213,26 @@ AccelFit fit_accel_against_truth(std::span<const Sample> samples, double gravity
       if (out.columns_observed[static_cast<std::size_t>(j)]) cols.push_back(j);
     }
     const int p = static_cast<int>(cols.size()) + 1;
-    Eigen::MatrixXd design(static_cast<Eigen::Index>(n), p);
-    Eigen::VectorXd rhs(static_cast<Eigen::Index>(n));
+    // Normal equations of the design [a_true(cols) 1] (at most 4 columns), one pass.
+    Eigen::Matrix4d normal = Eigen::Matrix4d::Zero();
+    Eigen::Vector4d rhs = Eigen::Vector4d::Zero();
     for (std::size_t i = 0; i < n; ++i) {
-      const auto r = static_cast<Eigen::Index>(i);
-      for (int c_i = 0; c_i < p - 1; ++c_i) design(r, c_i) = truth[i](cols[static_cast<std::size_t>(c_i)]);
-      design(r, p - 1) = 1.0;
-      rhs(r) = samples[i].accel_raw_mps2(k);
+      Eigen::Vector4d row = Eigen::Vector4d::Zero();
+      for (int c_i = 0; c_i < p - 1; ++c_i) row(c_i) = truth[i](cols[static_cast<std::size_t>(c_i)]);
+      row(p - 1) = 1.0;
+      normal.selfadjointView<Eigen::Lower>().rankUpdate(row);
+      rhs += samples[i].accel_raw_mps2(k) * row;
     }
-    const Eigen::JacobiSVD<Eigen::MatrixXd> svd(design, Eigen::ComputeThinU | Eigen::ComputeThinV);
-    const auto& sv = svd.singularValues();
-    if (!(sv(sv.size() - 1) > 1e-9 * sv(0))) {
+    const Eigen::MatrixXd nm = Eigen::Matrix4d(normal.selfadjointView<Eigen::Lower>()).topLeftCorner(p, p);
+    const Eigen::SelfAdjointEigenSolver<Eigen::MatrixXd> eig(nm);
+    const Eigen::VectorXd ev = eig.eigenvalues();
+    // Singular values of the design are the square roots of these.
+    if (!(ev(0) > 1e-14 * ev(p - 1))) {
       out.status = FitStatus::degenerate_coverage;
       return out;
     }
-    worst_condition = std::max(worst_condition, sv(0) / sv(sv.size() - 1));
-    const Eigen::VectorXd x = svd.solve(rhs);
+    worst_condition = std::max(worst_condition, std::sqrt(ev(p - 1) / ev(0)));
+    const Eigen::VectorXd x = eig.eigenvectors() * (ev.cwiseInverse().asDiagonal() * (eig.eigenvectors().transpose() * rhs.head(p)));
     for (int c_i = 0; c_i < p - 1; ++c_i) c(k, cols[static_cast<std::size_t>(c_i)]) = x(c_i);
     out.offset_mps2(k) = x(p - 1);
   }
@@ -268,7 +270,7 @@ AccelFit fit_accel_planar(std::span<const Eigen::Vector3d> accel_raw_mps2, doubl
   }
   // The two excited axes must both be swept and the third nearly silent.
   if (coverage.axis_excitation(unexcited) > 0.1 || coverage.axis_excitation(e[0]) < 0.2 ||
-      coverage.axis_excitation(e[1]) < 0.2 || coverage.bin_fraction < 4.0 / 26.0) {
+      coverage.axis_excitation(e[1]) < 0.2 || coverage.bin_fraction < 3.0 / 26.0) {
     out.status = FitStatus::degenerate_coverage;
     return out;
   }
@@ -299,16 +301,19 @@ AccelFit fit_accel_planar(std::span<const Eigen::Vector3d> accel_raw_mps2, doubl
   }
   const std::size_t n = accel_raw_mps2.size();
   const int p = static_cast<int>(cols.size()) + 1;
-  Eigen::MatrixXd design(static_cast<Eigen::Index>(n), p);
-  Eigen::VectorXd rhs(static_cast<Eigen::Index>(n));
+  // Normal equations of the design [a_E(cols) 1] (at most 3 columns), accumulated in one pass.
+  Eigen::Matrix3d normal = Eigen::Matrix3d::Zero();
+  Eigen::Vector3d rhs = Eigen::Vector3d::Zero();
   for (std::size_t i = 0; i < n; ++i) {
     const Eigen::Vector2d a_e = u2 * (plane[i] - ellipse.center);
-    const auto r = static_cast<Eigen::Index>(i);
-    for (int c_i = 0; c_i < p - 1; ++c_i) design(r, c_i) = a_e(cols[static_cast<std::size_t>(c_i)]);
-    design(r, p - 1) = 1.0;
-    rhs(r) = accel_raw_mps2[i](unexcited);
+    Eigen::Vector3d row = Eigen::Vector3d::Zero();
+    for (int c_i = 0; c_i < p - 1; ++c_i) row(c_i) = a_e(cols[static_cast<std::size_t>(c_i)]);
+    row(p - 1) = 1.0;
+    normal.selfadjointView<Eigen::Lower>().rankUpdate(row);
+    rhs += accel_raw_mps2[i](unexcited) * row;
   }
-  const Eigen::VectorXd x = design.colPivHouseholderQr().solve(rhs);
+  normal = Eigen::Matrix3d(normal.selfadjointView<Eigen::Lower>());
+  const Eigen::VectorXd x = normal.topLeftCorner(p, p).ldlt().solve(rhs.head(p));
   for (int c_i = 0; c_i < p - 1; ++c_i) {
     c(unexcited, e[static_cast<std::size_t>(cols[static_cast<std::size_t>(c_i)])]) = x(c_i);
   }

@@ -5,6 +5,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
+#include <functional>
 #include <limits>
 #include <numbers>
 #include <string>
@@ -34,6 +35,10 @@ struct FitAttempt {
   // Field model of the reference fit (for the against-truth residuals).
   double reference_dip_deg = 0.0;
   double reference_field_uT = 0.0;
+  // Per fitted sample: calibrated field and gravity magnitude, dip (deg), in the fit's order.
+  std::vector<double> field;
+  std::vector<double> gravity;
+  std::vector<double> dip;
 };
 
 FitAttempt failure(FitStatus status, std::string message) {
@@ -56,7 +61,14 @@ double std_of(const std::vector<double>& v, double mean) {
   return std::sqrt(s / static_cast<double>(v.size() - 1));
 }
 
-double median_of(std::vector<double> v) {
+// |v|, also for components beyond sqrt(DBL_MAX) (a 1e300 reading).
+double safe_norm(const Eigen::Vector3d& v) {
+  const double sq = v.squaredNorm();
+  return std::isfinite(sq) ? std::sqrt(sq) : v.stableNorm();
+}
+
+// Median of v; reorders v (callers pass a scratch copy or values they no longer need in order).
+double median_in_place(std::vector<double>& v) {
   if (v.empty()) return 0.0;
   const auto mid = v.begin() + static_cast<std::ptrdiff_t>(v.size() / 2);
   std::nth_element(v.begin(), mid, v.end());
@@ -259,6 +271,9 @@ FitAttempt fit_once(std::span<const Sample> samples, Method method, const Calibr
     }
   }
   attempt.calibration = std::move(cal);
+  attempt.field = std::move(field);
+  attempt.gravity = std::move(gravity);
+  attempt.dip = std::move(dip);
   return attempt;
 }
 
@@ -284,9 +299,27 @@ Channels residual_channels(const FitAttempt& fit, std::span<const Sample> sample
   const double field_ref = fit.reference_field_uT > 0.0 ? fit.reference_field_uT : field_mean;
   const Eigen::Vector3d m_ned = field_ref * Eigen::Vector3d(std::cos(fit.reference_dip_deg * kRadPerDeg), 0.0,
                                                             std::sin(fit.reference_dip_deg * kRadPerDeg));
+  // A fit of every sample already holds the first three channels.
+  const bool reuse = fit.field.size() == n && fit.gravity.size() == n && fit.dip.size() == n;
+  if (reuse) {
+    for (std::size_t i = 0; i < n; ++i) {
+      c.values[0][i] = fit.field[i] / field_mean - 1.0;
+      c.values[1][i] = fit.gravity[i] / gravity_mean - 1.0;
+      c.values[2][i] = fit.dip[i];
+    }
+    if (method != Method::reference) return c;
+  }
   for (std::size_t i = 0; i < n; ++i) {
     const Eigen::Vector3d m = apply(cal.mag, samples[i].mag_raw_uT);
     const Eigen::Vector3d a = apply(cal.accel, samples[i].accel_raw_mps2);
+    if (reuse) {
+      Attitude t = *samples[i].truth;
+      t.heading_deg += options.north_offset_deg;
+      const Eigen::Matrix3d r = body_R_ned(t);
+      c.values[3][i] = (m - r * m_ned).norm() / field_ref;
+      c.values[4][i] = (a - r * Eigen::Vector3d(0.0, 0.0, -g)).norm() / g;
+      continue;
+    }
     const double fm = m.norm();
     const double am = a.norm();
     c.values[0][i] = fm / field_mean - 1.0;
@@ -309,18 +342,28 @@ Channels residual_channels(const FitAttempt& fit, std::span<const Sample> sample
 
 // Outlier score of every sample: max over channels of |r - median| / (k * max(1.4826 MAD,
 // floor)), median and MAD taken over the currently kept samples only.
+// Above kMedianSamples kept samples the median and MAD come from every k-th kept sample (at
+// least kMedianSamples of them): their sampling error is then ~2 % of sigma, and the cost no
+// longer grows with N.
+constexpr std::size_t kMedianSamples = 8192;
+
 std::vector<double> outlier_scores(const Channels& channels, const std::vector<bool>& kept, double k_sigma) {
   const std::size_t n = kept.size();
   std::vector<double> score(n, 0.0);
+  const auto kept_count = static_cast<std::size_t>(std::count(kept.begin(), kept.end(), true));
+  const std::size_t stride = std::max<std::size_t>(1, kept_count / kMedianSamples);
+  std::vector<double> kept_values;
+  kept_values.reserve(kept_count / stride + 1);
   for (std::size_t c = 0; c < channels.values.size(); ++c) {
     const auto& r = channels.values[c];
-    std::vector<double> kept_values;
+    kept_values.clear();
+    std::size_t k = 0;
     for (std::size_t i = 0; i < n; ++i) {
-      if (kept[i]) kept_values.push_back(r[i]);
+      if (kept[i] && k++ % stride == 0) kept_values.push_back(r[i]);
     }
-    const double med = median_of(kept_values);
+    const double med = median_in_place(kept_values);
     for (double& v : kept_values) v = std::abs(v - med);
-    const double sigma = std::max(1.4826 * median_of(kept_values), channels.floors[c]);
+    const double sigma = std::max(1.4826 * median_in_place(kept_values), channels.floors[c]);
     for (std::size_t i = 0; i < n; ++i) score[i] = std::max(score[i], std::abs(r[i] - med) / (k_sigma * sigma));
   }
   return score;
@@ -342,10 +385,11 @@ Eigen::Vector3d robust_sphere_centre(std::span<const Sample> samples) {
     y[i] = m[i].y();
     z[i] = m[i].z();
   }
-  Eigen::Vector3d centre(median_of(x), median_of(y), median_of(z));
+  Eigen::Vector3d centre(median_in_place(x), median_in_place(y), median_in_place(z));
   std::vector<double> r(m.size());
-  for (std::size_t i = 0; i < m.size(); ++i) r[i] = (m[i] - centre).stableNorm();
-  const double r0 = median_of(r);
+  for (std::size_t i = 0; i < m.size(); ++i) r[i] = safe_norm(m[i] - centre);
+  std::vector<double> r_sorted = r;
+  const double r0 = median_in_place(r_sorted);
   if (!(r0 > 0.0) || !std::isfinite(r0)) return centre;
   std::vector<Eigen::Vector3d> near;
   for (std::size_t i = 0; i < m.size(); ++i) {
@@ -372,7 +416,7 @@ Eigen::Vector3d robust_sphere_centre(std::span<const Sample> samples) {
     for (std::size_t i = 0; i < near.size(); ++i) e[i] = (near[i] - c).norm() - radius;
     std::vector<double> abs_e(e.size());
     for (std::size_t i = 0; i < e.size(); ++i) abs_e[i] = std::abs(e[i]);
-    const double scale = std::max(1.4826 * median_of(abs_e), 1e-3);
+    const double scale = std::max(1.4826 * median_in_place(abs_e), 1e-3);
     for (std::size_t i = 0; i < near.size(); ++i) {
       const double u = e[i] / (2.5 * scale);
       w[i] = 1.0 / (1.0 + u * u);
@@ -392,20 +436,24 @@ std::vector<bool> robust_start(std::span<const Sample> samples, double fraction,
   std::vector<bool> kept(n, true);
   if (!(fraction > 0.0) || !(accel_fraction > 0.0) || max_rejected == 0) return kept;
   const Eigen::Vector3d centre = robust_sphere_centre(samples);
-  std::vector<double> radius(n), accel(n);
-  for (std::size_t i = 0; i < n; ++i) {
-    radius[i] = (samples[i].mag_raw_uT - centre).stableNorm();
-    accel[i] = samples[i].accel_raw_mps2.stableNorm();
+  // Medians from at most ~4096 readings (a strided subsample): only a gross screen.
+  const std::size_t stride = std::max<std::size_t>(1, n / 4096);
+  std::vector<double> radius, accel;
+  for (std::size_t i = 0; i < n; i += stride) {
+    radius.push_back(safe_norm(samples[i].mag_raw_uT - centre));
+    accel.push_back(safe_norm(samples[i].accel_raw_mps2));
   }
-  const double radius_median = median_of(radius);
-  const double accel_median = median_of(accel);
+  const double radius_median = median_in_place(radius);
+  const double accel_median = median_in_place(accel);
   if (!(radius_median > 0.0) || !(accel_median > 0.0) || !std::isfinite(radius_median) || !std::isfinite(accel_median)) {
     return kept;
   }
   std::vector<std::pair<double, std::size_t>> gross;
   for (std::size_t i = 0; i < n; ++i) {
-    const double score = std::max(std::abs(radius[i] / radius_median - 1.0) / fraction,
-                                  std::abs(accel[i] / accel_median - 1.0) / accel_fraction);
+    const double r = safe_norm(samples[i].mag_raw_uT - centre);
+    const double a = safe_norm(samples[i].accel_raw_mps2);
+    const double score =
+        std::max(std::abs(r / radius_median - 1.0) / fraction, std::abs(a / accel_median - 1.0) / accel_fraction);
     if (!(score <= 1.0)) gross.emplace_back(std::isfinite(score) ? score : std::numeric_limits<double>::max(), i);
   }
   std::sort(gross.begin(), gross.end(), [](const auto& a, const auto& b) { return a.first > b.first; });
@@ -501,6 +549,7 @@ CalibrationOutcome calibrate_with(std::span<const Sample> samples, Method method
   std::vector<Sample> subset;
   subset.reserve(n);
   const auto fit_kept = [&](const std::vector<bool>& which) {
+    if (std::find(which.begin(), which.end(), false) == which.end()) return fit_once(samples, method, options);
     subset.clear();
     for (std::size_t i = 0; i < n; ++i) {
       if (which[i]) subset.push_back(samples[i]);
@@ -541,25 +590,44 @@ CalibrationOutcome calibrate_with(std::span<const Sample> samples, Method method
       // threshold), within the cap: enough for what hides below the inflated threshold, while
       // the high-leverage positions a bent fit scores badly (pitch +-90) mostly stay in.
       const std::size_t suspect = static_cast<std::size_t>(std::count(kept.begin(), kept.end(), false)) + order.size();
-      const std::size_t trim = std::min(max_rejected, 2 * suspect + 1);
       for (double& v : score) {
         if (std::isnan(v)) v = std::numeric_limits<double>::infinity();
       }
-      for (int step = 0; step < 4; ++step) {
-        std::vector<std::size_t> by_score(n);
-        for (std::size_t i = 0; i < n; ++i) by_score[i] = i;
-        std::stable_sort(by_score.begin(), by_score.end(), [&](std::size_t a, std::size_t b) { return score[a] < score[b]; });
-        std::vector<bool> core(n, false);
-        for (std::size_t k = 0; k < n - trim; ++k) core[by_score[k]] = true;
-        if (core == kept) break;
-        FitAttempt trimmed = fit_kept(core);
-        if (trimmed.status != FitStatus::ok) break;
-        kept = std::move(core);
-        best = std::move(trimmed);
-        score = scores_of(best, kept);
-        for (double& v : score) {
-          if (std::isnan(v)) v = std::numeric_limits<double>::infinity();
+      // The largest trim whose fits succeed: as many as may be rejected first, then half of
+      // that, then twice the suspects (leaving out every pitch +-90 sample can make a two-axis
+      // accelerometer fit degenerate).
+      std::vector<std::size_t> trims{max_rejected, max_rejected / 2, std::min(max_rejected, 2 * suspect + 1)};
+      std::sort(trims.begin(), trims.end(), std::greater<>());
+      trims.erase(std::unique(trims.begin(), trims.end()), trims.end());
+      for (const std::size_t trim : trims) {
+        if (trim == 0) continue;
+        std::vector<bool> trial_kept = kept;
+        std::vector<double> trial_score = score;
+        FitAttempt trial_best;
+        bool fitted = false;
+        for (int step = 0; step < 4; ++step) {
+          std::vector<std::size_t> by_score(n);
+          for (std::size_t i = 0; i < n; ++i) by_score[i] = i;
+          std::stable_sort(by_score.begin(), by_score.end(),
+                           [&](std::size_t a, std::size_t b) { return trial_score[a] < trial_score[b]; });
+          std::vector<bool> core(n, false);
+          for (std::size_t k = 0; k < n - trim; ++k) core[by_score[k]] = true;
+          if (core == trial_kept) break;
+          FitAttempt trimmed = fit_kept(core);
+          if (trimmed.status != FitStatus::ok) break;
+          fitted = true;
+          trial_kept = std::move(core);
+          trial_best = std::move(trimmed);
+          trial_score = scores_of(trial_best, trial_kept);
+          for (double& v : trial_score) {
+            if (std::isnan(v)) v = std::numeric_limits<double>::infinity();
+          }
         }
+        if (!fitted) continue;
+        kept = std::move(trial_kept);
+        best = std::move(trial_best);
+        score = std::move(trial_score);
+        break;
       }
       order.clear();
       for (std::size_t i = 0; i < n; ++i) {

@@ -110,18 +110,25 @@ struct TikhonovEval {
 };
 
 TikhonovEval tikhonov_eval(const Eigen::VectorXd& s, const Eigen::VectorXd& z, double y_sq, double n, double lambda) {
+  // In the form of the SVD solution: residual = |y_perp|^2 + sum (1 - f)^2 beta^2, with
+  // |y_perp|^2 = |y|^2 - sum beta^2 over the nonzero singular values.
   const double l2 = lambda * lambda;
-  TikhonovEval e{y_sq, 0.0, n};
+  double beta_sq = 0.0;
   for (Eigen::Index i = 0; i < s.size(); ++i) {
-    const double s2 = s(i) * s(i);
-    const double d = s2 + l2;
-    if (!(d > 0.0)) continue;
-    const double z2 = z(i) * z(i);
-    e.residual_sq -= z2 * (2.0 / d - s2 / (d * d));
-    e.solution_sq += z2 / (d * d);
-    e.dof -= s2 / d;
+    if (s(i) > 0.0) beta_sq += (z(i) / s(i)) * (z(i) / s(i));
   }
-  e.residual_sq = std::max(e.residual_sq, 0.0);
+  TikhonovEval e{std::max(0.0, y_sq - beta_sq), 0.0, n};
+  for (Eigen::Index i = 0; i < s.size(); ++i) {
+    if (!(s(i) > 0.0)) continue;
+    const double s2 = s(i) * s(i);
+    const double f = s2 / (s2 + l2);
+    const double beta = z(i) / s(i);
+    const double r = (1.0 - f) * beta;
+    e.residual_sq += r * r;
+    const double xi = f * beta / s(i);
+    e.solution_sq += xi * xi;
+    e.dof -= f;
+  }
   return e;
 }
 

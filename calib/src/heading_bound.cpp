@@ -48,51 +48,109 @@ HeadingBound level_heading_bound(const SensorErrorModel& model, const SiteField&
     excitation += t.cwiseAbs2();
   }
   excitation *= 3.0 / static_cast<double>(schedule.size());
-  std::vector<std::pair<int, int>> c_entries;  // (row, column) of the free entries of C
+  // Free entries (row, column) of C and free biases. With the attitudes unknown and a column
+  // unexcited (two-axis rig), the silent axis's row is taken as known as well: the unknown
+  // roll of each sample would otherwise absorb it (cia-joint keeps it from its regression).
+  // Taking parameters as known can only lower the bound, so it stays a lower bound.
+  std::vector<std::pair<int, int>> c_entries;
+  std::vector<int> b_entries;
+  int silent = -1;
   for (int j = 0; j < 3; ++j) {
-    if (excitation(j) < 0.02) continue;
-    for (int k = 0; k <= j; ++k) c_entries.emplace_back(k, j);
+    if (excitation(j) < 0.02) silent = j;
+  }
+  const bool drop_silent_row = options.attitudes_unknown && silent >= 0;
+  for (int j = 0; j < 3; ++j) {
+    if (j == silent) continue;
+    for (int k = 0; k <= j; ++k) {
+      if (!(drop_silent_row && k == silent)) c_entries.emplace_back(k, j);
+    }
+  }
+  for (int k = 0; k < 3; ++k) {
+    if (!(drop_silent_row && k == silent)) b_entries.push_back(k);
   }
   const int pm = 13;
-  const int pa = static_cast<int>(c_entries.size()) + 3;
+  const int nb = static_cast<int>(b_entries.size());
+  const int pa = static_cast<int>(c_entries.size()) + nb;
   bound.mag_parameters = pm;
   bound.accel_parameters = pa;
 
-  Eigen::MatrixXd info_m = Eigen::MatrixXd::Zero(pm, pm);
-  Eigen::MatrixXd info_a = Eigen::MatrixXd::Zero(pa, pa);
-  for (const Attitude& a : schedule) {
-    const Eigen::Matrix3d r = body_R_ned(a);
-    const Eigen::Vector3d u = r * m_ned;
-    Eigen::Matrix<double, 3, Eigen::Dynamic> jm = Eigen::MatrixXd::Zero(3, pm);
-    for (int k = 0; k < 3; ++k) {
-      jm.block<1, 3>(k, 3 * k) = u.transpose();
-      jm(k, 9 + k) = 1.0;
-    }
-    jm.col(12) = M * (r * dm_ddip);
-    info_m.noalias() += jm.transpose() * jm;
-    const Eigen::Vector3d t = r * f_ned;
-    Eigen::Matrix<double, 3, Eigen::Dynamic> ja = Eigen::MatrixXd::Zero(3, pa);
-    for (std::size_t e = 0; e < c_entries.size(); ++e) ja(c_entries[e].first, static_cast<int>(e)) = t(c_entries[e].second);
-    for (int k = 0; k < 3; ++k) ja(k, pa - 3 + k) = 1.0;
-    info_a.noalias() += ja.transpose() * ja;
-  }
   const double spp = options.samples_per_position;
+  const double wm = options.mag_noise_sigma_uT > 0.0 ? 1.0 / (options.mag_noise_sigma_uT * options.mag_noise_sigma_uT) : 0.0;
+  const double wa =
+      options.accel_noise_sigma_mps2 > 0.0 ? 1.0 / (options.accel_noise_sigma_mps2 * options.accel_noise_sigma_mps2) : 0.0;
   bound.covariance = Eigen::MatrixXd::Zero(pm + pa, pm + pa);
-  bool ok = true;
-  if (options.mag_noise_sigma_uT > 0.0) {
-    const double s2 = options.mag_noise_sigma_uT * options.mag_noise_sigma_uT;
-    bound.covariance.topLeftCorner(pm, pm) = invert_information(info_m * (spp / s2), ok);
+  if (options.attitudes_unknown) {
+    // Joint information of (theta, phi_i), phi_i a small body-side rotation of attitude i:
+    // u = Exp(phi) R m_ned, du/dphi = -[u]x (likewise for gravity). Schur complement over phi.
+    if (!(wm > 0.0) || !(wa > 0.0)) return bound;  // both sensors must be noisy: invalid_input
+    Eigen::MatrixXd info = Eigen::MatrixXd::Zero(pm + pa, pm + pa);
+    for (const Attitude& a : schedule) {
+      const Eigen::Matrix3d r = body_R_ned(a);
+      const Eigen::Vector3d u = r * m_ned;
+      const Eigen::Vector3d t = r * f_ned;
+      Eigen::MatrixXd j_theta = Eigen::MatrixXd::Zero(6, pm + pa);
+      for (int k = 0; k < 3; ++k) {
+        j_theta.block<1, 3>(k, 3 * k) = u.transpose();
+        j_theta(k, 9 + k) = 1.0;
+      }
+      j_theta.block<3, 1>(0, 12) = M * (r * dm_ddip);
+      for (std::size_t e = 0; e < c_entries.size(); ++e) {
+        j_theta(3 + c_entries[e].first, pm + static_cast<int>(e)) = t(c_entries[e].second);
+      }
+      for (int k = 0; k < nb; ++k) j_theta(3 + b_entries[static_cast<std::size_t>(k)], pm + pa - nb + k) = 1.0;
+      Eigen::Matrix<double, 6, 3> j_phi;
+      Eigen::Matrix3d ux;
+      ux << 0.0, -u.z(), u.y(), u.z(), 0.0, -u.x(), -u.y(), u.x(), 0.0;
+      Eigen::Matrix3d tx;
+      tx << 0.0, -t.z(), t.y(), t.z(), 0.0, -t.x(), -t.y(), t.x(), 0.0;
+      j_phi.topRows<3>() = -M * ux;
+      j_phi.bottomRows<3>() = -C * tx;
+      Eigen::Matrix<double, 6, 1> w;
+      w << wm, wm, wm, wa, wa, wa;
+      const Eigen::MatrixXd a_tt = j_theta.transpose() * w.asDiagonal() * j_theta;
+      const Eigen::MatrixXd b_tp = j_theta.transpose() * w.asDiagonal() * j_phi;
+      const Eigen::Matrix3d c_pp = j_phi.transpose() * w.asDiagonal() * j_phi;
+      info += spp * (a_tt - b_tp * c_pp.ldlt().solve(b_tp.transpose()));
+    }
+    bool ok = true;
+    bound.covariance = invert_information(0.5 * (info + info.transpose()), ok);
     if (!ok) {
       bound.status = FitStatus::degenerate_coverage;
       return bound;
     }
-  }
-  if (options.accel_noise_sigma_mps2 > 0.0) {
-    const double s2 = options.accel_noise_sigma_mps2 * options.accel_noise_sigma_mps2;
-    bound.covariance.bottomRightCorner(pa, pa) = invert_information(info_a * (spp / s2), ok);
-    if (!ok) {
-      bound.status = FitStatus::degenerate_coverage;
-      return bound;
+  } else {
+    Eigen::MatrixXd info_m = Eigen::MatrixXd::Zero(pm, pm);
+    Eigen::MatrixXd info_a = Eigen::MatrixXd::Zero(pa, pa);
+    for (const Attitude& a : schedule) {
+      const Eigen::Matrix3d r = body_R_ned(a);
+      const Eigen::Vector3d u = r * m_ned;
+      Eigen::Matrix<double, 3, Eigen::Dynamic> jm = Eigen::MatrixXd::Zero(3, pm);
+      for (int k = 0; k < 3; ++k) {
+        jm.block<1, 3>(k, 3 * k) = u.transpose();
+        jm(k, 9 + k) = 1.0;
+      }
+      jm.col(12) = M * (r * dm_ddip);
+      info_m.noalias() += jm.transpose() * jm;
+      const Eigen::Vector3d t = r * f_ned;
+      Eigen::Matrix<double, 3, Eigen::Dynamic> ja = Eigen::MatrixXd::Zero(3, pa);
+      for (std::size_t e = 0; e < c_entries.size(); ++e) ja(c_entries[e].first, static_cast<int>(e)) = t(c_entries[e].second);
+      for (int k = 0; k < nb; ++k) ja(b_entries[static_cast<std::size_t>(k)], pa - nb + k) = 1.0;
+      info_a.noalias() += ja.transpose() * ja;
+    }
+    bool ok = true;
+    if (wm > 0.0) {
+      bound.covariance.topLeftCorner(pm, pm) = invert_information(info_m * (spp * wm), ok);
+      if (!ok) {
+        bound.status = FitStatus::degenerate_coverage;
+        return bound;
+      }
+    }
+    if (wa > 0.0) {
+      bound.covariance.bottomRightCorner(pa, pa) = invert_information(info_a * (spp * wa), ok);
+      if (!ok) {
+        bound.status = FitStatus::degenerate_coverage;
+        return bound;
+      }
     }
   }
 
@@ -111,11 +169,11 @@ HeadingBound level_heading_bound(const SensorErrorModel& model, const SiteField&
       b_hat(param - 9) += delta;
     } else if (param == 12) {
       // the calibration does not depend on the dip
-    } else if (param < pm + pa - 3) {
+    } else if (param < pm + pa - nb) {
       const auto& e = c_entries[static_cast<std::size_t>(param - pm)];
       c_hat(e.first, e.second) += delta;
     } else {
-      ba_hat(param - (pm + pa - 3)) += delta;
+      ba_hat(b_entries[static_cast<std::size_t>(param - (pm + pa - nb))]) += delta;
     }
     return tilt_compensated_heading_deg(m_hat.inverse() * (m_raw - b_hat), c_hat.inverse() * (a_raw - ba_hat));
   };
@@ -128,7 +186,7 @@ HeadingBound level_heading_bound(const SensorErrorModel& model, const SiteField&
     const Eigen::Vector3d m_raw = M * (r * m_ned) + model.mag_offset_uT;
     const Eigen::Vector3d a_raw = C * (r * f_ned) + model.accel_bias_mps2;
     for (int p = 0; p < pm + pa; ++p) {
-      const double scale = (p >= 9 && p < 12) ? field : (p >= pm + pa - 3 ? site.gravity_mps2 : 1.0);
+      const double scale = (p >= 9 && p < 12) ? field : (p >= pm + pa - nb ? site.gravity_mps2 : 1.0);
       const double h = 1e-6 * scale;
       bound.heading_gradient(k, p) =
           wrap_deg_180(heading_with(m_raw, a_raw, p, h) - heading_with(m_raw, a_raw, p, -h)) / (2.0 * h);
@@ -136,8 +194,9 @@ HeadingBound level_heading_bound(const SensorErrorModel& model, const SiteField&
     const Eigen::RowVectorXd g = bound.heading_gradient.row(k);
     const double vm = g.head(pm) * bound.covariance.topLeftCorner(pm, pm) * g.head(pm).transpose();
     const double va = g.tail(pa) * bound.covariance.bottomRightCorner(pa, pa) * g.tail(pa).transpose();
-    bound.sigma_deg[static_cast<std::size_t>(k)] = std::sqrt(std::max(0.0, vm + va));
-    sum_sq += vm + va;
+    const double v = g * bound.covariance * g.transpose();
+    bound.sigma_deg[static_cast<std::size_t>(k)] = std::sqrt(std::max(0.0, v));
+    sum_sq += v;
     sum_mag += vm;
     sum_acc += va;
   }

@@ -51,6 +51,23 @@ TEST(HeadingBound, ScalesWithTheNoiseAndTheSampleCount) {
   EXPECT_EQ(level_heading_bound(model, site, schedule, o).accel_rms_deg, 0.0);
   const HeadingBound three = level_heading_bound(model, site, three_axis_schedule(), o);
   EXPECT_EQ(three.accel_parameters, 9);
+  // Without the attitudes the bound can only grow, and it still scales with the noise.
+  HeadingBoundOptions f;
+  f.mag_noise_sigma_uT = 0.1;
+  f.accel_noise_sigma_mps2 = 0.02;
+  f.attitudes_unknown = true;
+  for (const auto& sch : {paper46_schedule(), three_axis_schedule()}) {
+    HeadingBoundOptions k = f;
+    k.attitudes_unknown = false;
+    const HeadingBound known = level_heading_bound(model, site, sch, k);
+    const HeadingBound unknown = level_heading_bound(model, site, sch, f);
+    ASSERT_EQ(unknown.status, FitStatus::ok);
+    EXPECT_GT(unknown.rms_deg, known.rms_deg);
+    HeadingBoundOptions f2 = f;
+    f2.mag_noise_sigma_uT *= 3.0;
+    f2.accel_noise_sigma_mps2 *= 3.0;
+    EXPECT_NEAR(level_heading_bound(model, site, sch, f2).rms_deg, 3.0 * unknown.rms_deg, 1e-9 * unknown.rms_deg);
+  }
   // Level positions only: the magnetometer model is not identifiable.
   EXPECT_EQ(level_heading_bound(model, site, level36_schedule(), o).status, FitStatus::degenerate_coverage);
 }

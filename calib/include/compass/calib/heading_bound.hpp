@@ -42,6 +42,10 @@ struct HeadingBoundOptions {
   double accel_noise_sigma_mps2 = 0.0;   ///< per axis
   int samples_per_position = 1;
   int level_headings = 36;
+  /// Reference-free: the attitudes are unknown (three nuisance angles per sample, removed by
+  /// the Schur complement of the Fisher information), as for the ellipsoid and CIA methods.
+  /// The two sensors then share information (the attitude), so P is no longer block diagonal.
+  bool attitudes_unknown = false;
 };
 
 struct HeadingBound {
