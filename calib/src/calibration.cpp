@@ -286,6 +286,12 @@ struct Channels {
   std::vector<double> floors;
 };
 
+// The distance of a sample from the encoder's prediction is the norm of a 3-D Gaussian error:
+// chi-distributed, with a long right tail that a median/MAD rule on |e| cuts too early (clean
+// samples were rejected). |e|^(2/3) = (|e|^2)^(1/3) is close to Gaussian (Wilson and
+// Hilferty 1931), so the same k-sigma rule applies to it.
+double gaussianised_norm(double norm) { return std::cbrt(norm * norm); }
+
 Channels residual_channels(const FitAttempt& fit, std::span<const Sample> samples, Method method,
                            const CalibrationOptions& options) {
   const Calibration& cal = fit.calibration;
@@ -316,8 +322,8 @@ Channels residual_channels(const FitAttempt& fit, std::span<const Sample> sample
       Attitude t = *samples[i].truth;
       t.heading_deg += options.north_offset_deg;
       const Eigen::Matrix3d r = body_R_ned(t);
-      c.values[3][i] = (m - r * m_ned).norm() / field_ref;
-      c.values[4][i] = (a - r * Eigen::Vector3d(0.0, 0.0, -g)).norm() / g;
+      c.values[3][i] = gaussianised_norm((m - r * m_ned).norm() / field_ref);
+      c.values[4][i] = gaussianised_norm((a - r * Eigen::Vector3d(0.0, 0.0, -g)).norm() / g);
       continue;
     }
     const double fm = m.norm();
@@ -329,13 +335,17 @@ Channels residual_channels(const FitAttempt& fit, std::span<const Sample> sample
       Attitude t = *samples[i].truth;
       t.heading_deg += options.north_offset_deg;
       const Eigen::Matrix3d r = body_R_ned(t);
-      c.values[3][i] = (m - r * m_ned).norm() / field_ref;
-      c.values[4][i] = (a - r * Eigen::Vector3d(0.0, 0.0, -g)).norm() / g;
+      c.values[3][i] = gaussianised_norm((m - r * m_ned).norm() / field_ref);
+      c.values[4][i] = gaussianised_norm((a - r * Eigen::Vector3d(0.0, 0.0, -g)).norm() / g);
     }
   }
   if (method == Method::reference) {
-    c.floors.push_back(options.outliers.min_sigma_rel);
-    c.floors.push_back(options.outliers.min_sigma_rel);
+    // Floor carried through the transform so that, as in the other channels, a distance of
+    // k_sigma floors is exactly at the threshold when the noise is below the floor.
+    const double k = std::max(options.outliers.k_sigma, 1e-9);
+    const double floor = gaussianised_norm(k * options.outliers.min_sigma_rel) / k;
+    c.floors.push_back(floor);
+    c.floors.push_back(floor);
   }
   return c;
 }
@@ -579,16 +589,15 @@ CalibrationOutcome calibrate_with(std::span<const Sample> samples, Method method
     for (std::size_t i = 0; i < n; ++i) {
       if (!(score[i] <= 1.0)) order.push_back(i);
     }
-    if (!concentrated && (screened || !order.empty())) {
+    // A few tail samples of clean data (or a lone spike) need no concentration: the rounds
+    // below handle them. Gross samples or more than 1 % over the threshold do.
+    if (!concentrated && (screened || order.size() * 100 > n)) {
       // Contaminated data: several outliers bend the first fit and inflate the MAD of every
       // residual, so some hide below the threshold. Concentration steps (as in least trimmed
       // squares) refit on the samples with the lowest scores, leaving out as many as may be
       // rejected, until that set is stable; the rounds below then start from a clean fit and
-      // bring every good sample back. Clean data (nothing over the threshold) never get here.
+      // bring every good sample back.
       concentrated = true;
-      // Leave out twice as many as look bad now (the screened ones and those over the
-      // threshold), within the cap: enough for what hides below the inflated threshold, while
-      // the high-leverage positions a bent fit scores badly (pitch +-90) mostly stay in.
       const std::size_t suspect = static_cast<std::size_t>(std::count(kept.begin(), kept.end(), false)) + order.size();
       for (double& v : score) {
         if (std::isnan(v)) v = std::numeric_limits<double>::infinity();
