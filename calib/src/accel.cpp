@@ -152,12 +152,11 @@ DirectionCoverage direction_coverage(std::span<const Eigen::Vector3d> vectors) {
     const double norm = v.norm();
     if (!(norm > 0.0) || !std::isfinite(norm)) continue;
     const Eigen::Vector3d u = v / norm;
-    t.selfadjointView<Eigen::Lower>().rankUpdate(u);
+    t.noalias() += u * u.transpose();
     ++count;
     hit[nearest_bin(u)] = true;
   }
   if (count == 0) return coverage;
-  t = Eigen::Matrix3d(t.selfadjointView<Eigen::Lower>());
   t /= static_cast<double>(count);
   const Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> eig(t);
   coverage.isotropy = std::clamp(3.0 * eig.eigenvalues()(0), 0.0, 1.0);

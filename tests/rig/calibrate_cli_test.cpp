@@ -237,7 +237,7 @@ TEST(CalibrateCommand, EveryMethodWritesTheCalibrationJson) {
   const auto samples = dataset(5, 0.002, 3);
   write_text(dir / "s.csv", format_samples_csv(samples));
   const std::vector<calib::Sample> verify = dataset(5, 0.0, 1, calib::level36_tilt30_schedule());
-  for (const std::string method : {"ellipsoid", "cia-linear", "cia", "reference"}) {
+  for (const std::string method : {"ellipsoid", "cia-linear", "cia", "cia-joint", "reference"}) {
     const fs::path out = dir / (method + ".json");
     const CliResult r =
         run({"calibrate", "--input", (dir / "s.csv").string(), "--method", method, "--output", out.string()});
@@ -269,7 +269,7 @@ TEST(CalibrateCommand, DefaultMethodIsTheBestForTheData) {
   EXPECT_EQ(nlohmann::json::parse(read_text(dir / "a.json"))["method"], "reference");
   const CliResult r = run({"calibrate", "-i", (dir / "free.csv").string(), "-o", (dir / "b.json").string()});
   ASSERT_EQ(r.exit_code, 0) << r.err;
-  EXPECT_EQ(nlohmann::json::parse(read_text(dir / "b.json"))["method"], "cia");
+  EXPECT_EQ(nlohmann::json::parse(read_text(dir / "b.json"))["method"], "cia-joint");
   // The reference method needs the angle columns.
   const CliResult ref =
       run({"calibrate", "-i", (dir / "free.csv").string(), "-m", "reference", "-o", (dir / "c.json").string()});
@@ -325,6 +325,62 @@ TEST(CalibrateCommand, FailedFitIsOneLineWithTheStatus) {
   EXPECT_NE(r.err.find("calibration failed (degenerate_coverage)"), std::string::npos) << r.err;
   EXPECT_EQ(std::count(r.err.begin(), r.err.end(), '\n'), 1);
   EXPECT_FALSE(fs::exists(dir / "out.json"));
+}
+
+// An edited example CSV: one row with mx = 5000 (issue: every method gave ok with a 336 uT
+// field, or failed), and a three-axis recording without its roll column (issue: the default
+// method chose reference, status ok, 177 deg heading error).
+TEST(CalibrateCommand, GrossSpikeIsRejectedAndWrongTruthIsNotTrusted) {
+  TempDir dir;
+  const fs::path csv = dir / "example.csv";
+  ASSERT_EQ(run({"calibrate", "--generate-example", csv.string(), "--seed", "3"}).exit_code, 0);
+  std::istringstream in(read_text(csv));
+  std::string spiked;
+  std::string line;
+  for (int n = 1; std::getline(in, line); ++n) {
+    if (n == 103) {  // data row 102: replace mx (4th cell)
+      std::vector<std::string> cells;
+      std::stringstream ss(line);
+      for (std::string c; std::getline(ss, c, ',');) cells.push_back(c);
+      cells[3] = "5000";
+      line.clear();
+      for (std::size_t i = 0; i < cells.size(); ++i) line += (i ? "," : "") + cells[i];
+    }
+    spiked += line + "\n";
+  }
+  write_text(dir / "spiked.csv", spiked);
+  for (const std::string method : {"ellipsoid", "cia-linear", "cia", "cia-joint", "reference"}) {
+    const fs::path out = dir / (method + ".json");
+    const CliResult r = run({"calibrate", "-i", (dir / "spiked.csv").string(), "-m", method, "-o", out.string()});
+    ASSERT_EQ(r.exit_code, 0) << method << ": " << r.err;
+    const nlohmann::json j = nlohmann::json::parse(read_text(out));
+    EXPECT_NEAR(j["quality"]["field_magnitude_mean_uT"].get<double>(), 50.0, 3.0) << method;
+    const auto& lines = j["samples"]["rejected_lines"];
+    EXPECT_NE(std::find(lines.begin(), lines.end(), 103), lines.end()) << method << ": " << lines.dump();
+  }
+
+  // Three-axis samples written without the roll column: the angles no longer describe them.
+  const auto three = dataset(9, 0.002, 10, calib::three_axis_schedule());
+  std::string no_roll = "heading_deg,pitch_deg,mx,my,mz,ax,ay,az\n";
+  for (const auto& s : three) {
+    no_roll += fmt::format("{},{},{},{},{},{},{},{}\n", s.truth->heading_deg, s.truth->pitch_deg, s.mag_raw_uT.x(),
+                           s.mag_raw_uT.y(), s.mag_raw_uT.z(), s.accel_raw_mps2.x(), s.accel_raw_mps2.y(),
+                           s.accel_raw_mps2.z());
+  }
+  write_text(dir / "no-roll.csv", no_roll);
+  const CliResult ref =
+      run({"calibrate", "-i", (dir / "no-roll.csv").string(), "-m", "reference", "-o", (dir / "r.json").string()});
+  EXPECT_EQ(ref.exit_code, 1);
+  EXPECT_NE(ref.err.find("calibration failed (implausible)"), std::string::npos) << ref.err;
+  EXPECT_EQ(std::count(ref.err.begin(), ref.err.end(), '\n'), 1);
+  EXPECT_FALSE(fs::exists(dir / "r.json"));
+  const CliResult automatic = run({"calibrate", "-i", (dir / "no-roll.csv").string(), "-o", (dir / "a.json").string()});
+  ASSERT_EQ(automatic.exit_code, 0) << automatic.err;
+  const nlohmann::json a = nlohmann::json::parse(read_text(dir / "a.json"));
+  EXPECT_EQ(a["method"], "cia-joint");
+  const calib::Calibration cal = calibration_from_json(a);
+  const std::vector<calib::Sample> verify = dataset(9, 0.0, 1, calib::level36_tilt30_schedule());
+  EXPECT_LT(calib::certify(cal, verify, 0.0, 1.0).errors.peak_abs_deg, 0.5);
 }
 
 TEST(CalibrateCommand, GeneratedExampleCalibratesBackToTheTrueModel) {
