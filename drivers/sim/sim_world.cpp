@@ -4,6 +4,7 @@
 #include <algorithm>
 #include <array>
 #include <cmath>
+#include <deque>
 #include <stdexcept>
 
 #include "compass/drivers/modbus.hpp"
@@ -33,6 +34,12 @@ constexpr double kStallTimeout = 1.0;  // s: a stalled axis short of its goal la
 
 double sign(double v) { return v < 0.0 ? -1.0 : 1.0; }
 
+/// The load's positions at one sim time (heading unwrapped), for true_angles_ago().
+struct HistoryPoint {
+  double t = 0.0;
+  std::array<double, 3> x{};
+};
+
 }  // namespace
 
 struct SimWorld::State {
@@ -55,13 +62,18 @@ struct SimWorld::State {
   RawSetpoints pending_setpoints;
   double pending_since = 0.0;
   std::uint64_t taken = 0;
-  // watchdog (wall time)
+  // watchdog (wall time with the real-time clock, sim time with the stepped one)
   bool heartbeat_armed = false;
   std::uint16_t heartbeat_value = 0;
   Clock::time_point heartbeat_changed;
+  double heartbeat_changed_sim = 0.0;
   WorldFaults faults;
   std::mt19937_64 rng;
   std::normal_distribution<double> unit_normal{0.0, 1.0};
+  // encoder sampled at its own rate: the reading latched at the last update
+  EncoderCounts encoder_latched;
+  std::uint64_t encoder_next_update = 0;  // index k of the next update at k / rate_hz
+  std::deque<HistoryPoint> history;
 };
 
 namespace {
@@ -168,6 +180,42 @@ void step(SimWorld::State& s, const SimWorldConfig& c, double dt) {
   }
 }
 
+/// Encoder positions and overspeed of the current state (noise drawn now); the status bits
+/// valid and battery low are the caller's.
+EncoderCounts read_encoder(SimWorld::State& s, const SimWorldConfig& c) {
+  const EncoderModel& m = c.encoder;
+  const double deg_per_count = 360.0 / static_cast<double>(m.counts_per_rev);
+  const auto read = [&](int i, double zero_offset_deg) {
+    const double noise_deg = m.noise_counts > 0.0 ? s.unit_normal(s.rng) * m.noise_counts * deg_per_count : 0.0;
+    return deg_to_counts(s.axes[i].x + noise_deg, m.counts_per_rev, zero_offset_deg);
+  };
+  EncoderCounts e;
+  e.heading = read(kHeading, m.zero_offset_deg.heading_deg);
+  e.pitch = read(kPitch, m.zero_offset_deg.pitch_deg);
+  e.roll = read(kRoll, m.zero_offset_deg.roll_deg);
+  e.overspeed = false;
+  for (const Axis& a : s.axes) e.overspeed = e.overspeed || std::abs(a.xd) > m.overspeed_deg_per_s;
+  return e;
+}
+
+/// Encoder update due at sim_now (rate_hz > 0): latch the reading, schedule the next update.
+void update_encoder(SimWorld::State& s, const SimWorldConfig& c) {
+  s.encoder_latched = read_encoder(s, c);
+  // 1e-9: an update landing exactly on k / rate_hz is update k, whatever the rounding
+  s.encoder_next_update = static_cast<std::uint64_t>(std::floor(s.sim_now * c.encoder.rate_hz + 1e-9)) + 1;
+}
+
+double next_encoder_update_s(const SimWorld::State& s, const SimWorldConfig& c) {
+  return static_cast<double>(s.encoder_next_update) / c.encoder.rate_hz;
+}
+
+void record_history(SimWorld::State& s, const SimWorldConfig& c) {
+  if (c.history_s <= 0.0) return;
+  s.history.push_back({s.sim_now, {s.axes[0].x, s.axes[1].x, s.axes[2].x}});
+  // keep one point at or before the window's start, so that every age inside it interpolates
+  while (s.history.size() > 2 && s.history[1].t <= s.sim_now - c.history_s) s.history.pop_front();
+}
+
 void take_command(SimWorld::State& s, const SimWorldConfig& c) {
   const std::uint16_t command = s.pending_command;
   const RawSetpoints sp = s.pending_setpoints;
@@ -232,11 +280,50 @@ void take_command(SimWorld::State& s, const SimWorldConfig& c) {
   }
 }
 
+/// Integrates from sim_now to `until`: mailbox commands are taken when their latency is up
+/// and the encoder updates at its own instants (steps end exactly there); at rest the world
+/// skips ahead.
+void integrate_to(SimWorld::State& s, const SimWorldConfig& c, double until) {
+  const double latency_s = c.command_latency_ms / 1000.0;
+  const bool sampled = c.encoder.rate_hz > 0.0;
+  while (s.sim_now < until) {
+    if (s.pending_command != 0 && s.sim_now >= s.pending_since + latency_s) take_command(s, c);
+    if (sampled && s.sim_now >= next_encoder_update_s(s, c)) update_encoder(s, c);
+    if (at_rest(s, c) && s.pending_command == 0) {
+      if (settled(s, c)) s.settled_s += until - s.sim_now;  // at rest the dwell goes on
+      s.sim_now = until;
+      record_history(s, c);
+      break;
+    }
+    double h = std::min(c.integration_step_s, until - s.sim_now);
+    if (s.pending_command != 0) h = std::min(h, std::max(s.pending_since + latency_s - s.sim_now, 1e-9));
+    if (sampled) h = std::min(h, std::max(next_encoder_update_s(s, c) - s.sim_now, 1e-9));
+    step(s, c, h);
+    s.sim_now += h;
+    record_history(s, c);
+  }
+  if (s.pending_command != 0 && s.sim_now >= s.pending_since + latency_s) take_command(s, c);
+  // at rest every skipped update would have read the same state
+  if (sampled && s.sim_now >= next_encoder_update_s(s, c)) update_encoder(s, c);
+}
+
+bool watchdog_running(const SimWorld::State& s, const SimWorldConfig& c) {
+  return s.heartbeat_armed && !s.heartbeat_lost && c.heartbeat_timeout_ms > 0;
+}
+
+void trip_watchdog(SimWorld::State& s, const SimWorldConfig& c) {
+  latch_fault(s, c, TableFault::heartbeat_lost);
+  s.heartbeat_armed = false;
+}
+
 }  // namespace
 
 SimWorld::SimWorld(SimWorldConfig config) : config_(std::move(config)), state_(std::make_unique<State>()) {
   if (!(config_.time_scale > 0.0)) throw std::invalid_argument("sim world: time_scale must be > 0");
   if (!(config_.integration_step_s > 0.0)) throw std::invalid_argument("sim world: integration step must be > 0");
+  if (!(config_.history_s >= 0.0) || !(config_.encoder.rate_hz >= 0.0) || !std::isfinite(config_.history_s) ||
+      !std::isfinite(config_.encoder.rate_hz))
+    throw std::invalid_argument("sim world: history_s and the encoder's rate_hz must be finite and >= 0");
   if (config_.encoder.counts_per_rev < 2) throw std::invalid_argument("sim world: counts_per_rev must be >= 2");
   for (int i = 0; i < 3; ++i) {
     const AxisDynamics& d = dynamics(config_, i);
@@ -257,47 +344,44 @@ SimWorld::SimWorld(SimWorldConfig config) : config_(std::move(config)), state_(s
     a.target = a.p = a.x = start[i];
   }
   if (s.faults.estop) latch_fault(s, config_, TableFault::estop);
+  if (config_.encoder.rate_hz > 0.0) update_encoder(s, config_);
+  record_history(s, config_);
 }
 
 SimWorld::~SimWorld() = default;
 
 void SimWorld::advance_locked() const {
+  if (config_.clock == SimClock::stepped) return;
   State& s = *state_;
   const auto now = Clock::now();
   const auto sim_at = [&](Clock::time_point t) {
     return s.sim_base + std::chrono::duration<double>(t - s.real_base).count() * s.time_scale;
   };
-  const double dt = config_.integration_step_s;
-  const auto integrate_to = [&](double until) {
-    while (s.sim_now < until) {
-      if (s.pending_command != 0 && s.sim_now >= s.pending_since + config_.command_latency_ms / 1000.0) {
-        take_command(s, config_);
-      }
-      if (at_rest(s, config_) && s.pending_command == 0) {
-        if (settled(s, config_)) s.settled_s += until - s.sim_now;  // at rest the dwell goes on
-        s.sim_now = until;
-        break;
-      }
-      double h = std::min(dt, until - s.sim_now);
-      if (s.pending_command != 0) {
-        h = std::min(h, std::max(s.pending_since + config_.command_latency_ms / 1000.0 - s.sim_now, 1e-9));
-      }
-      step(s, config_, h);
-      s.sim_now += h;
-    }
-    if (s.pending_command != 0 && s.sim_now >= s.pending_since + config_.command_latency_ms / 1000.0) {
-      take_command(s, config_);
-    }
-  };
-  if (s.heartbeat_armed && !s.heartbeat_lost && config_.heartbeat_timeout_ms > 0) {
+  if (watchdog_running(s, config_)) {
     const auto deadline = s.heartbeat_changed + std::chrono::milliseconds(config_.heartbeat_timeout_ms);
     if (now >= deadline) {
-      integrate_to(std::max(s.sim_now, sim_at(deadline)));
-      latch_fault(s, config_, TableFault::heartbeat_lost);
-      s.heartbeat_armed = false;
+      integrate_to(s, config_, std::max(s.sim_now, sim_at(deadline)));
+      trip_watchdog(s, config_);
     }
   }
-  integrate_to(sim_at(now));
+  integrate_to(s, config_, sim_at(now));
+}
+
+void SimWorld::advance(std::chrono::duration<double> dt) {
+  if (config_.clock != SimClock::stepped) throw std::logic_error("sim world: advance() needs the stepped clock");
+  if (!(dt.count() >= 0.0) || !std::isfinite(dt.count()))
+    throw std::invalid_argument("sim world: advance() needs a finite step >= 0");
+  std::lock_guard lock(mutex_);
+  State& s = *state_;
+  const double until = s.sim_now + dt.count();
+  if (watchdog_running(s, config_)) {
+    const double deadline = s.heartbeat_changed_sim + config_.heartbeat_timeout_ms / 1000.0;
+    if (until >= deadline) {
+      integrate_to(s, config_, std::max(s.sim_now, deadline));
+      trip_watchdog(s, config_);
+    }
+  }
+  integrate_to(s, config_, until);
 }
 
 void SimWorld::post_command(std::uint16_t command, const RawSetpoints& setpoints) {
@@ -327,12 +411,23 @@ void SimWorld::write_heartbeat(std::uint16_t value) {
   std::lock_guard lock(mutex_);
   advance_locked();
   State& s = *state_;
-  if (s.heartbeat_lost) return;
+  if (s.heartbeat_lost) return;  // latched until cleared
+  if (value == 0) {               // a clean end of the controller's session
+    s.heartbeat_armed = false;
+    return;
+  }
   if (!s.heartbeat_armed || value != s.heartbeat_value) {
     s.heartbeat_armed = true;
     s.heartbeat_value = value;
     s.heartbeat_changed = Clock::now();
+    s.heartbeat_changed_sim = s.sim_now;
   }
+}
+
+bool SimWorld::heartbeat_armed() const {
+  std::lock_guard lock(mutex_);
+  advance_locked();
+  return state_->heartbeat_armed;
 }
 
 TableStatus SimWorld::table_status() const {
@@ -363,20 +458,9 @@ EncoderCounts SimWorld::encoder_counts() const {
   std::lock_guard lock(mutex_);
   advance_locked();
   State& s = *state_;
-  const EncoderModel& m = config_.encoder;
-  const double deg_per_count = 360.0 / static_cast<double>(m.counts_per_rev);
-  const auto read = [&](int i, double zero_offset_deg) {
-    const double noise_deg = m.noise_counts > 0.0 ? s.unit_normal(s.rng) * m.noise_counts * deg_per_count : 0.0;
-    return deg_to_counts(s.axes[i].x + noise_deg, m.counts_per_rev, zero_offset_deg);
-  };
-  EncoderCounts e;
-  e.heading = read(kHeading, m.zero_offset_deg.heading_deg);
-  e.pitch = read(kPitch, m.zero_offset_deg.pitch_deg);
-  e.roll = read(kRoll, m.zero_offset_deg.roll_deg);
+  EncoderCounts e = config_.encoder.rate_hz > 0.0 ? s.encoder_latched : read_encoder(s, config_);
   e.valid = !s.faults.encoder_invalid;
   e.battery_low = s.faults.encoder_battery_low;
-  e.overspeed = false;
-  for (const Axis& a : s.axes) e.overspeed = e.overspeed || std::abs(a.xd) > m.overspeed_deg_per_s;
   return e;
 }
 
@@ -385,6 +469,30 @@ AxisAngles SimWorld::true_angles() const {
   advance_locked();
   const State& s = *state_;
   return {wrap_deg_360(s.axes[kHeading].x), s.axes[kPitch].x, s.axes[kRoll].x};
+}
+
+AxisAngles SimWorld::true_angles_ago(std::chrono::duration<double> age) const {
+  std::lock_guard lock(mutex_);
+  advance_locked();
+  const State& s = *state_;
+  if (!(age.count() > 0.0) || s.history.empty()) {
+    return {wrap_deg_360(s.axes[kHeading].x), s.axes[kPitch].x, s.axes[kRoll].x};
+  }
+  const double t = s.sim_now - age.count();
+  const auto later = std::lower_bound(s.history.begin(), s.history.end(), t,
+                                      [](const HistoryPoint& p, double time) { return p.t < time; });
+  std::array<double, 3> x{};
+  if (later == s.history.begin()) {
+    x = later->x;  // older than the history kept
+  } else if (later == s.history.end()) {
+    x = s.history.back().x;
+  } else {
+    const HistoryPoint& a = *std::prev(later);
+    const HistoryPoint& b = *later;
+    const double f = b.t > a.t ? (t - a.t) / (b.t - a.t) : 1.0;
+    for (int i = 0; i < 3; ++i) x[i] = a.x[i] + f * (b.x[i] - a.x[i]);
+  }
+  return {wrap_deg_360(x[kHeading]), x[kPitch], x[kRoll]};
 }
 
 std::chrono::duration<double> SimWorld::sim_time() const {
@@ -444,6 +552,7 @@ void SimWorld::inject_following_error() {
 
 void SimWorld::set_time_scale(double time_scale) {
   if (!(time_scale > 0.0)) throw std::invalid_argument("sim world: time_scale must be > 0");
+  if (config_.clock == SimClock::stepped) throw std::logic_error("sim world: a stepped clock has no time scale");
   std::lock_guard lock(mutex_);
   advance_locked();
   State& s = *state_;

@@ -96,16 +96,47 @@ TEST(SimWorld, TimeScaleRunsMotionFasterThanWallTime) {
   EXPECT_LE(sim_s, 50.0 * wall(before_construction, after_read) + 1e-3);
 }
 
-TEST(SimWorld, ArrivalOvershootsThenSettlesWithinTolerance) {
+// Tests of the dynamics step sim time themselves: exact whatever the machine's load.
+constexpr auto kStep = std::chrono::milliseconds(1);
+
+sim::SimWorldConfig stepped_world() {
   sim::SimWorldConfig c;
-  c.time_scale = 1000.0;  // not waited on: the world is stepped by observing it
+  c.clock = sim::SimClock::stepped;
   c.encoder.noise_counts = 0.0;
+  return c;
+}
+
+TEST(SimWorld, SteppedClockMovesOnlyWhenAdvanced) {
+  sim::SimWorld world(stepped_world());
+  world.post_command(1, {30000, 0, 0, 1000.0});
+  std::this_thread::sleep_for(20ms);  // wall time passes, sim time does not
+  EXPECT_EQ(world.sim_time().count(), 0.0);
+  EXPECT_EQ(world.pending_command(), 1);  // the 5 ms command latency is sim time
+  EXPECT_EQ(world.true_angles().heading_deg, 0.0);
+  world.advance(4ms);
+  EXPECT_EQ(world.pending_command(), 1);
+  world.advance(2ms);
+  EXPECT_EQ(world.pending_command(), 0);
+  EXPECT_EQ(world.commands_taken(), 1u);
+  world.advance(1500ms);
+  EXPECT_NEAR(world.sim_time().count(), 1.506, 1e-12);
+  EXPECT_GT(world.true_angles().heading_deg, 1.0);
+  EXPECT_THROW(world.set_time_scale(10.0), std::logic_error);
+  EXPECT_THROW(world.advance(-1ms), std::invalid_argument);
+  sim::SimWorld real_time{sim::SimWorldConfig{}};
+  EXPECT_THROW(real_time.advance(1ms), std::logic_error);
+}
+
+TEST(SimWorld, ArrivalOvershootsThenSettlesWithinTolerance) {
+  const sim::SimWorldConfig c = stepped_world();
   sim::SimWorld world(c);
   world.post_command(1, {30000, 0, 0, 1000.0});
   double max_heading = 0.0;
   while (!world.table_status().in_position && world.sim_time().count() < 30.0) {
+    world.advance(kStep);
     max_heading = std::max(max_heading, world.true_angles().heading_deg);
   }
+  ASSERT_TRUE(world.table_status().in_position);
   EXPECT_GT(max_heading, 30.0);        // a damped overshoot at arrival
   EXPECT_LT(max_heading, 30.5);
   EXPECT_NEAR(world.true_angles().heading_deg, 30.0, c.heading.in_position_tolerance_deg);
@@ -115,21 +146,27 @@ TEST(SimWorld, ArrivalOvershootsThenSettlesWithinTolerance) {
 // in_position_dwell_ms of sim time, and once set it stays set until the next move, on every
 // arrival of a sweep (the overshoot passes through the tolerance window without setting it).
 TEST(SimWorld, InPositionComesAfterTheDwellAndDoesNotFlicker) {
-  sim::SimWorldConfig c;
-  c.time_scale = 1000.0;  // stepped by observing it
+  const sim::SimWorldConfig c = stepped_world();
   sim::SimWorld world(c);
+  const double step_s = std::chrono::duration<double>(kStep).count();
+  const double dwell_s = 1e-3 * c.in_position_dwell_ms;
   const int targets_mdeg[] = {30000, 95000, 94000, 200000, 10000};
   for (int target : targets_mdeg) {
     SCOPED_TRACE(target);
     world.post_command(1, {target, 0, 0, 1000.0});
     double first_settled_s = -1.0, first_in_position_s = -1.0;
-    bool flickered = false;
+    bool flickered = false, was_inside = false, passed_through = false;
     while (world.sim_time().count() < 200.0) {
+      world.advance(kStep);
       const auto st = world.table_status();
       const double now = world.sim_time().count();
       const bool inside = std::abs(world.true_angles().heading_deg - target / 1000.0) <= c.heading.in_position_tolerance_deg;
       if (inside && first_settled_s < 0.0 && !st.moving) first_settled_s = now;
-      if (!inside) first_settled_s = -1.0;  // the overshoot left the window: the dwell starts again
+      if (inside) was_inside = true;
+      if (!inside && was_inside && first_in_position_s < 0.0) passed_through = true;
+      // leaving the window, or moving faster than the 0.01 deg/s "at rest" speed inside it,
+      // breaks the settled streak: the dwell starts again
+      if (!inside || st.moving) first_settled_s = -1.0;
       if (st.in_position && first_in_position_s < 0.0) first_in_position_s = now;
       if (first_in_position_s >= 0.0 && !st.in_position) flickered = true;
       if (first_in_position_s >= 0.0 && now > first_in_position_s + 2.0) break;  // watched it hold for 2 s
@@ -137,7 +174,11 @@ TEST(SimWorld, InPositionComesAfterTheDwellAndDoesNotFlicker) {
     ASSERT_GE(first_in_position_s, 0.0) << "never in position";
     EXPECT_FALSE(flickered);
     ASSERT_GE(first_settled_s, 0.0);
-    EXPECT_GE(first_in_position_s - first_settled_s, 0.8 * 1e-3 * c.in_position_dwell_ms);
+    // the overshoot passed through the window at least once without setting the bit
+    EXPECT_TRUE(passed_through);
+    // the bit comes one dwell after the last entry into the window, to within a step
+    EXPECT_GE(first_in_position_s - first_settled_s, dwell_s - 1.5 * step_s);
+    EXPECT_LE(first_in_position_s - first_settled_s, dwell_s + 1.5 * step_s);
   }
 }
 
@@ -161,6 +202,67 @@ TEST(SimWorld, EncoderNoiseIsAFewCountsAroundTheTruth) {
   EXPECT_NEAR(sd, 2.0, 0.3);  // sigma 2 counts plus rounding
   EXPECT_NEAR(wrap_deg_pm180(counts_to_deg(world.encoder_counts().pitch, c.encoder.counts_per_rev, 0.0)), -10.0,
               20 * count_deg);
+}
+
+TEST(SimWorld, EncoderSampledAtItsOwnRateHoldsItsLastReading) {
+  sim::SimWorldConfig c = stepped_world();
+  c.encoder.rate_hz = 30.0;  // a period (33.3 ms) that the 1 ms steps do not divide
+  c.history_s = 0.1;
+  sim::SimWorld world(c);
+  const auto counts_of = [&](double deg) { return deg_to_counts(deg, c.encoder.counts_per_rev, 0.0); };
+  world.post_command(1, {90000, 0, 0, 1000.0});
+  world.advance(1s);  // turning at 20 deg/s: the truth moves 233 counts per step
+  std::uint32_t held = world.encoder_counts().heading;
+  double previous_truth = world.true_angles().heading_deg;
+  int updates = 0;
+  for (int i = 0; i < 1000; ++i) {  // 1 s of sim time
+    world.advance(kStep);
+    const double now = world.sim_time().count();
+    const double truth = world.true_angles().heading_deg;
+    const std::uint32_t reading = world.encoder_counts().heading;
+    EXPECT_EQ(world.encoder_counts().heading, reading);  // reads between updates hold
+    if (reading != held) {
+      ++updates;
+      // the update read the truth at its own instant k / rate_hz, inside the step just ended
+      EXPECT_GE(reading, counts_of(previous_truth));
+      EXPECT_LE(reading, counts_of(truth));
+      const double instant_s = std::floor(now * c.encoder.rate_hz + 1e-9) / c.encoder.rate_hz;
+      const double then = world.true_angles_ago(std::chrono::duration<double>(now - instant_s)).heading_deg;
+      EXPECT_NEAR(static_cast<double>(reading), static_cast<double>(counts_of(then)), 1.0);
+      held = reading;
+    }
+    previous_truth = truth;
+  }
+  EXPECT_NEAR(updates, 30, 1);
+
+  // without a rate of its own every read is fresh
+  sim::SimWorldConfig fresh_config = stepped_world();
+  sim::SimWorld fresh(fresh_config);
+  fresh.post_command(1, {90000, 0, 0, 1000.0});
+  for (int i = 0; i < 200; ++i) {
+    fresh.advance(kStep);
+    EXPECT_EQ(fresh.encoder_counts().heading, counts_of(fresh.true_angles().heading_deg));
+  }
+}
+
+TEST(SimWorld, TrueAnglesAgoReplaysTheRecentPast) {
+  sim::SimWorldConfig c = stepped_world();
+  c.history_s = 0.5;
+  sim::SimWorld world(c);
+  world.post_command(1, {90000, 0, 0, 1000.0});
+  std::vector<double> past;  // the truth after every 10 ms step
+  for (int i = 0; i < 150; ++i) {
+    world.advance(10ms);
+    past.push_back(world.true_angles().heading_deg);
+  }
+  const std::size_t n = past.size();  // now = 1.5 s
+  EXPECT_EQ(world.true_angles_ago(0ms).heading_deg, past[n - 1]);
+  EXPECT_NEAR(world.true_angles_ago(200ms).heading_deg, past[n - 1 - 20], 1e-9);
+  EXPECT_NEAR(world.true_angles_ago(490ms).heading_deg, past[n - 1 - 49], 1e-9);
+  // between two steps: linear (the axis turns at an almost constant rate here)
+  EXPECT_NEAR(world.true_angles_ago(205ms).heading_deg, 0.5 * (past[n - 1 - 20] + past[n - 1 - 21]), 1e-3);
+  // older than the history kept: the oldest attitude kept (from about 0.5 s ago), no extrapolation
+  EXPECT_NEAR(world.true_angles_ago(10s).heading_deg, past[n - 1 - 50], 0.011);
 }
 
 }  // namespace

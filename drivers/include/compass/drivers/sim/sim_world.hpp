@@ -5,9 +5,11 @@
 // positions, encoder counts, and the true table attitude for the simulated compass.
 // Each axis follows a rate- and acceleration-limited profile to its setpoint; the load tracks
 // the profile through an underdamped second-order loop, which gives a following error while
-// moving and a damped overshoot at arrival (settling). Motion runs on sim time, which runs
-// time_scale times faster than wall time; the heartbeat watchdog runs on wall time.
-// The state advances lazily to "now" whenever it is observed or commanded.
+// moving and a damped overshoot at arrival (settling). Motion runs on sim time. With the
+// real-time clock (the running simulator) sim time runs time_scale times faster than wall time,
+// the heartbeat watchdog runs on wall time, and the state advances lazily to "now" whenever it
+// is observed or commanded. With the stepped clock (tests of dynamics) sim time moves only when
+// advance() is called, and the watchdog runs on that sim time too: exact under any load.
 //
 // Thread safety: every member function may be called from any thread at any time.
 #pragma once
@@ -37,6 +39,9 @@ struct EncoderModel {
   double noise_counts = 0.5;            ///< Gaussian noise sigma before quantisation
   AxisAngles zero_offset_deg;           ///< encoder reading (deg) at each axis zero
   double overspeed_deg_per_s = 90.0;    ///< status bit 1 above this axis speed
+  /// The encoder's own update rate (sim Hz): positions and overspeed are latched at every
+  /// multiple of 1 / rate_hz of sim time and held between updates. 0: every read is fresh.
+  double rate_hz = 0.0;
 };
 
 /// Table and encoder faults (set by configuration, changed at run time with the setters).
@@ -47,6 +52,12 @@ struct WorldFaults {
   bool encoder_battery_low = false;
 };
 
+/// How sim time advances.
+enum class SimClock {
+  real_time,  ///< sim time = time_scale x wall time since construction (the running simulator)
+  stepped,    ///< sim time moves only by SimWorld::advance() (tests: exact under any load)
+};
+
 struct SimWorldConfig {
   AxisDynamics heading;
   AxisDynamics pitch;
@@ -54,10 +65,12 @@ struct SimWorldConfig {
   bool has_roll_axis = false;     ///< a two-axis table ignores the roll setpoint
   Travel travel;                  ///< what the table itself accepts (fault 1 outside)
   EncoderModel encoder;
-  double time_scale = 1.0;        ///< sim seconds per wall second
+  SimClock clock = SimClock::real_time;
+  double time_scale = 1.0;        ///< sim seconds per wall second (real-time clock only)
   bool start_homed = true;        ///< false: a move before home latches fault 4
   AxisAngles start_angles;        ///< initial axis positions (deg)
-  int heartbeat_timeout_ms = 2000;  ///< wall time; 0 disables the watchdog
+  /// Wall time with the real-time clock, sim time with the stepped clock; 0 disables the watchdog.
+  int heartbeat_timeout_ms = 2000;
   /// Sim time every axis must stay settled (inside its tolerance, not moving) before the
   /// in-position bit is set, as a real controller's in-position dwell: the damped overshoot at
   /// arrival passes through the tolerance window, and the bit must not flicker on and off.
@@ -65,6 +78,8 @@ struct SimWorldConfig {
   /// Sim time a command waits in the mailbox before the table takes it (one PLC cycle).
   int command_latency_ms = 5;
   double integration_step_s = 0.0005;  ///< sim time step
+  /// Sim time of attitude history kept for true_angles_ago() (e.g. a compass's sample latency).
+  double history_s = 0.0;
   std::uint64_t seed = 7;         ///< encoder noise
   WorldFaults faults;
 };
@@ -103,7 +118,8 @@ class SimWorld {
   /// The command waiting in the mailbox (0 once taken).
   std::uint16_t pending_command() const;
   void set_max_rate(double rate_deg_per_s);  ///< 0 = the axes' own limits
-  /// A heartbeat register write; the watchdog is armed by the first changing value.
+  /// A heartbeat register write. A nonzero value arms the watchdog (a changing one feeds it);
+  /// 0 disarms it (a controller ending its session cleanly). A latched loss stays latched.
   void write_heartbeat(std::uint16_t value);
 
   // ---- what the controller sees ----
@@ -111,8 +127,18 @@ class SimWorld {
   EncoderCounts encoder_counts() const;
   /// The true table attitude (deg): heading in [0, 360), pitch and roll as positioned.
   AxisAngles true_angles() const;
+  /// The true attitude `age` of sim time ago (linear between integration steps). Needs
+  /// config().history_s >= age; older ages give the oldest attitude kept.
+  AxisAngles true_angles_ago(std::chrono::duration<double> age) const;
   /// Sim time since construction.
   std::chrono::duration<double> sim_time() const;
+  /// True while the heartbeat watchdog is armed.
+  bool heartbeat_armed() const;
+
+  // ---- the stepped clock ----
+  /// Moves sim time forward by `dt` (>= 0), integrating the dynamics, taking mailbox commands
+  /// and running the watchdog on the way. Throws std::logic_error with the real-time clock.
+  void advance(std::chrono::duration<double> dt);
   /// Commands taken since construction (same as the command counter, not wrapped).
   std::uint64_t commands_taken() const;
 
@@ -125,13 +151,14 @@ class SimWorld {
   void set_encoder_battery_low(bool on);
   /// Latches fault 2 now (as if the following error had exceeded its limit).
   void inject_following_error();
-  /// Changes the time scale from now on (sim time stays continuous).
+  /// Changes the time scale from now on (sim time stays continuous). Throws std::logic_error
+  /// with the stepped clock, which has no time scale.
   void set_time_scale(double time_scale);
 
   struct State;  ///< opaque, defined in sim_world.cpp
 
  private:
-  void advance_locked() const;
+  void advance_locked() const;  ///< real-time clock: to now; stepped clock: nothing
 
   SimWorldConfig config_;
   mutable std::mutex mutex_;
