@@ -6,6 +6,7 @@
 #include <cmath>
 #include <filesystem>
 #include <random>
+#include <vector>
 
 #include "compass/calib/sensor_model.hpp"
 #include "compass/drivers/compass_protocol.hpp"
@@ -223,23 +224,35 @@ TEST_F(CompassSerial, SilenceTimesOutAndRecovers) {
 }
 
 TEST_F(CompassSerial, SilenceFromSampleNForADuration) {
-  auto config = noise_free_config(6);
-  config.rate_hz = 10.0;
+  auto config = noise_free_config(6);  // not streaming until the driver sets the rate
   config.faults.silence_from_sample = 20;
-  config.faults.silence_duration = 1500ms;  // well beyond the 300 ms the driver waits below
+  config.faults.silence_duration = 1500ms;
   start(config);
   auto unit = make_unit();
-  // Whatever was sent before the port was opened is flushed; read until the silence.
-  std::error_code ec;
-  int got = 0;
-  while (!(ec = run_op(io_, unit->async_next_sample(300ms)).error)) ++got;
-  EXPECT_EQ(ec, Errc::timeout);
-  EXPECT_LE(got, 20);
-  EXPECT_EQ(sim_->counters().samples_sent, 20U);
-  const auto s = run_op(io_, unit->async_next_sample(5000ms));
-  ASSERT_FALSE(s.error) << "stream did not resume after the silence";
-  EXPECT_GE(s.value.sequence, 20U) << "a sample from before the silence arrived late";
-  // The simulator counts a sample just after writing it: wait for the count, do not race it.
+  const auto before_stream = std::chrono::steady_clock::now();
+  ASSERT_FALSE(run_op(io_, unit->async_set_rate(10)));
+  // The first 20 samples, each waited for as long as a busy machine may need.
+  std::vector<std::uint64_t> before_silence;
+  while (before_silence.size() < 20) {
+    const auto s = run_op(io_, unit->async_next_sample(10000ms));
+    ASSERT_FALSE(s.error) << s.error.message() << " after " << before_silence.size() << " samples";
+    ASSERT_LT(s.value.sequence, 20U) << "a 21st sample came before the silence";
+    before_silence.push_back(s.value.sequence);
+  }
+  for (std::size_t i = 0; i < before_silence.size(); ++i) EXPECT_EQ(before_silence[i], i);
+  // Then the unit is silent: the driver times out (unless this thread was stalled past the
+  // silence, when the next sample is the resumed stream, checked below like any other).
+  auto next = run_op(io_, unit->async_next_sample(300ms));
+  if (next.error) {
+    EXPECT_EQ(next.error, Errc::timeout);
+    next = run_op(io_, unit->async_next_sample(10000ms));
+  }
+  ASSERT_FALSE(next.error) << "stream did not resume after the silence";
+  EXPECT_GE(next.value.sequence, 20U) << "a sample from before the silence arrived late";
+  // The 20th sample leaves no earlier than 19 periods (10 ms of wall time each at 10 sim Hz x
+  // 10) after the rate was set, and the silence lasts 1500 ms of wall time from then: a lower
+  // bound that a stalled machine can only make later.
+  EXPECT_GE(next.value.host_time - before_stream, 1500ms + 190ms);
   EXPECT_TRUE(sim_->wait_for_samples(21, 2000ms));
 }
 

@@ -51,6 +51,17 @@ struct Station {
     return c;
   }
 
+  /// A world on the stepped clock: sim time moves only when the test advances it, so timing
+  /// is exact under any load. Commands are taken at once (no PLC cycle): the driver waits for
+  /// the command counter in wall time, while the world would wait for sim time.
+  static sim::SimWorldConfig stepped_world() {
+    sim::SimWorldConfig c;
+    c.clock = sim::SimClock::stepped;
+    c.encoder.noise_counts = 0.0;
+    c.command_latency_ms = 0;
+    return c;
+  }
+
   TurntableConfig turntable_config() const {
     TurntableConfig c;
     c.endpoint.port = server.port();
@@ -70,15 +81,25 @@ struct Station {
     return c;
   }
 
-  /// Polls the status until `done` holds or `timeout_s` of wall time passes.
+  /// Polls the status until `done` holds or `timeout_s` passes. Real-time clock: wall time,
+  /// 20 ms between polls. Stepped clock: sim time, the world advanced by `step` between polls.
   Result<TableStatus> wait_status(Turntable& table, const std::function<bool(const TableStatus&)>& done,
-                                  double timeout_s = 20.0) {
+                                  double timeout_s = 20.0,
+                                  std::chrono::duration<double> step = std::chrono::milliseconds(10)) {
+    const bool stepped = world.config().clock == sim::SimClock::stepped;
     const auto deadline = std::chrono::steady_clock::now() + std::chrono::duration<double>(timeout_s);
+    const double sim_deadline = world.sim_time().count() + timeout_s;
     for (;;) {
       auto status = run(io, table.async_read_status());
-      if (!status || done(status.value) || std::chrono::steady_clock::now() > deadline) return status;
-      asio::steady_timer timer(io, std::chrono::milliseconds(20));
-      timer.wait();
+      if (!status || done(status.value)) return status;
+      if (stepped) {
+        if (world.sim_time().count() > sim_deadline) return status;
+        world.advance(step);
+      } else {
+        if (std::chrono::steady_clock::now() > deadline) return status;
+        asio::steady_timer timer(io, std::chrono::milliseconds(20));
+        timer.wait();
+      }
     }
   }
 

@@ -5,6 +5,7 @@
 
 #include <cmath>
 #include <cstdio>
+#include <optional>
 #include <string>
 #include <thread>
 
@@ -21,7 +22,7 @@ using namespace std::chrono_literals;
 bool in_position(const TableStatus& s) { return s.in_position; }
 
 TEST(ModbusTurntable, MovesToSetpointAndEncoderReadsItWithinQuantisation) {
-  Station st;
+  Station st(Station::stepped_world());  // "not yet in position" right after the move holds under any load
   auto table = make_modbus_turntable(st.io.get_executor(), st.turntable_config());
   auto encoder = make_modbus_encoder(st.io.get_executor(), st.encoder_config());  // same port, unit 2
 
@@ -52,19 +53,21 @@ TEST(ModbusTurntable, MovesToSetpointAndEncoderReadsItWithinQuantisation) {
 }
 
 TEST(ModbusTurntable, HeadingTakesTheShortWayAcrossZero) {
-  sim::SimWorldConfig w = Station::quiet_world();
+  sim::SimWorldConfig w = Station::stepped_world();
   w.start_angles.heading_deg = 350.0;
   Station st(w);
   auto table = make_modbus_turntable(st.io.get_executor(), st.turntable_config());
   ASSERT_FALSE(run(st.io, table->async_move_to({370.0, 0.0, 0.0})));  // = 10 deg
-  // the long way (340 deg) would spend many sim seconds between 20 and 340 deg
+  // the long way (340 deg) would spend many sim seconds between 20 and 340 deg; every 5 ms of
+  // the way is looked at (the table turns at most 0.1 deg in that time)
   double farthest_from_zero = 0.0;
-  const auto deadline = std::chrono::steady_clock::now() + 20s;
-  while (!st.world.table_status().in_position && std::chrono::steady_clock::now() < deadline) {
+  while (!st.world.table_status().in_position && st.world.sim_time().count() < 60.0) {
+    st.world.advance(5ms);
     const double h = st.world.true_angles().heading_deg;
     farthest_from_zero = std::max(farthest_from_zero, std::abs(wrap_deg_pm180(h)));
   }
   EXPECT_TRUE(st.world.table_status().in_position);
+  EXPECT_GT(farthest_from_zero, 10.0);  // it did arrive, with its overshoot
   EXPECT_NEAR(st.world.true_angles().heading_deg, 10.0, 0.006);
   EXPECT_LT(farthest_from_zero, 10.5);  // 350 -> 0 -> 10, a little overshoot at most
 }
@@ -116,9 +119,10 @@ bool eventually(const std::function<bool()>& done, std::chrono::milliseconds tim
 }
 
 TEST(ModbusTurntable, CommandIsWrittenOnlyIntoAFreeMailbox) {
-  sim::SimWorldConfig w = Station::quiet_world();
-  w.time_scale = 1.0;
-  w.command_latency_ms = 600;  // a slow PLC cycle (far beyond the 100 ms the driver waits)
+  // A slow PLC cycle on the stepped clock: the table takes a command only when the test has
+  // advanced 600 ms of sim time, so "not taken yet" holds however long the driver waits.
+  sim::SimWorldConfig w = Station::stepped_world();
+  w.command_latency_ms = 600;
   Station st(w);
   TurntableConfig c = st.turntable_config();
   c.command_timeout_ms = 100;
@@ -130,39 +134,64 @@ TEST(ModbusTurntable, CommandIsWrittenOnlyIntoAFreeMailbox) {
   // the move still occupies the slot: the stop is held back, not written over it
   EXPECT_EQ(run(st.io, table->async_stop()), Errc::timeout);
   EXPECT_EQ(st.server.counters().commands, 1u);
-  ASSERT_TRUE(eventually([&] { return st.world.commands_taken() == 1; }));
+  st.world.advance(600ms);
+  EXPECT_EQ(st.world.commands_taken(), 1u);
   // the slot is free once the counter moved
   EXPECT_EQ(run(st.io, table->async_stop()), Errc::timeout);
   EXPECT_EQ(st.server.counters().commands, 2u);
-  ASSERT_TRUE(eventually([&] { return st.world.commands_taken() == 2; }));
+  st.world.advance(600ms);
+  EXPECT_EQ(st.world.commands_taken(), 2u);
 
+  // A patient controller waits for the counter while the table's cycle comes round.
   TurntableConfig patient = st.turntable_config();
-  patient.command_timeout_ms = 2000;
+  patient.command_timeout_ms = 20000;
   auto table2 = make_modbus_turntable(st.io.get_executor(), patient);
-  EXPECT_FALSE(run(st.io, table2->async_home()));
+  std::optional<std::error_code> homed;
+  boost::asio::co_spawn(st.io, table2->async_home(), [&](std::exception_ptr e, std::error_code ec) {
+    homed = e ? make_error_code(Errc::protocol_error) : ec;
+  });
+  st.io.restart();
+  bool advanced = false;
+  const auto deadline = std::chrono::steady_clock::now() + 60s;
+  while (!homed && std::chrono::steady_clock::now() < deadline) {
+    st.io.run_for(5ms);
+    if (!advanced && st.server.counters().commands == 3u) {  // written: now the cycle comes round
+      EXPECT_EQ(st.world.commands_taken(), 2u);
+      st.world.advance(600ms);
+      advanced = true;
+    }
+  }
+  ASSERT_TRUE(homed.has_value());
+  EXPECT_FALSE(*homed) << homed->message();
   EXPECT_EQ(st.world.commands_taken(), 3u);  // every command written was taken, none lost
   EXPECT_EQ(st.server.counters().commands, 3u);
 }
 
 TEST(ModbusTurntable, HeartbeatLossLatchesFaultFiveAndStopsTheTable) {
-  sim::SimWorldConfig w = Station::quiet_world();
-  w.time_scale = 1.0;
+  // On the stepped clock the watchdog runs on sim time: no stall of the machine can starve the
+  // heartbeat, and the timeout is checked to the millisecond from both sides.
+  sim::SimWorldConfig w = Station::stepped_world();
   w.heartbeat_timeout_ms = 1000;  // the default is 2000; the rule is the same
   Station st(w);
   auto table = make_modbus_turntable(st.io.get_executor(), st.turntable_config());
   ASSERT_FALSE(run(st.io, table->async_heartbeat()));
   ASSERT_FALSE(run(st.io, table->async_move_to({180.0, 0.0, 0.0})));  // ~10 s of motion
-  const auto start = std::chrono::steady_clock::now();
-  // keep the heartbeat for a while: no fault
-  while (std::chrono::steady_clock::now() - start < 500ms) {
+  // keep the heartbeat for twice the timeout: no fault
+  for (int i = 0; i < 20; ++i) {
+    st.world.advance(100ms);
     ASSERT_FALSE(run(st.io, table->async_heartbeat()));
-    std::this_thread::sleep_for(50ms);
   }
   auto alive = run(st.io, table->async_read_status());
   EXPECT_FALSE(alive.value.fault);
   EXPECT_TRUE(alive.value.moving);
-  // then the controller goes silent
-  auto lost = st.wait_status(*table, [](const TableStatus& s) { return s.heartbeat_lost; }, 5.0);
+  // then the controller goes silent: nothing happens until the timeout has passed ...
+  st.world.advance(990ms);
+  auto not_yet = run(st.io, table->async_read_status());
+  EXPECT_FALSE(not_yet.value.fault);
+  EXPECT_FALSE(not_yet.value.heartbeat_lost);
+  // ... and then the table trips
+  st.world.advance(20ms);
+  auto lost = run(st.io, table->async_read_status());
   ASSERT_TRUE(lost.value.heartbeat_lost);
   EXPECT_TRUE(lost.value.fault);
   EXPECT_EQ(lost.value.fault_code, TableFault::heartbeat_lost);
@@ -179,17 +208,22 @@ TEST(ModbusTurntable, HeartbeatLossLatchesFaultFiveAndStopsTheTable) {
 }
 
 TEST(ModbusTurntable, WritingTheSameHeartbeatValueCountsAsLoss) {
-  sim::SimWorldConfig w = Station::quiet_world();
-  w.time_scale = 1.0;
+  sim::SimWorldConfig w = Station::stepped_world();
   w.heartbeat_timeout_ms = 200;
   Station st(w);
   auto link = make_modbus_turntable(st.io.get_executor(), st.turntable_config());
-  ASSERT_FALSE(run(st.io, link->async_heartbeat()));
-  // someone keeps writing 1 (the value does not change)
+  ASSERT_FALSE(run(st.io, link->async_heartbeat()));  // the driver's first value: 1
   sim::SimWorld& world = st.world;
+  // a changing value every 40 ms keeps it alive ...
+  for (std::uint16_t v = 2; v < 12; ++v) {
+    world.advance(40ms);
+    world.write_heartbeat(v);
+  }
+  EXPECT_FALSE(world.table_status().heartbeat_lost);
+  // ... the same value written every 40 ms does not
   for (int i = 0; i < 10; ++i) {
-    world.write_heartbeat(1);
-    std::this_thread::sleep_for(40ms);
+    world.advance(40ms);
+    world.write_heartbeat(11);
   }
   EXPECT_TRUE(world.table_status().heartbeat_lost);
 }
