@@ -174,9 +174,32 @@ TEST(CompassDecode, FormatSampleRoundTrips) {
 }
 
 TEST(CompassDecode, BadChecksumIsDropped) {
-  std::string line = line_of(kSampleBody);
-  line.back() = line.back() == '0' ? '1' : '0';
-  EXPECT_EQ(drop_of(line), p::DropReason::bad_checksum);
+  // Every value of the two hex digits, in upper and in lower case: exactly the right one is
+  // accepted, whichever digit is wrong. (The XOR of printable ASCII is below 0x80, so the high
+  // digit of a right checksum is 0..7; bodies whose low digit is a letter, so that case matters.)
+  std::vector<std::string> bodies;
+  for (int seq = 0; bodies.size() < 3 && seq < 100; ++seq) {
+    const std::string body = "CMPS," + std::to_string(seq) + ",123456,12.5,-3.25,40,0.1,-0.2,-9.8,25.5,";
+    if ((p::checksum(body) & 0xF) >= 10) bodies.push_back(body);
+  }
+  ASSERT_EQ(bodies.size(), 3U);
+  for (const auto& body : bodies) {
+    const unsigned right = p::checksum(body);
+    for (unsigned value = 0; value < 256; ++value) {
+      for (const char* format : {"%02X", "%02x"}) {
+        char hex[3];
+        std::snprintf(hex, sizeof hex, format, value);
+        const std::string line = "$" + body + "*" + hex;
+        const auto d = p::decode_unit_sentence(line);
+        if (value == right) {
+          EXPECT_TRUE(d.sentence.has_value()) << line;
+        } else {
+          EXPECT_FALSE(d.sentence.has_value()) << line;
+          EXPECT_EQ(d.drop, p::DropReason::bad_checksum) << line;
+        }
+      }
+    }
+  }
   // A corrupted payload byte with the original checksum.
   std::string corrupted = line_of(kSampleBody);
   corrupted[10] = corrupted[10] == '1' ? '2' : '1';
