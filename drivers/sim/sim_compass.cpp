@@ -76,6 +76,7 @@ struct SimCompass::Impl {
   std::mt19937_64 fault_rng;
   protocol::LineFramer framer;
   std::uint64_t sequence = 0;
+  std::uint64_t absurd_turn = 0;
   std::uint64_t sentences_since_open = 0;
   std::uint64_t generation = 0;  ///< +1 for every pty opened
   Clock::time_point wall_start{};
@@ -240,7 +241,7 @@ struct SimCompass::Impl {
   }
 
   /// Sends one framed sentence, with the faults that apply to it.
-  void emit(std::string sentence, bool is_sample) {
+  void emit(std::string sentence, bool is_sample, bool absurd = false) {
     if (master < 0 || silent_now()) return;
     SimCompassFaults f;
     {
@@ -286,7 +287,8 @@ struct SimCompass::Impl {
       counters.truncated += truncated;
       if (is_sample) {
         ++counters.samples_sent;
-        if (!bad_checksum && !truncated) ++counters.good_samples_sent;
+        counters.absurd_samples += absurd;
+        if (!bad_checksum && !truncated && !absurd) ++counters.good_samples_sent;
         if (faults.silence_from_sample && !silence_triggered && counters.samples_sent >= *faults.silence_from_sample) {
           silence_triggered = true;
           if (faults.silence_duration.count() > 0) {
@@ -343,7 +345,23 @@ struct SimCompass::Impl {
       const Eigen::Vector3d ba(c.accel_offset_mps2[0], c.accel_offset_mps2[1], c.accel_offset_mps2[2]);
       s.unit_heading_deg = calib::tilt_compensated_heading_deg(q * (raw.mag_uT - b), u * (raw.accel_mps2 - ba));
     }
-    emit(protocol::format_sample(s), true);
+    bool absurd = false;
+    {
+      double rate = 0.0;
+      {
+        std::lock_guard lock(mutex);
+        rate = faults.absurd_rate;
+      }
+      if (chance(rate)) {
+        absurd = true;
+        switch (absurd_turn++ % 3) {
+          case 0: s.mag_raw_uT[absurd_turn % 3] = 1e30; break;
+          case 1: s.accel_raw_mps2[absurd_turn % 3] = -1e30; break;
+          default: s.temperature_c = 1e300; break;
+        }
+      }
+    }
+    emit(protocol::format_sample(s), true, absurd);
   }
 
   void on_command(const std::string& line) {

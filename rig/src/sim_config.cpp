@@ -147,6 +147,7 @@ void read(TomlDocument& doc, SimRigConfig& c) {
     u.faults.garbage_rate = f.get_double("garbage_rate", u.faults.garbage_rate, 0.0, 1.0);
     u.faults.bad_checksum_rate = f.get_double("bad_checksum_rate", u.faults.bad_checksum_rate, 0.0, 1.0);
     u.faults.truncated_rate = f.get_double("truncated_rate", u.faults.truncated_rate, 0.0, 1.0);
+    u.faults.absurd_rate = f.get_double("absurd_rate", u.faults.absurd_rate, 0.0, 1.0);
     if (f.has("wrong_serial")) u.faults.wrong_serial = f.get_string("wrong_serial", "");
     f.check_unknown();
     s.check_unknown();

@@ -251,6 +251,65 @@ TEST(CompassDecode, NonNumericFieldsAreDropped) {
   EXPECT_EQ(drop_of(line_of(cal)), p::DropReason::non_numeric);
 }
 
+std::string sample_body(const std::string& mag, const std::string& accel, const std::string& temperature,
+                        const std::string& heading = "") {
+  return "CMPS,1,2," + mag + "," + accel + "," + temperature + "," + heading;
+}
+
+TEST(CompassDecode, PhysicallyAbsurdValuesAreImplausible) {
+  // Checksum-valid, numeric, and no real unit reads them.
+  for (const std::string& body : {
+           sample_body("1e30,2,3", "0.1,0.2,-9.8", "25"), sample_body("1,-1e30,3", "0.1,0.2,-9.8", "25"),
+           sample_body("1,2,10000.01", "0.1,0.2,-9.8", "25"), sample_body("1,2,3", "-1e30,0.2,-9.8", "25"),
+           sample_body("1,2,3", "0.1,1000.5,-9.8", "25"), sample_body("1,2,3", "0.1,0.2,-1000.5", "25"),
+           sample_body("1,2,3", "0.1,0.2,-9.8", "1e300"), sample_body("1,2,3", "0.1,0.2,-9.8", "-100.5"),
+           sample_body("1,2,3", "0.1,0.2,-9.8", "200.5"), sample_body("1,2,3", "0.1,0.2,-9.8", "25", "360.5"),
+           sample_body("1,2,3", "0.1,0.2,-9.8", "25", "-1e30")}) {
+    EXPECT_EQ(drop_of(line_of(body)), p::DropReason::implausible) << body;
+  }
+  // NaN and infinity as text, and a number too large for a double, are not numbers at all.
+  for (const std::string& body : {sample_body("nan,2,3", "0.1,0.2,-9.8", "25"),
+                                  sample_body("1,2,3", "inf,0.2,-9.8", "25"),
+                                  sample_body("1,2,3", "0.1,0.2,-9.8", "-Infinity"),
+                                  sample_body("1e400,2,3", "0.1,0.2,-9.8", "25")}) {
+    EXPECT_EQ(drop_of(line_of(body)), p::DropReason::non_numeric) << body;
+  }
+  // The limits themselves are inside, as is anything a real unit reads.
+  for (const std::string& body : {sample_body("10000,-10000,3", "1000,-1000,-9.8", "-100"),
+                                  sample_body("-2500.5,4900,-60", "156.9,-156.9,0", "200", "-360"),
+                                  sample_body("1,2,3", "0.1,0.2,-9.8", "25", "359.99")}) {
+    EXPECT_TRUE(p::decode_unit_sentence(line_of(body)).sentence.has_value()) << body;
+  }
+  // Configured limits apply instead of the defaults.
+  compass::drivers::PlausibilityLimits tight;
+  tight.max_abs_mag_uT = 100.0;
+  tight.max_abs_accel_mps2 = 20.0;
+  tight.min_temperature_c = -40.0;
+  tight.max_temperature_c = 85.0;
+  const std::string ordinary = sample_body("60,-20,40", "0.1,0.2,-9.8", "25");
+  EXPECT_TRUE(p::decode_unit_sentence(line_of(ordinary), tight).sentence.has_value());
+  for (const std::string& body : {sample_body("100.1,-20,40", "0.1,0.2,-9.8", "25"),
+                                  sample_body("60,-20,40", "0.1,20.1,-9.8", "25"),
+                                  sample_body("60,-20,40", "0.1,0.2,-9.8", "-40.1"),
+                                  sample_body("60,-20,40", "0.1,0.2,-9.8", "85.1")}) {
+    const auto d = p::decode_unit_sentence(line_of(body), tight);
+    EXPECT_FALSE(d.sentence.has_value()) << body;
+    EXPECT_EQ(d.drop, p::DropReason::implausible) << body;
+    EXPECT_TRUE(p::decode_unit_sentence(line_of(body)).sentence.has_value()) << body;  // the defaults take it
+  }
+  // What the simulated unit sends for its absurd-value fault is a whole sentence (300 digits).
+  CompassSample absurd;
+  absurd.temperature_c = 1e300;
+  const std::string framed = p::format_sample(absurd);
+  EXPECT_GT(framed.size(), 300U);
+  EXPECT_EQ(drop_of(framed.substr(0, framed.size() - 2)), p::DropReason::implausible);
+  compass::drivers::DropCounters counters;
+  p::count_drop(counters, p::DropReason::implausible);
+  EXPECT_EQ(counters.implausible, 1U);
+  EXPECT_EQ(counters.total(), 1U);
+  EXPECT_STREQ(p::to_string(p::DropReason::implausible), "implausible");
+}
+
 TEST(CompassDecode, UnknownSentencesAreUnexpected) {
   EXPECT_EQ(drop_of(line_of("GPGGA,1,2")), p::DropReason::unexpected);
   EXPECT_EQ(drop_of(line_of("CMACK,FOO,1")), p::DropReason::unexpected);

@@ -181,6 +181,45 @@ TEST_F(CompassSerial, NoCorruptedSentenceEverReachesTheCaller) {
   EXPECT_EQ(drops.non_numeric, 0U);
 }
 
+TEST_F(CompassSerial, AbsurdValuesAreDroppedAndCountedNeverDelivered) {
+  auto config = noise_free_config(9);
+  config.faults.absurd_rate = 0.3;
+  start(config);
+  auto unit = make_unit();
+  ASSERT_FALSE(run_op(io_, unit->async_set_rate(10)));
+  int received = 0;
+  for (int i = 0; i < 100; ++i) {
+    const auto s = run_op(io_, unit->async_next_sample(10000ms));
+    ASSERT_FALSE(s.error) << s.error.message();
+    expect_matches_truth(s.value);
+    ++received;
+  }
+  // Stop the stream: the ack comes after every sample sent before it.
+  ASSERT_FALSE(run_op(io_, unit->async_set_rate(0)));
+  while (!run_op(io_, unit->async_next_sample(0ms)).error) ++received;
+  const auto sent = sim_->counters();
+  const auto drops = unit->drop_counters();
+  ASSERT_EQ(sent.output_overruns, 0U);
+  EXPECT_GT(sent.absurd_samples, 15U);
+  EXPECT_EQ(static_cast<std::uint64_t>(received), sent.good_samples_sent);
+  EXPECT_EQ(drops.implausible, sent.absurd_samples);
+  EXPECT_EQ(drops.total(), drops.implausible);
+}
+
+TEST_F(CompassSerial, PlausibilityLimitsAreTheLinksToConfigure) {
+  // A unit in a strong field: limits tighter than its readings drop every sample.
+  start(noise_free_config(10));
+  drivers::CompassLinkConfig link;
+  link.port = sim_->port_path();
+  link.reply_timeout = 300ms;
+  link.plausibility.max_abs_mag_uT = 1.0;
+  auto unit = drivers::make_compass_unit(io_.get_executor(), link);
+  ASSERT_FALSE(run_op(io_, unit->async_set_rate(10)));
+  ASSERT_TRUE(sim_->wait_for_samples(20, 10000ms));
+  EXPECT_EQ(run_op(io_, unit->async_next_sample(200ms)).error, Errc::timeout);
+  EXPECT_GE(unit->drop_counters().implausible, 10U);
+}
+
 TEST_F(CompassSerial, CommandRepliesInterleaveWithSamplesWithoutLosingAny) {
   auto config = noise_free_config(4);
   config.time_scale = 20.0;  // 200 samples per wall second

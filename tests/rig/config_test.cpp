@@ -224,6 +224,29 @@ TEST(StationConfig, EffectiveConfigurationReadsBackTheSame) {
   EXPECT_EQ(again.substr(again.find('\n')), text.substr(text.find('\n')));  // all but the "from" comment
 }
 
+TEST(StationConfig, CompassPlausibilityLimitsHaveDefaultsAndAreRead) {
+  const drivers::PlausibilityLimits d = parse_station_config("", "station.toml").compass.plausibility;
+  EXPECT_DOUBLE_EQ(d.max_abs_mag_uT, 10000.0);
+  EXPECT_DOUBLE_EQ(d.max_abs_accel_mps2, 1000.0);
+  EXPECT_DOUBLE_EQ(d.min_temperature_c, -100.0);
+  EXPECT_DOUBLE_EQ(d.max_temperature_c, 200.0);
+  const StationConfig c = parse_station_config(
+      "[compass]\nmax_abs_mag_uT = 2000\nmax_abs_accel_mps2 = 200.5\nmin_temperature_c = -40\nmax_temperature_c = 85\n",
+      "station.toml");
+  const StationConfig back = parse_station_config(to_toml(c), "effective.toml");
+  for (const StationConfig* k : {&c, &back}) {
+    EXPECT_DOUBLE_EQ(k->compass.plausibility.max_abs_mag_uT, 2000.0);
+    EXPECT_DOUBLE_EQ(k->compass.plausibility.max_abs_accel_mps2, 200.5);
+    EXPECT_DOUBLE_EQ(k->compass.plausibility.min_temperature_c, -40.0);
+    EXPECT_DOUBLE_EQ(k->compass.plausibility.max_temperature_c, 85.0);
+  }
+  EXPECT_TRUE(starts_with(error_of("[compass]\nmax_abs_mag_uT = 0\n"),
+                          "station.toml: [compass] max_abs_mag_uT: expected a number in 1..1000000, got 0"))
+      << error_of("[compass]\nmax_abs_mag_uT = 0\n");
+  EXPECT_TRUE(starts_with(error_of("[compass]\nmin_temperature_c = 50\nmax_temperature_c = 40\n"),
+                          "station.toml: [compass] max_temperature_c: must be above min_temperature_c (50), got 40"));
+}
+
 TEST(TomlReader, TypedGettersCheckTypesAndRecordKnownKeys) {
   auto doc = config::TomlDocument::parse_string("[sim]\nscale = 20\nname = \"x\"\nfast = true\nextra = 1\n[sim.compass]\nrate = 2.5\n",
                                                 "sim.toml");

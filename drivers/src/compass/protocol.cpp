@@ -105,6 +105,7 @@ const char* to_string(DropReason reason) noexcept {
     case DropReason::non_numeric: return "non_numeric";
     case DropReason::malformed: return "malformed";
     case DropReason::unexpected: return "unexpected";
+    case DropReason::implausible: return "implausible";
   }
   return "unknown";
 }
@@ -116,6 +117,7 @@ void count_drop(DropCounters& counters, DropReason reason) noexcept {
     case DropReason::non_numeric: ++counters.non_numeric; break;
     case DropReason::malformed: ++counters.malformed; break;
     case DropReason::unexpected: ++counters.unexpected; break;
+    case DropReason::implausible: ++counters.implausible; break;
   }
 }
 
@@ -236,7 +238,7 @@ std::string format_write_calibration(const UnitCalibration& calibration) {
 
 std::string format_read_calibration() { return frame("CMD,CAL?"); }
 
-DecodedUnitSentence decode_unit_sentence(std::string_view line) {
+DecodedUnitSentence decode_unit_sentence(std::string_view line, const PlausibilityLimits& limits) {
   const Unframed u = unframe(line);
   if (u.drop) return dropped(*u.drop);
   const auto fields = split_fields(u.body);
@@ -265,6 +267,7 @@ DecodedUnitSentence decode_unit_sentence(std::string_view line) {
     s.mag_raw_uT = {v[0], v[1], v[2]};
     s.accel_raw_mps2 = {v[3], v[4], v[5]};
     s.temperature_c = v[6];
+    if (!limits.accepts(s)) return dropped(DropReason::implausible);
     return decoded(s);
   }
   if (name == "CMID") {
@@ -302,17 +305,20 @@ DecodedUnitSentence decode_unit_sentence(std::string_view line) {
 }
 
 std::string format_sample(const CompassSample& s) {
-  char buffer[320];
-  const int n = std::snprintf(buffer, sizeof buffer, "CMPS,%llu,%llu,%.4f,%.4f,%.4f,%.5f,%.5f,%.5f,%.2f,",
-                              static_cast<unsigned long long>(s.sequence),
-                              static_cast<unsigned long long>(s.device_time_ms), s.mag_raw_uT[0], s.mag_raw_uT[1],
-                              s.mag_raw_uT[2], s.accel_raw_mps2[0], s.accel_raw_mps2[1], s.accel_raw_mps2[2],
-                              s.temperature_c);
-  std::string body(buffer, n > 0 ? static_cast<std::size_t>(n) : 0);
-  if (s.unit_heading_deg) {
-    std::snprintf(buffer, sizeof buffer, "%.2f", *s.unit_heading_deg);
-    body += buffer;
-  }
+  // %f prints every integer digit: an absurd value (1e300, from the simulator's fault) is 300
+  // characters, so the text is measured before it is written.
+  const auto print = [](const char* format, auto... values) {
+    const int n = std::snprintf(nullptr, 0, format, values...);
+    std::string text(n > 0 ? static_cast<std::size_t>(n) : 0, '\0');
+    if (n > 0) std::snprintf(text.data(), text.size() + 1, format, values...);
+    return text;
+  };
+  std::string body = print("CMPS,%llu,%llu,%.4f,%.4f,%.4f,%.5f,%.5f,%.5f,%.2f,",
+                           static_cast<unsigned long long>(s.sequence),
+                           static_cast<unsigned long long>(s.device_time_ms), s.mag_raw_uT[0], s.mag_raw_uT[1],
+                           s.mag_raw_uT[2], s.accel_raw_mps2[0], s.accel_raw_mps2[1], s.accel_raw_mps2[2],
+                           s.temperature_c);
+  if (s.unit_heading_deg) body += print("%.2f", *s.unit_heading_deg);
   return frame(body);
 }
 
@@ -436,3 +442,19 @@ void LineFramer::feed(std::string_view bytes, std::vector<std::string>& lines) {
 }
 
 }  // namespace compass::drivers::protocol
+
+namespace compass::drivers {
+
+bool PlausibilityLimits::accepts(const CompassSample& s) const noexcept {
+  // written so that a NaN anywhere (in a value or a limit) is refused
+  for (double m : s.mag_raw_uT) {
+    if (!(std::fabs(m) <= max_abs_mag_uT)) return false;
+  }
+  for (double a : s.accel_raw_mps2) {
+    if (!(std::fabs(a) <= max_abs_accel_mps2)) return false;
+  }
+  if (!(s.temperature_c >= min_temperature_c && s.temperature_c <= max_temperature_c)) return false;
+  return !s.unit_heading_deg || std::fabs(*s.unit_heading_deg) <= kMaxAbsHeadingDeg;
+}
+
+}  // namespace compass::drivers

@@ -60,7 +60,7 @@ struct Core {
     framer.feed(bytes, lines);
     const auto now = Clock::now();
     for (const auto& line : lines) {
-      auto decoded = protocol::decode_unit_sentence(line);
+      auto decoded = protocol::decode_unit_sentence(line, config.plausibility);
       if (!decoded.sentence) {
         protocol::count_drop(drops, decoded.drop);
         continue;

@@ -270,6 +270,15 @@ StationConfig parse_station_config(std::string_view text, const std::string& sou
     k.stream_rate_hz = static_cast<int>(s.get_int("stream_rate_hz", k.stream_rate_hz, 1, 1000));
     k.sample_timeout_ms = static_cast<int>(s.get_int("sample_timeout_ms", k.sample_timeout_ms, 10, 600'000));
     k.reopen_timeout_s = static_cast<int>(s.get_int("reopen_timeout_s", k.reopen_timeout_s, 1, 86'400));
+    drivers::PlausibilityLimits& p = k.plausibility;
+    p.max_abs_mag_uT = s.get_double("max_abs_mag_uT", p.max_abs_mag_uT, 1.0, 1e6);
+    p.max_abs_accel_mps2 = s.get_double("max_abs_accel_mps2", p.max_abs_accel_mps2, 1.0, 1e6);
+    p.min_temperature_c = s.get_double("min_temperature_c", p.min_temperature_c, -273.15, 1000.0);
+    p.max_temperature_c = s.get_double("max_temperature_c", p.max_temperature_c, -273.15, 1000.0);
+    if (p.max_temperature_c <= p.min_temperature_c) {
+      s.fail("max_temperature_c", fmt::format("must be above min_temperature_c ({:g}), got {:g}", p.min_temperature_c,
+                                              p.max_temperature_c));
+    }
     s.check_unknown();
   }
   {
@@ -387,6 +396,9 @@ std::string to_toml(const StationConfig& c) {
   out << "\n[compass]\nport = " << config::toml_quote(c.compass.port) << "\nbaud = " << c.compass.baud << "\n";
   out << "reply_timeout_ms = " << c.compass.reply_timeout_ms << "\nstream_rate_hz = " << c.compass.stream_rate_hz << "\n";
   out << "sample_timeout_ms = " << c.compass.sample_timeout_ms << "\nreopen_timeout_s = " << c.compass.reopen_timeout_s << "\n";
+  const drivers::PlausibilityLimits& p = c.compass.plausibility;
+  out << "max_abs_mag_uT = " << num(p.max_abs_mag_uT) << "\nmax_abs_accel_mps2 = " << num(p.max_abs_accel_mps2) << "\n";
+  out << "min_temperature_c = " << num(p.min_temperature_c) << "\nmax_temperature_c = " << num(p.max_temperature_c) << "\n";
   out << "\n[schedule]\n";
   write_schedule(out, c.schedule);
   out << "\n[verify]\n";

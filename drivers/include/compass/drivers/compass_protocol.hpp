@@ -41,6 +41,7 @@ enum class DropReason {
   non_numeric,
   malformed,
   unexpected,
+  implausible,  ///< a checksum-valid $CMPS with a value outside the PlausibilityLimits
 };
 
 const char* to_string(DropReason reason) noexcept;
@@ -110,8 +111,9 @@ struct DecodedUnitSentence {
   DropReason drop = DropReason::malformed;  ///< meaningful when !sentence
 };
 
-/// Decodes one candidate line ("$...*HH", no terminator) from the unit.
-DecodedUnitSentence decode_unit_sentence(std::string_view line);
+/// Decodes one candidate line ("$...*HH", no terminator) from the unit. A $CMPS whose values
+/// are not all inside `limits` is dropped as implausible.
+DecodedUnitSentence decode_unit_sentence(std::string_view line, const PlausibilityLimits& limits = {});
 
 std::string format_sample(const CompassSample& sample);
 std::string format_identity(const UnitIdentity& identity);

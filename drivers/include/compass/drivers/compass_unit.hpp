@@ -4,7 +4,8 @@
 // link: a serial port (libserialport), a pty (termios) or a serial device server (raw TCP).
 // Raw readings are body frame FRD: magnetometer in microtesla, accelerometer as specific force
 // in m/s^2. Sentences with a bad checksum, a wrong field count or non-numeric fields never
-// reach the caller; they are counted in DropCounters.
+// reach the caller, nor do samples with a value no real unit reads (PlausibilityLimits); they
+// are counted in DropCounters.
 //
 // Thread safety: an instance is used by one coroutine at a time on its executor.
 #pragma once
@@ -54,10 +55,29 @@ struct DropCounters {
   std::uint64_t malformed = 0;   ///< no '$', no '*', overlong line, binary garbage
   std::uint64_t unexpected = 0;  ///< well-formed but unknown or unsolicited sentence
   std::uint64_t overflow = 0;    ///< valid samples dropped because the caller fell behind
+  std::uint64_t implausible = 0;  ///< samples with a value outside the PlausibilityLimits
 
   std::uint64_t total() const noexcept {
-    return bad_checksum + bad_field_count + non_numeric + malformed + unexpected + overflow;
+    return bad_checksum + bad_field_count + non_numeric + malformed + unexpected + overflow + implausible;
   }
+};
+
+/// Values no real compass unit reads, whatever its calibration state: a $CMPS with a valid
+/// checksum and any value outside these is a fault of the unit or the line, dropped and counted
+/// (DropCounters::implausible), never a sample. The defaults are far beyond any real reading
+/// (docs/serial-protocol.md#plausibility): the earth's field is at most about 67 uT and the
+/// widest magnetometer ranges of compass units end near 5000 uT; their accelerometers' widest
+/// range is +-16 g (157 m/s^2); their parts are rated -40..125 degC.
+struct PlausibilityLimits {
+  double max_abs_mag_uT = 10000.0;     ///< |mx|, |my|, |mz|
+  double max_abs_accel_mps2 = 1000.0;  ///< |ax|, |ay|, |az| (about 100 g)
+  double min_temperature_c = -100.0;
+  double max_temperature_c = 200.0;
+  /// The unit's own heading, any convention ([0, 360) or (-180, 180]); not configurable.
+  static constexpr double kMaxAbsHeadingDeg = 360.0;
+
+  /// True when every value of `sample` is inside the limits.
+  bool accepts(const CompassSample& sample) const noexcept;
 };
 
 class CompassUnit {
@@ -101,6 +121,8 @@ struct CompassLinkConfig {
   std::string expected_serial;
   /// Samples kept for the caller; beyond it the oldest are dropped (DropCounters::overflow).
   std::size_t max_queued_samples = 10000;
+  /// Samples outside these are dropped (DropCounters::implausible).
+  PlausibilityLimits plausibility;
 };
 
 /// The sentence-protocol implementation over the link `config.port` selects. The port is

@@ -18,6 +18,7 @@
 #include <string_view>
 #include <vector>
 
+#include "compass/drivers/compass_unit.hpp"
 #include "compass/drivers/turntable.hpp"
 
 namespace compass::rig {
@@ -69,6 +70,9 @@ struct CompassConfig {
   int stream_rate_hz = 10;       ///< $CMD,RATE during the run
   int sample_timeout_ms = 2000;  ///< no sample for this long = silence: reopen the port
   int reopen_timeout_s = 60;     ///< the port not back within this: abort
+  /// Samples with a value outside these are dropped and counted, never recorded
+  /// (docs/serial-protocol.md#plausibility); for drivers::CompassLinkConfig::plausibility.
+  drivers::PlausibilityLimits plausibility;
 };
 
 /// A schedule: a preset name or a positions CSV (heading_deg,pitch_deg,roll_deg).

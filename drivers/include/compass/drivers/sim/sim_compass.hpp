@@ -32,6 +32,9 @@ struct SimCompassFaults {
   double garbage_rate = 0.0;        ///< random binary/ASCII bytes (never '$') before a sentence
   double bad_checksum_rate = 0.0;   ///< sentence sent with a wrong checksum
   double truncated_rate = 0.0;      ///< sentence cut short (and not terminated) before the next
+  /// Sample sent with a valid checksum but one physically absurd value: 1e30 uT, -1e30 m/s^2
+  /// or 1e300 degC, in turn (what the host's plausibility limits must drop).
+  double absurd_rate = 0.0;
   /// Stop streaming once this many $CMPS samples have been sent (counting from start()).
   std::optional<std::uint64_t> silence_from_sample;
   /// How long a silence lasts in wall time; zero = until clear_silence().
@@ -81,10 +84,11 @@ struct SimCompassConfig {
 struct SimCompassCounters {
   std::uint64_t sentences_sent = 0;      ///< every sentence written (samples and replies)
   std::uint64_t samples_sent = 0;        ///< $CMPS sentences written (including corrupted ones)
-  std::uint64_t good_samples_sent = 0;   ///< $CMPS sentences written intact
+  std::uint64_t good_samples_sent = 0;   ///< $CMPS sentences written intact, with plausible values
   std::uint64_t garbage_bursts = 0;
   std::uint64_t bad_checksums = 0;
   std::uint64_t truncated = 0;
+  std::uint64_t absurd_samples = 0;      ///< samples sent with an absurd value (absurd_rate)
   std::uint64_t commands_received = 0;   ///< complete lines received from the host
   std::uint64_t errors_sent = 0;         ///< $CMERR replies
   std::uint64_t disconnects = 0;
