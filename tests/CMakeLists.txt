@@ -51,6 +51,7 @@ compass_add_test(test_drivers_modbus
     drivers/register_codec_test.cpp
     drivers/modbus_turntable_test.cpp
     drivers/sim_rig_test.cpp
+    drivers/sim_modbus_server_test.cpp
     drivers/modbus_rtu_test.cpp
   LIBS compass::drivers PkgConfig::libmodbus util)
 

@@ -168,6 +168,10 @@ struct SimModbusServer::Impl {
   struct Connection {
     std::thread thread;
     std::atomic<bool> finished{false};
+    // guarded by the server's mutex:
+    int fd = -1;                    ///< -1 once shut down (idle) or closed by its thread
+    Clock::time_point last_request;  ///< accepted, or the last complete request handled
+    bool busy = false;              ///< handling a request (a reply delay is not idleness)
   };
 
   mutable std::mutex mutex;  // everything below
@@ -247,6 +251,44 @@ struct SimModbusServer::Impl {
     in[r.status] = bits;
   }
 
+  /// The holding registers a valid write request (fc 6, 16, 23) sets, stored into the map
+  /// before the reply (modbus_reply stores the same values again), so that the world has taken
+  /// a write by the time the client sees it acknowledged, as a real device has. Count 0 for
+  /// anything modbus_reply would refuse.
+  WriteRange store_table_writes(const std::uint8_t* query, int header, int length) {
+    const auto u16 = [&](int offset) { return (query[offset] << 8) | query[offset + 1]; };
+    const WriteRange w = write_range(query, header, length);
+    const int registers = table_map->nb_registers;
+    if (w.count <= 0 || w.address + w.count > registers) return {};
+    int first = 0;  // offset of the first value in the query
+    switch (query[header]) {
+      case MODBUS_FC_WRITE_SINGLE_REGISTER:
+        first = header + 3;
+        break;
+      case MODBUS_FC_WRITE_MULTIPLE_REGISTERS:
+        if (length <= header + 5 || w.count > MODBUS_MAX_WRITE_REGISTERS || query[header + 5] != 2 * w.count) return {};
+        first = header + 6;
+        break;
+      case MODBUS_FC_WRITE_AND_READ_REGISTERS: {
+        if (length <= header + 9) return {};
+        const int read_address = u16(header + 1);
+        const int read_count = u16(header + 3);
+        if (read_count < 1 || read_count > MODBUS_MAX_WR_READ_REGISTERS || read_address + read_count > registers ||
+            w.count > MODBUS_MAX_WR_WRITE_REGISTERS || query[header + 9] != 2 * w.count)
+          return {};
+        first = header + 10;
+        break;
+      }
+      default:
+        return {};
+    }
+    if (first + 2 * w.count > length) return {};
+    for (int i = 0; i < w.count; ++i) {
+      table_map->tab_registers[w.address + i] = static_cast<std::uint16_t>(u16(first + 2 * i));
+    }
+    return w;
+  }
+
   void apply_table_writes(WriteRange w) {
     const TurntableRegisterMap& r = config.turntable_registers;
     if (w.count <= 0 || w.address + w.count > table_map->nb_registers) return;  // refused by modbus_reply
@@ -321,12 +363,12 @@ struct SimModbusServer::Impl {
     }
     if (is_table) {
       sync_table_inputs();
+      apply_table_writes(store_table_writes(query, header, length));
     } else {
       sync_encoder_inputs();
     }
     if (modbus_reply(ctx, query, length, is_table ? table_map.get() : encoder_map.get()) < 0) return Outcome::close;
     ++counters.replies;
-    if (is_table) apply_table_writes(write_range(query, header, length));
     return Outcome::keep;
   }
 
@@ -336,19 +378,49 @@ struct SimModbusServer::Impl {
       modbus_set_socket(ctx.get(), fd);
       std::uint8_t query[MODBUS_TCP_MAX_ADU_LENGTH];
       while (wait_readable(fd)) {
-        const int rc = modbus_receive(ctx.get(), query);
+        const int rc = modbus_receive(ctx.get(), query);  // an idle shutdown makes it fail
         if (rc < 0) break;  // closed by the peer or garbled framing
         if (rc == 0) continue;
-        if (handle(ctx.get(), query, rc) == Outcome::close) break;
+        mark(self, true);
+        const Outcome outcome = handle(ctx.get(), query, rc);
+        mark(self, false);
+        if (outcome == Outcome::close) break;
       }
     }
+    std::lock_guard lock(mutex);  // the idle reaper shuts connections down under it
     ::shutdown(fd, SHUT_RDWR);
     ::close(fd);
-    {
-      std::lock_guard lock(mutex);
-      --open;
-    }
+    self->fd = -1;
+    --open;
     self->finished = true;
+  }
+
+  void mark(Connection* c, bool busy) {
+    std::lock_guard lock(mutex);
+    c->busy = busy;
+    c->last_request = Clock::now();
+  }
+
+  /// Shuts down every connection idle for idle_timeout_ms (its serving thread then ends);
+  /// returns how long until the next one may be due (at most 1 s).
+  std::chrono::milliseconds close_idle() {
+    std::chrono::milliseconds next{1000};
+    if (config.idle_timeout_ms <= 0) return next;
+    const auto timeout = std::chrono::milliseconds(config.idle_timeout_ms);
+    const auto now = Clock::now();
+    std::lock_guard lock(mutex);
+    for (auto& c : connections) {
+      if (c->fd < 0 || c->busy) continue;
+      const auto due = c->last_request + timeout;
+      if (now >= due) {
+        ::shutdown(c->fd, SHUT_RDWR);
+        c->fd = -1;  // shut down once; the serving thread closes the descriptor
+        ++counters.idle_connections_closed;
+      } else {
+        next = std::min(next, std::chrono::ceil<std::chrono::milliseconds>(due - now));
+      }
+    }
+    return next;
   }
 
   void reap_finished() {
@@ -464,19 +536,23 @@ struct SimModbusServer::Impl {
   }
 
   void accept_loop() {
+    std::chrono::milliseconds wait{1000};
     for (;;) {
       pollfd p[2] = {{listen_fd, POLLIN, 0}, {wake[0], POLLIN, 0}};
-      if (::poll(p, 2, 1000) < 0) {
+      if (::poll(p, 2, static_cast<int>(std::max<std::int64_t>(wait.count(), 1))) < 0) {
         if (errno == EINTR) continue;
         return;
       }
       if (p[1].revents != 0) return;
       reap_finished();
+      wait = close_idle();
       if ((p[0].revents & POLLIN) == 0) continue;
       const int fd = ::accept4(listen_fd, nullptr, nullptr, SOCK_CLOEXEC);
       if (fd < 0) continue;
       std::lock_guard lock(mutex);
-      if (open >= config.max_connections) {
+      if (faults.accept_and_close != 0 || open >= config.max_connections) {
+        if (faults.accept_and_close > 0) --faults.accept_and_close;
+        ++counters.connections_closed_on_accept;
         ::close(fd);
         continue;
       }
@@ -484,8 +560,11 @@ struct SimModbusServer::Impl {
       ++counters.connections_accepted;
       auto c = std::make_unique<Connection>();
       Connection* raw = c.get();
+      c->fd = fd;
+      c->last_request = Clock::now();
       c->thread = std::thread([this, fd, raw] { serve(fd, raw); });
       connections.push_back(std::move(c));
+      if (config.idle_timeout_ms > 0) wait = std::min(wait, std::chrono::milliseconds(config.idle_timeout_ms));
     }
   }
 };
@@ -496,6 +575,7 @@ SimModbusServer::SimModbusServer(SimServerConfig config, SimWorld& world)
   if (c.turntable_unit_id < 0 || c.turntable_unit_id > 247 || c.encoder_unit_id < 0 || c.encoder_unit_id > 247 ||
       c.turntable_unit_id == c.encoder_unit_id)
     throw std::invalid_argument("sim server: unit ids must be distinct and in 0..247");
+  if (c.idle_timeout_ms < 0) throw std::invalid_argument("sim server: idle_timeout_ms must be >= 0");
   if (c.rtu.enabled && (c.rtu.baud <= 0 || (c.rtu.parity != 'N' && c.rtu.parity != 'E' && c.rtu.parity != 'O')))
     throw std::invalid_argument("sim server: RTU needs a positive baud rate and parity N, E or O");
   impl_->set_faults_locked(c.faults);
@@ -634,6 +714,11 @@ void SimModbusServer::set_exception_on_register(int unit_id, int address, std::u
 void SimModbusServer::drop_connection_after(int requests) {
   std::lock_guard lock(impl_->mutex);
   impl_->faults.drop_after_requests = requests;
+}
+
+void SimModbusServer::close_on_accept(int connections) {
+  std::lock_guard lock(impl_->mutex);
+  impl_->faults.accept_and_close = std::max(-1, connections);
 }
 
 void SimModbusServer::clear_faults() { set_faults(ModbusFaults{}); }

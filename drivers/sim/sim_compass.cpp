@@ -37,7 +37,7 @@ constexpr double kMaxRateHz = 1000.0;
 }  // namespace
 
 struct SimCompass::Impl {
-  Impl(SimCompassConfig cfg, std::function<AxisAngles()> angles)
+  Impl(SimCompassConfig cfg, TrueAnglesAgo angles)
       : config(std::move(cfg)),
         true_table_angles(std::move(angles)),
         faults(config.faults),
@@ -49,7 +49,7 @@ struct SimCompass::Impl {
 
   // ---- configuration (immutable after construction) ----
   const SimCompassConfig config;
-  const std::function<AxisAngles()> true_table_angles;
+  const TrueAnglesAgo true_table_angles;
 
   // ---- shared, guarded by mutex ----
   mutable std::mutex mutex;
@@ -311,7 +311,8 @@ struct SimCompass::Impl {
   void send_sample(double sim_time_s) {
     AxisAngles table;
     try {
-      table = true_table_angles ? true_table_angles() : AxisAngles{};
+      table = true_table_angles ? true_table_angles(std::chrono::duration<double>(config.latency_ms / 1000.0))
+                                : AxisAngles{};
     } catch (...) {
       return;  // no truth, no sample
     }
@@ -495,10 +496,19 @@ struct SimCompass::Impl {
   }
 };
 
-SimCompass::SimCompass(SimCompassConfig config, std::function<AxisAngles()> true_table_angles)
-    : impl_(std::make_unique<Impl>(std::move(config), std::move(true_table_angles))) {
+SimCompass::SimCompass(SimCompassConfig config, TrueAnglesAgo true_table_angles_ago)
+    : impl_(std::make_unique<Impl>(std::move(config), std::move(true_table_angles_ago))) {
   if (!(impl_->config.time_scale > 0.0)) throw std::invalid_argument("SimCompass: time_scale must be > 0");
   if (!(impl_->config.rate_hz >= 0.0)) throw std::invalid_argument("SimCompass: rate_hz must be >= 0");
+  if (impl_->config.latency_ms < 0) throw std::invalid_argument("SimCompass: latency_ms must be >= 0");
+}
+
+SimCompass::SimCompass(SimCompassConfig config, std::function<AxisAngles()> true_table_angles)
+    : SimCompass(std::move(config), [angles = std::move(true_table_angles)](std::chrono::duration<double>) {
+        return angles ? angles() : AxisAngles{};
+      }) {
+  if (impl_->config.latency_ms > 0)
+    throw std::invalid_argument("SimCompass: latency_ms needs the true angles of the past (a TrueAnglesAgo)");
 }
 
 SimCompass::~SimCompass() = default;

@@ -1,6 +1,7 @@
 // A simulated station: world, Modbus server and compass, started and stopped together.
 #include "compass/drivers/sim/sim_rig.hpp"
 
+#include <algorithm>
 #include <random>
 #include <stdexcept>
 
@@ -18,6 +19,9 @@ SimRigConfig::SimRigConfig() { compass.errors = default_unit_errors(); }
 
 SimRig::SimRig(SimRigConfig config) : config_(std::move(config)) {
   config_.compass.time_scale = config_.world.time_scale;
+  if (config_.enable_compass && config_.compass.latency_ms > 0) {  // the compass looks back that far
+    config_.world.history_s = std::max(config_.world.history_s, config_.compass.latency_ms / 1000.0 + 0.1);
+  }
   world_ = std::make_unique<SimWorld>(config_.world);
   server_ = std::make_unique<SimModbusServer>(config_.server, *world_);
 }
@@ -30,7 +34,8 @@ void SimRig::start() {
   if (config_.enable_compass) {
     try {
       SimWorld* world = world_.get();
-      compass_ = std::make_unique<SimCompass>(config_.compass, [world] { return world->true_angles(); });
+      compass_ = std::make_unique<SimCompass>(
+          config_.compass, TrueAnglesAgo([world](std::chrono::duration<double> age) { return world->true_angles_ago(age); }));
       compass_->start();
     } catch (...) {
       compass_.reset();

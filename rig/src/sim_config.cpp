@@ -59,6 +59,7 @@ void read(TomlDocument& doc, SimRigConfig& c) {
     c.server.turntable_registers.word_order = order;
     c.server.encoder_registers.word_order = order;
     c.server.max_connections = static_cast<int>(s.get_int("max_connections", c.server.max_connections, 1, 1024));
+    c.server.idle_timeout_ms = static_cast<int>(s.get_int("idle_timeout_ms", c.server.idle_timeout_ms, 0, 86'400'000));
     auto& rtu = c.server.rtu;
     rtu.enabled = s.get_choice("transport", rtu.enabled ? "rtu" : "tcp", {"tcp", "rtu"}) == "rtu";  // TCP always runs
     rtu.link_path = s.get_string("rtu_link", rtu.link_path);
@@ -93,6 +94,7 @@ void read(TomlDocument& doc, SimRigConfig& c) {
     e.noise_counts = s.get_double("noise_counts", e.noise_counts, 0.0, 1e6);
     e.zero_offset_deg = read_angles(s, "zero_offset_deg", e.zero_offset_deg, -360.0, 360.0);
     e.overspeed_deg_per_s = s.get_double("overspeed_deg_per_s", e.overspeed_deg_per_s, 0.0, 1e6);
+    e.rate_hz = s.get_double("rate_hz", e.rate_hz, 0.0, 100'000.0);
     c.world.seed = static_cast<std::uint64_t>(s.get_int("seed", static_cast<std::int64_t>(c.world.seed), 0, INT64_MAX));
     s.check_unknown();
   }
@@ -116,6 +118,7 @@ void read(TomlDocument& doc, SimRigConfig& c) {
     mf.exception_kind = kind == "input" ? drivers::sim::RegisterKind::input : drivers::sim::RegisterKind::holding;
     mf.drop_after_requests =
         static_cast<int>(m.get_int("drop_after_requests", mf.drop_after_requests, -1, 1'000'000'000));
+    mf.accept_and_close = static_cast<int>(m.get_int("accept_and_close", mf.accept_and_close, -1, 1'000'000'000));
     m.check_unknown();
     s.check_unknown();
   }
@@ -128,6 +131,7 @@ void read(TomlDocument& doc, SimRigConfig& c) {
     u.model = s.get_string("model", u.model);
     u.firmware = s.get_string("firmware", u.firmware);
     u.rate_hz = s.get_double("rate_hz", u.rate_hz, 0.0, 1000.0);
+    u.latency_ms = static_cast<int>(s.get_int("latency_ms", u.latency_ms, 0, 10'000));
     u.north_offset_deg = s.get_double("north_offset_deg", u.north_offset_deg, -360.0, 360.0);
     u.seed = static_cast<std::uint64_t>(s.get_int("seed", static_cast<std::int64_t>(u.seed), 0, INT64_MAX));
     u.link_path = s.get_string("link_path", u.link_path);

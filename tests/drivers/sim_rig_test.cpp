@@ -6,7 +6,11 @@
 #include <sys/stat.h>
 
 #include <cmath>
+#include <vector>
 
+#include "compass/calib/heading.hpp"
+#include "compass/drivers/compass_unit.hpp"
+#include "compass_test_support.hpp"
 #include "modbus_test_support.hpp"
 
 namespace compass::drivers {
@@ -53,6 +57,53 @@ TEST(SimRig, DefaultRigServesTableEncoderAndCompass) {
   rig.stop();
   EXPECT_FALSE(rig.running());
   rig.stop();  // idempotent
+}
+
+// The compass's sample latency: each sample shows the table's attitude of latency_ms earlier.
+// The world is stepped and then held still, so the attitude a sample saw is known exactly.
+TEST(SimRig, CompassLatencyReportsTheAttitudeOfLatencyAgo) {
+  for (const int latency_ms : {0, 200}) {
+    SCOPED_TRACE(latency_ms);
+    sim::SimRigConfig c;
+    c.world.clock = sim::SimClock::stepped;
+    c.world.command_latency_ms = 0;
+    c.compass.errors = {};  // an ideal, noise-free unit: its raw reading gives the true heading
+    c.compass.rate_hz = 50.0;
+    c.compass.latency_ms = latency_ms;
+    sim::SimRig rig(c);
+    rig.start();
+    rig.world().post_command(1, {90000, 0, 0, 1000.0});
+    std::vector<double> heading_after_step;  // every 10 ms; the table turns at 20 deg/s by the end
+    for (int i = 0; i < 150; ++i) {
+      rig.world().advance(10ms);
+      heading_after_step.push_back(rig.world().true_angles().heading_deg);
+    }
+    // Every sample synthesised from now on shows the same (past) attitude: one whose
+    // synthesis began after this count was read.
+    const std::uint64_t sent = rig.compass().counters().samples_sent;
+    boost::asio::io_context io;
+    CompassLinkConfig link;
+    link.port = rig.compass_pty_path();
+    auto unit = make_compass_unit(io.get_executor(), link);
+    Result<CompassSample> s;
+    do {
+      s = compass::test::run_op(io, unit->async_next_sample(10000ms));
+      ASSERT_FALSE(s.error) << s.error.message();
+    } while (s.value.sequence < sent + 1);
+    const Eigen::Vector3d m(s.value.mag_raw_uT[0], s.value.mag_raw_uT[1], s.value.mag_raw_uT[2]);
+    const Eigen::Vector3d a(s.value.accel_raw_mps2[0], s.value.accel_raw_mps2[1], s.value.accel_raw_mps2[2]);
+    const double heading = calib::tilt_compensated_heading_deg(m, a);
+    const std::size_t now = heading_after_step.size() - 1;
+    const std::size_t then = now - static_cast<std::size_t>(latency_ms / 10);
+    EXPECT_NEAR(wrap_deg_pm180(heading - heading_after_step[then]), 0.0, 0.01);
+    if (latency_ms > 0) {
+      EXPECT_GT(std::abs(wrap_deg_pm180(heading - heading_after_step[now])), 3.0);  // 20 deg/s x 0.2 s
+    }
+    rig.stop();
+  }
+  sim::SimCompassConfig needs_the_past;
+  needs_the_past.latency_ms = 100;
+  EXPECT_THROW(sim::SimCompass(needs_the_past, [] { return AxisAngles{}; }), std::invalid_argument);
 }
 
 TEST(SimRig, PortInUseIsAClearErrorAndLeavesNothingRunning) {
@@ -125,6 +176,24 @@ TEST(SimWorld, SteppedClockMovesOnlyWhenAdvanced) {
   EXPECT_THROW(world.advance(-1ms), std::invalid_argument);
   sim::SimWorld real_time{sim::SimWorldConfig{}};
   EXPECT_THROW(real_time.advance(1ms), std::logic_error);
+}
+
+TEST(SimWorld, RealTimeWatchdogRunsOnWallTimeWhateverTheTimeScale) {
+  sim::SimWorldConfig c;
+  c.time_scale = 1000.0;  // 300 ms of sim time would be 0.3 ms of wall time
+  c.heartbeat_timeout_ms = 300;
+  sim::SimWorld world(c);
+  const auto before_write = std::chrono::steady_clock::now();
+  world.write_heartbeat(1);
+  const auto deadline = before_write + 30s;
+  while (!world.table_status().heartbeat_lost && std::chrono::steady_clock::now() < deadline) {
+    std::this_thread::sleep_for(5ms);
+  }
+  const auto seen = std::chrono::steady_clock::now();
+  ASSERT_TRUE(world.table_status().heartbeat_lost);
+  // A lower bound only: a stalled machine makes the loss seen later, never earlier.
+  EXPECT_GE(seen - before_write, 300ms);
+  EXPECT_EQ(world.table_status().fault_code, TableFault::heartbeat_lost);
 }
 
 TEST(SimWorld, ArrivalOvershootsThenSettlesWithinTolerance) {

@@ -103,6 +103,36 @@ bad_checksum_rate = 0.25
   EXPECT_DOUBLE_EQ(c.compass.faults.bad_checksum_rate, 0.25);
 }
 
+TEST(SimConfig, IdleTimeoutAcceptAndCloseEncoderRateLatencyAndAbsurdValues) {
+  const auto d = parse_sim_config("", "sim.toml");
+  EXPECT_EQ(d.server.idle_timeout_ms, 10000);
+  EXPECT_EQ(d.server.faults.accept_and_close, 0);
+  EXPECT_DOUBLE_EQ(d.world.encoder.rate_hz, 0.0);
+  EXPECT_EQ(d.compass.latency_ms, 0);
+  EXPECT_DOUBLE_EQ(d.compass.faults.absurd_rate, 0.0);
+  const auto c = parse_sim_config(R"(
+[server]
+idle_timeout_ms = 2500
+[encoder]
+rate_hz = 200
+[faults.modbus]
+accept_and_close = -1
+[compass]
+latency_ms = 40
+[compass.faults]
+absurd_rate = 0.05
+)",
+                                  "sim.toml");
+  EXPECT_EQ(c.server.idle_timeout_ms, 2500);
+  EXPECT_DOUBLE_EQ(c.world.encoder.rate_hz, 200.0);
+  EXPECT_EQ(c.server.faults.accept_and_close, -1);
+  EXPECT_EQ(c.compass.latency_ms, 40);
+  EXPECT_DOUBLE_EQ(c.compass.faults.absurd_rate, 0.05);
+  EXPECT_NE(error_of("[faults.modbus]\naccept_and_close = -2\n").find("accept_and_close"), std::string::npos);
+  EXPECT_NE(error_of("[compass]\nlatency_ms = -1\n").find("latency_ms"), std::string::npos);
+  EXPECT_NE(error_of("[server]\nidle_timeout_ms = -1\n").find("idle_timeout_ms"), std::string::npos);
+}
+
 TEST(SimConfig, RtuTransportKeys) {
   EXPECT_FALSE(parse_sim_config("", "sim.toml").server.rtu.enabled);
   const auto c = parse_sim_config(R"(

@@ -13,6 +13,9 @@
 // (frames for other ids are ignored, as a slave on RS-485 does, so an absent id times out) and
 // its replies are copied back. TCP and RTU requests share the register bank, the fault knobs
 // and the counters; on RTU a "dropped connection" is a request left unanswered.
+// Over TCP a connection that sends no complete request for idle_timeout_ms is closed (so idle
+// or slowloris sockets cannot hold every slot), and one accepted while all max_connections
+// slots are taken is closed at once, as the accept_and_close fault does on demand.
 //
 // Thread safety: start()/stop() from the owning thread; every other member function may be
 // called from any thread at any time.
@@ -45,6 +48,8 @@ struct ModbusFaults {
   RegisterKind exception_kind = RegisterKind::holding;  ///< (and its table)
   int drop_after_requests = -1;         ///< answer N more requests, then close the connection
                                         ///< on which the next one arrives (-1: never)
+  int accept_and_close = 0;             ///< close the next N TCP connections as soon as they are
+                                        ///< accepted (-1: every one, 0: none)
 };
 
 /// The RTU line (in addition to TCP). The client opens rtu_path() with these settings; a pty
@@ -63,14 +68,19 @@ struct SimServerConfig {
   int encoder_unit_id = 2;
   TurntableRegisterMap turntable_registers;
   EncoderRegisterMap encoder_registers;
-  int max_connections = 16;
+  int max_connections = 16;   ///< TCP; a connection beyond them is accepted and closed at once
+  /// A TCP connection that sends no complete request for this long (wall) is closed; 0 = never.
+  /// A controller that stays connected talks at least once a second (its heartbeat).
+  int idle_timeout_ms = 10000;
   ModbusFaults faults;
   SimRtuConfig rtu;
 };
 
 /// What the server has seen since start(), for tests.
 struct ServerCounters {
-  std::uint64_t connections_accepted = 0;
+  std::uint64_t connections_accepted = 0;  ///< TCP connections served
+  std::uint64_t connections_closed_on_accept = 0;  ///< accepted and closed at once (fault, slots full)
+  std::uint64_t idle_connections_closed = 0;  ///< closed after idle_timeout_ms without a request
   std::uint64_t requests = 0;         ///< complete requests received
   std::uint64_t replies = 0;          ///< normal replies sent
   std::uint64_t exceptions = 0;       ///< exception replies sent
@@ -114,6 +124,9 @@ class SimModbusServer {
   void set_exception_on_register(int unit_id, int address, std::uint8_t code,
                                  RegisterKind kind = RegisterKind::holding);
   void drop_connection_after(int requests);
+  /// Closes the next `connections` TCP connections as soon as they are accepted (-1: every
+  /// one, 0: none).
+  void close_on_accept(int connections);
   void clear_faults();
 
   ServerCounters counters() const;

@@ -6,7 +6,9 @@
 // calib's forward sensor model (calib/sensor_model.hpp) from the true attitude, i.e. the table
 // angles with heading + north_offset_deg (magnetic heading), and replies to the commands.
 // Time: sim time runs time_scale times faster than wall time; samples are sent every
-// 1 / rate_hz sim seconds and <t_ms> is sim time in milliseconds.
+// 1 / rate_hz sim seconds and <t_ms> is sim time in milliseconds, the time of sending. With
+// latency_ms a sample shows the attitude of latency_ms of (the table's) sim time earlier, its
+// time of validity, as a unit that filters or buffers its readings does.
 // Faults (garbage bytes, bad checksums, truncated sentences, silence, disconnect, wrong
 // identity) are set by configuration and can be changed at run time.
 //
@@ -73,6 +75,10 @@ struct SimCompassConfig {
   double north_offset_deg = 0.0;     ///< magnetic heading of the table's heading zero
   double rate_hz = 10.0;             ///< initial stream rate (sim Hz); $CMD,RATE changes it
   double time_scale = 1.0;           ///< sim seconds per wall second
+  /// Sample latency: each sample reports the true attitude of this long (sim time) before it
+  /// is sent; <t_ms> stays the time of sending. 0: the attitude at sending. Needs the
+  /// look-back constructor.
+  int latency_ms = 0;
   std::uint64_t seed = 1;            ///< noise and fault randomness
   /// Optional stable path: a symlink to the current pty, replaced atomically on reopen.
   std::string link_path;
@@ -101,11 +107,18 @@ struct SimStoredCalibration {
   std::uint32_t crc32 = 0;  ///< CRC32 of the 24 numbers as sent (see the protocol doc)
 };
 
+/// The table's true axis positions (degrees) `age` of sim time ago (age >= 0), e.g.
+/// SimWorld::true_angles_ago.
+using TrueAnglesAgo = std::function<AxisAngles(std::chrono::duration<double> age)>;
+
 class SimCompass {
  public:
   /// `true_table_angles` gives the table's true axis positions (degrees) whenever a sample is
-  /// synthesised.
+  /// synthesised. Throws std::invalid_argument when config.latency_ms > 0 (no look-back).
   SimCompass(SimCompassConfig config, std::function<AxisAngles()> true_table_angles);
+  /// The same with a look-back, which config.latency_ms needs: each sample is synthesised at
+  /// true_table_angles_ago(latency).
+  SimCompass(SimCompassConfig config, TrueAnglesAgo true_table_angles_ago);
   ~SimCompass();
   SimCompass(const SimCompass&) = delete;
   SimCompass& operator=(const SimCompass&) = delete;

@@ -4,7 +4,8 @@
 // In: a SimRigConfig (a default-constructed one is a good rig: a realistic unit "SIM-0001"
 // with a fixed error model, a two-axis table, Modbus on any free port of 127.0.0.1). Out: where
 // to connect (modbus_port(), compass_pty_path()) and the fault knobs of each part. The compass
-// sees the table's true attitude through SimWorld::true_angles(). The compass's sim clock runs at
+// sees the table's true attitude through SimWorld::true_angles_ago(its latency_ms; the world
+// keeps that much history). The compass's sim clock runs at
 // the world's configured time scale; SimWorld::set_time_scale() later changes the world's only.
 //
 // Thread safety: start()/stop() from the owning thread; the accessors and the knobs of the
