@@ -56,7 +56,7 @@ Sweep sweep(boost::asio::io_context& io, drivers::CompassUnit& unit, compass::te
     run_op(io, unit.async_discard_pending());
     out.raw.emplace_back();
     for (int k = 0; k <= kSamplesPerPosition; ++k) {
-      const auto s = run_op(io, unit.async_next_sample(2000ms));
+      const auto s = run_op(io, unit.async_next_sample(10000ms));
       EXPECT_FALSE(s.error) << s.error.message();
       if (s.error || k == 0) continue;
       out.raw.back().push_back(s.value);

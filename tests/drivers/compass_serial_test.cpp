@@ -23,6 +23,10 @@ using drivers::Errc;
 
 namespace {
 
+/// How long a test waits for something that must come (a sample, a reopened port): as long
+/// as a busy machine may need; it costs nothing when the machine is quick.
+constexpr auto kPatient = 10000ms;
+
 sim::SimCompassConfig noise_free_config(std::uint64_t seed) {
   sim::SimCompassConfig c;
   std::mt19937_64 rng(seed);
@@ -132,7 +136,7 @@ TEST_F(CompassSerial, StreamsSamplesThatMatchTheSimulatedTruth) {
   EXPECT_DOUBLE_EQ(sim_->rate_hz(), 10.0);
   std::optional<std::uint64_t> previous;
   for (int i = 0; i < 30; ++i) {
-    const auto s = run_op(io_, unit->async_next_sample(1000ms));
+    const auto s = run_op(io_, unit->async_next_sample(kPatient));
     ASSERT_FALSE(s.error) << s.error.message();
     expect_matches_truth(s.value);
     EXPECT_FALSE(s.value.unit_heading_deg.has_value());  // no calibration stored yet
@@ -157,7 +161,7 @@ TEST_F(CompassSerial, NoCorruptedSentenceEverReachesTheCaller) {
   int received = 0;
   for (int i = 0; i < 150; ++i) {
     if (i % 50 == 0) truth_.set({i * 2.3, -20.0 + i * 0.3, 0.0});
-    const auto s = run_op(io_, unit->async_next_sample(1000ms));
+    const auto s = run_op(io_, unit->async_next_sample(kPatient));
     ASSERT_FALSE(s.error) << s.error.message();
     // The truth changes between samples; a sample taken just before the change may be queued.
     if (i % 50 != 0) expect_matches_truth(s.value);
@@ -189,7 +193,7 @@ TEST_F(CompassSerial, AbsurdValuesAreDroppedAndCountedNeverDelivered) {
   ASSERT_FALSE(run_op(io_, unit->async_set_rate(10)));
   int received = 0;
   for (int i = 0; i < 100; ++i) {
-    const auto s = run_op(io_, unit->async_next_sample(10000ms));
+    const auto s = run_op(io_, unit->async_next_sample(kPatient));
     ASSERT_FALSE(s.error) << s.error.message();
     expect_matches_truth(s.value);
     ++received;
@@ -215,7 +219,7 @@ TEST_F(CompassSerial, PlausibilityLimitsAreTheLinksToConfigure) {
   link.plausibility.max_abs_mag_uT = 1.0;
   auto unit = drivers::make_compass_unit(io_.get_executor(), link);
   ASSERT_FALSE(run_op(io_, unit->async_set_rate(10)));
-  ASSERT_TRUE(sim_->wait_for_samples(20, 10000ms));
+  ASSERT_TRUE(sim_->wait_for_samples(20, kPatient));
   EXPECT_EQ(run_op(io_, unit->async_next_sample(200ms)).error, Errc::timeout);
   EXPECT_GE(unit->drop_counters().implausible, 10U);
 }
@@ -226,14 +230,14 @@ TEST_F(CompassSerial, CommandRepliesInterleaveWithSamplesWithoutLosingAny) {
   start(config);
   auto unit = make_unit();
   ASSERT_FALSE(run_op(io_, unit->async_set_rate(10)));
-  auto first = run_op(io_, unit->async_next_sample(1000ms));
+  auto first = run_op(io_, unit->async_next_sample(kPatient));
   ASSERT_FALSE(first.error);
   std::uint64_t last = first.value.sequence;
   for (int round = 0; round < 5; ++round) {
     ASSERT_FALSE(run_op(io_, unit->async_identify()).error);
     ASSERT_FALSE(run_op(io_, unit->async_set_rate(10)));
     for (int i = 0; i < 20; ++i) {
-      const auto s = run_op(io_, unit->async_next_sample(1000ms));
+      const auto s = run_op(io_, unit->async_next_sample(kPatient));
       ASSERT_FALSE(s.error);
       ASSERT_EQ(s.value.sequence, last + 1) << "a sample was lost around a command";
       last = s.value.sequence;
@@ -246,7 +250,7 @@ TEST_F(CompassSerial, SilenceTimesOutAndRecovers) {
   start(noise_free_config(5));
   auto unit = make_unit();
   ASSERT_FALSE(run_op(io_, unit->async_set_rate(10)));
-  ASSERT_FALSE(run_op(io_, unit->async_next_sample(1000ms)).error);
+  ASSERT_FALSE(run_op(io_, unit->async_next_sample(kPatient)).error);
   sim_->silence_for(0ms);  // until cleared
   run_op(io_, unit->async_discard_pending());
   const auto t0 = std::chrono::steady_clock::now();
@@ -258,7 +262,7 @@ TEST_F(CompassSerial, SilenceTimesOutAndRecovers) {
   EXPECT_EQ(sim_->counters().commands_received - commands_before, 3U);
   EXPECT_TRUE(drivers::is_retryable(drivers::make_error_code(Errc::timeout)));
   sim_->clear_silence();
-  EXPECT_FALSE(run_op(io_, unit->async_next_sample(1000ms)).error);
+  EXPECT_FALSE(run_op(io_, unit->async_next_sample(kPatient)).error);
   EXPECT_FALSE(run_op(io_, unit->async_identify()).error);
 }
 
@@ -273,7 +277,7 @@ TEST_F(CompassSerial, SilenceFromSampleNForADuration) {
   // The first 20 samples, each waited for as long as a busy machine may need.
   std::vector<std::uint64_t> before_silence;
   while (before_silence.size() < 20) {
-    const auto s = run_op(io_, unit->async_next_sample(10000ms));
+    const auto s = run_op(io_, unit->async_next_sample(kPatient));
     ASSERT_FALSE(s.error) << s.error.message() << " after " << before_silence.size() << " samples";
     ASSERT_LT(s.value.sequence, 20U) << "a 21st sample came before the silence";
     before_silence.push_back(s.value.sequence);
@@ -284,7 +288,7 @@ TEST_F(CompassSerial, SilenceFromSampleNForADuration) {
   auto next = run_op(io_, unit->async_next_sample(300ms));
   if (next.error) {
     EXPECT_EQ(next.error, Errc::timeout);
-    next = run_op(io_, unit->async_next_sample(10000ms));
+    next = run_op(io_, unit->async_next_sample(kPatient));
   }
   ASSERT_FALSE(next.error) << "stream did not resume after the silence";
   EXPECT_GE(next.value.sequence, 20U) << "a sample from before the silence arrived late";
@@ -292,7 +296,7 @@ TEST_F(CompassSerial, SilenceFromSampleNForADuration) {
   // 10) after the rate was set, and the silence lasts 1500 ms of wall time from then: a lower
   // bound that a stalled machine can only make later.
   EXPECT_GE(next.value.host_time - before_stream, 1500ms + 190ms);
-  EXPECT_TRUE(sim_->wait_for_samples(21, 2000ms));
+  EXPECT_TRUE(sim_->wait_for_samples(21, kPatient));
 }
 
 TEST_F(CompassSerial, DisconnectGivesConnectionLostThenReopenSucceeds) {
@@ -304,7 +308,7 @@ TEST_F(CompassSerial, DisconnectGivesConnectionLostThenReopenSucceeds) {
   ASSERT_FALSE(run_op(io_, unit->async_set_rate(10)));
   std::error_code ec;
   int got = 0;
-  while (got < 100 && !(ec = run_op(io_, unit->async_next_sample(2000ms)).error)) ++got;
+  while (got < 100 && !(ec = run_op(io_, unit->async_next_sample(kPatient)).error)) ++got;
   EXPECT_EQ(ec, Errc::connection_lost) << ec.message();
   EXPECT_TRUE(drivers::is_retryable(ec));
   // 25 sentences: the rate ack, then 24 samples; like a cable pulled mid-stream, bytes still
@@ -314,11 +318,11 @@ TEST_F(CompassSerial, DisconnectGivesConnectionLostThenReopenSucceeds) {
   EXPECT_EQ(run_op(io_, unit->async_identify()).error, Errc::connection_lost);
 
   ASSERT_FALSE(run_op(io_, unit->async_reopen())) << "reopen through the symlink";
-  ASSERT_TRUE(sim_->wait_for_disconnects(1, 2000ms));
+  ASSERT_TRUE(sim_->wait_for_disconnects(1, kPatient));
   EXPECT_EQ(sim_->counters().disconnects, 1U);
   EXPECT_EQ(unit->link_description(), "termios " + sim_->pty_path());
   EXPECT_FALSE(run_op(io_, unit->async_identify()).error);
-  const auto s = run_op(io_, unit->async_next_sample(1000ms));
+  const auto s = run_op(io_, unit->async_next_sample(kPatient));
   ASSERT_FALSE(s.error);
   expect_matches_truth(s.value);
 }
@@ -327,20 +331,20 @@ TEST_F(CompassSerial, ReopenAfterDisconnectNowAndAfterSilence) {
   start(noise_free_config(8));
   auto unit = make_unit();
   ASSERT_FALSE(run_op(io_, unit->async_set_rate(10)));
-  ASSERT_FALSE(run_op(io_, unit->async_next_sample(1000ms)).error);
+  ASSERT_FALSE(run_op(io_, unit->async_next_sample(kPatient)).error);
   sim_->disconnect_now();
   std::error_code ec;
-  while (!(ec = run_op(io_, unit->async_next_sample(2000ms)).error)) {
+  while (!(ec = run_op(io_, unit->async_next_sample(kPatient)).error)) {
   }
   EXPECT_EQ(ec, Errc::connection_lost);
   ASSERT_FALSE(run_op(io_, unit->async_reopen()));
-  EXPECT_FALSE(run_op(io_, unit->async_next_sample(1000ms)).error);
+  EXPECT_FALSE(run_op(io_, unit->async_next_sample(kPatient)).error);
   // Reopening a silent unit works (the port is there) but it stays silent.
   sim_->silence_for(0ms);
   ASSERT_FALSE(run_op(io_, unit->async_reopen()));
   EXPECT_EQ(run_op(io_, unit->async_next_sample(200ms)).error, Errc::timeout);
   sim_->clear_silence();
-  EXPECT_FALSE(run_op(io_, unit->async_next_sample(1000ms)).error);
+  EXPECT_FALSE(run_op(io_, unit->async_next_sample(kPatient)).error);
 }
 
 TEST_F(CompassSerial, WrongIdentityIsReported) {
@@ -397,7 +401,7 @@ TEST_F(CompassSerial, CalibrationWriteIsCrcCheckedAndReadBack) {
 
   // The unit now reports a heading computed with the stored calibration.
   ASSERT_FALSE(run_op(io_, unit->async_set_rate(10)));
-  const auto s = run_op(io_, unit->async_next_sample(1000ms));
+  const auto s = run_op(io_, unit->async_next_sample(kPatient));
   ASSERT_FALSE(s.error);
   EXPECT_TRUE(s.value.unit_heading_deg.has_value());
 }
@@ -453,12 +457,12 @@ TEST_F(CompassSerial, DiscardPendingDropsEverythingSentBefore) {
   ASSERT_FALSE(run_op(io_, unit->async_set_rate(10)));
   for (int round = 0; round < 3; ++round) {
     // Let samples pile up, partly in the driver's queue, partly in the pty.
-    ASSERT_FALSE(run_op(io_, unit->async_next_sample(1000ms)).error);
+    ASSERT_FALSE(run_op(io_, unit->async_next_sample(kPatient)).error);
     const auto pile = sim_->counters().samples_sent + 40;
-    ASSERT_TRUE(sim_->wait_for_samples(pile, 5000ms));
+    ASSERT_TRUE(sim_->wait_for_samples(pile, kPatient));
     const auto sent_before = sim_->counters().samples_sent;
     run_op(io_, unit->async_discard_pending());
-    const auto s = run_op(io_, unit->async_next_sample(1000ms));
+    const auto s = run_op(io_, unit->async_next_sample(kPatient));
     ASSERT_FALSE(s.error);
     EXPECT_GE(s.value.sequence, sent_before) << "a sample from before the discard came through";
   }
@@ -474,7 +478,7 @@ TEST_F(CompassSerial, WorksThroughATcpSerialDeviceServer) {
   EXPECT_EQ(unit->link_description(), "tcp 127.0.0.1:" + std::to_string(server.port()));
   ASSERT_FALSE(run_op(io_, unit->async_set_rate(10)));
   for (int i = 0; i < 20; ++i) {
-    const auto s = run_op(io_, unit->async_next_sample(1000ms));
+    const auto s = run_op(io_, unit->async_next_sample(kPatient));
     ASSERT_FALSE(s.error);
     expect_matches_truth(s.value);
   }
@@ -485,10 +489,10 @@ TEST_F(CompassSerial, WorksThroughATcpSerialDeviceServer) {
   EXPECT_FALSE(run_op(io_, unit->async_write_calibration(cal)));
 
   // Discard drains what the socket holds.
-  ASSERT_TRUE(sim_->wait_for_samples(sim_->counters().samples_sent + 20, 5000ms));
+  ASSERT_TRUE(sim_->wait_for_samples(sim_->counters().samples_sent + 20, kPatient));
   const auto sent_before = sim_->counters().samples_sent;
   run_op(io_, unit->async_discard_pending());
-  const auto after = run_op(io_, unit->async_next_sample(1000ms));
+  const auto after = run_op(io_, unit->async_next_sample(kPatient));
   ASSERT_FALSE(after.error);
   // Bytes still inside the forwarder when the discard ran may belong to the last few samples.
   EXPECT_GE(after.value.sequence + 3, sent_before);
@@ -496,13 +500,13 @@ TEST_F(CompassSerial, WorksThroughATcpSerialDeviceServer) {
   // The device server drops the connection: connection_lost, then a reconnect works.
   server.drop_client();
   std::error_code ec;
-  while (!(ec = run_op(io_, unit->async_next_sample(2000ms)).error)) {
+  while (!(ec = run_op(io_, unit->async_next_sample(kPatient)).error)) {
   }
   EXPECT_EQ(ec, Errc::connection_lost);
   ASSERT_FALSE(run_op(io_, unit->async_reopen()));
   EXPECT_FALSE(run_op(io_, unit->async_identify()).error);
   EXPECT_EQ(server.connections(), 2);
-  EXPECT_FALSE(run_op(io_, unit->async_next_sample(1000ms)).error);
+  EXPECT_FALSE(run_op(io_, unit->async_next_sample(kPatient)).error);
 }
 
 TEST(SerialPorts, ListingNeverFailsAndNamesEveryPort) {

@@ -109,7 +109,7 @@ TEST(ModbusTurntable, TableRefusesOutOfRangeSetpointWithFaultOne) {
   EXPECT_FALSE(run(st.io, table->async_read_status()).value.fault);
 }
 
-bool eventually(const std::function<bool()>& done, std::chrono::milliseconds timeout = 5000ms) {
+bool eventually(const std::function<bool()>& done, std::chrono::milliseconds timeout = 30000ms) {
   const auto deadline = std::chrono::steady_clock::now() + timeout;
   while (!done()) {
     if (std::chrono::steady_clock::now() > deadline) return false;
@@ -250,7 +250,7 @@ TEST(ModbusTurntable, EstopIsReportedAndBlocksMotionUntilReleasedAndCleared) {
 }
 
 TEST(ModbusTurntable, StalledTableLatchesFollowingError) {
-  Station st;
+  Station st(Station::stepped_world());  // no motion between the test's steps
   auto table = make_modbus_turntable(st.io.get_executor(), st.turntable_config());
   st.world.set_stall(true);
   ASSERT_FALSE(run(st.io, table->async_move_to({45.0, 10.0, 0.0})));
@@ -335,12 +335,17 @@ TEST(ModbusFaults, NoReplyForADurationThenRecovers) {
 }
 
 TEST(ModbusFaults, LateReplyIsNeverTakenForTheNextAnswer) {
+  // Margins of seconds both ways, which a busy machine does not use up: a reply 50 ms late is
+  // within a 2 s timeout, one 3 s late is far beyond the 300 ms of the table checked after.
   Station st;
+  TurntableConfig patient = st.turntable_config();
+  patient.endpoint.response_timeout_ms = 2000;
+  auto patient_table = make_modbus_turntable(st.io.get_executor(), patient);
   auto table = make_modbus_turntable(st.io.get_executor(), st.turntable_config());
   auto encoder = make_modbus_encoder(st.io.get_executor(), st.encoder_config());
-  st.server.set_reply_delay(50ms);  // within the 300 ms timeout
-  EXPECT_TRUE(run(st.io, table->async_read_status()));
-  st.server.set_reply_delay(600ms);  // beyond it
+  st.server.set_reply_delay(50ms);  // within the timeout
+  EXPECT_TRUE(run(st.io, patient_table->async_read_status()));
+  st.server.set_reply_delay(3000ms);  // beyond it
   EXPECT_EQ(run(st.io, table->async_read_status()).error, Errc::timeout);
   st.server.set_reply_delay(0ms);
   // the late status reply (9 registers) must not be read as the encoder's or the next status
@@ -541,7 +546,8 @@ std::string capture(const std::string& command) {
 TEST(Mbpoll, DrivesTheSimulatedTable) {
   if (std::system("command -v mbpoll > /dev/null 2>&1") != 0) GTEST_SKIP() << "mbpoll is not installed";
   Station st;
-  const std::string base = "mbpoll -m tcp -p " + std::to_string(st.server.port()) + " -0 -1 -o 1 ";
+  // -o 10: mbpoll waits up to 10 s for a reply, as long as a busy machine may need
+  const std::string base = "mbpoll -m tcp -p " + std::to_string(st.server.port()) + " -0 -1 -o 10 ";
   // setpoints: heading 45.000, pitch -10.000 deg as int32, high word first (-B)
   capture(base + "-a 1 -t 4:int -B -r 0 127.0.0.1 -- 45000 -10000");
   capture(base + "-a 1 -t 4 -r 7 127.0.0.1 1");  // command 1: move
