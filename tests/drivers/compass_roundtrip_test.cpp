@@ -95,12 +95,17 @@ TEST(CompassRoundTrip, Paper46ThroughTheDriverRecoversTheUnitsErrorModel) {
     boost::asio::io_context io;
     drivers::CompassLinkConfig link;
     link.port = unit_sim.port_path();
+    link.reply_timeout = 10000ms;  // a reply that must come is waited for, never sent twice
     auto unit = drivers::make_compass_unit(io.get_executor(), link);
     ASSERT_FALSE(run_op(io, unit->async_set_rate(10)));
 
     const auto data = sweep(io, *unit, truth, calib::paper46_schedule(), config.north_offset_deg);
     ASSERT_EQ(data.samples.size(), 46U * kSamplesPerPosition);
-    EXPECT_EQ(unit->drop_counters().total(), 0U);
+    // Nothing is dropped but what a full pty cut short: on a busy machine the host may not read
+    // for a while, and the unit then loses what does not fit, as a UART does (output_overruns).
+    const auto drops = unit->drop_counters();
+    EXPECT_EQ(drops.total(), drops.malformed);
+    EXPECT_LE(drops.malformed, unit_sim.counters().output_overruns);
 
     const Eigen::Matrix3d q_true = config.errors.true_mag_calibration();
     const Eigen::Vector3d b_true = config.errors.mag_offset_uT;

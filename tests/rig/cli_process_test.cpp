@@ -105,7 +105,10 @@ TEST(CompassRigProcess, SigintStopsTheTableAndLeavesTheRunResumable) {
   ASSERT_TRUE(wait_until([&] { return t.rig->world().commands_taken() >= 10; }, 60s));
   ::kill(c.pid, SIGINT);
   EXPECT_EQ(wait_exit(c), kExitInterrupted) << slurp(c.out) << slurp(c.err);
-  EXPECT_FALSE(t.rig->world().table_status().moving);
+  // The table decelerates after the stop: it comes to rest short of its goal (a stop drops the
+  // goal, so it is never in position), not at it.
+  EXPECT_TRUE(wait_until([&] { return !t.rig->world().table_status().moving; }, 30s));
+  EXPECT_FALSE(t.rig->world().table_status().in_position);
   {
     db::RunStore store = db::RunStore::open(t.config.db_path, db::RunStore::Mode::read_only);
     const auto runs = store.runs("SIM-0001");
