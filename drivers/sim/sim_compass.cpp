@@ -51,6 +51,9 @@ struct SimCompass::Impl {
   const SimCompassConfig config;
   const TrueAnglesAgo true_table_angles;
 
+  /// Held while a sentence is sent: silence_for() waits on it, so that nothing is sent once it
+  /// has returned. Taken before `mutex`, never while holding it.
+  std::mutex emit_mutex;
   // ---- shared, guarded by mutex ----
   mutable std::mutex mutex;
   mutable std::condition_variable changed;
@@ -222,6 +225,11 @@ struct SimCompass::Impl {
     return std::uniform_real_distribution<double>(0.0, 1.0)(fault_rng) < rate;
   }
 
+  bool disconnect_pending() {
+    std::lock_guard lock(mutex);
+    return disconnect_requested;
+  }
+
   void write_bytes(const std::string& bytes) {
     std::size_t done = 0;
     while (done < bytes.size() && master >= 0) {
@@ -230,18 +238,22 @@ struct SimCompass::Impl {
         done += static_cast<std::size_t>(n);
       } else if (n < 0 && errno == EINTR) {
         continue;
+      } else if (n < 0 && errno == EAGAIN && config.wait_for_reader && !stop_requested && !silent_now() &&
+                 !disconnect_pending()) {
+        pollfd p{master, POLLOUT, 0};  // flow control: wait until the host has read
+        ::poll(&p, 1, 100);
       } else {
         break;  // nobody is reading: a unit's UART does not wait either
       }
     }
-    if (done < bytes.size()) {
-      std::lock_guard lock(mutex);
-      counters.output_overruns += bytes.size() - done;
-    }
+    std::lock_guard lock(mutex);
+    counters.bytes_written += done;
+    counters.output_overruns += bytes.size() - done;
   }
 
   /// Sends one framed sentence, with the faults that apply to it.
   void emit(std::string sentence, bool is_sample, bool absurd = false) {
+    std::unique_lock emitting(emit_mutex);
     if (master < 0 || silent_now()) return;
     SimCompassFaults f;
     {
@@ -304,6 +316,7 @@ struct SimCompass::Impl {
         go_away = true;
       }
     }
+    emitting.unlock();
     changed.notify_all();
     if (go_away) disconnect();
   }
@@ -353,11 +366,13 @@ struct SimCompass::Impl {
         std::lock_guard lock(mutex);
         rate = faults.absurd_rate;
       }
-      if (chance(rate)) {
+      if (chance(rate)) {  // the quantity in turn, each axis in turn
         absurd = true;
-        switch (absurd_turn++ % 3) {
-          case 0: s.mag_raw_uT[absurd_turn % 3] = 1e30; break;
-          case 1: s.accel_raw_mps2[absurd_turn % 3] = -1e30; break;
+        const std::uint64_t turn = absurd_turn++;
+        const std::size_t axis = (turn / 3) % 3;
+        switch (turn % 3) {
+          case 0: s.mag_raw_uT[axis] = 1e30; break;
+          case 1: s.accel_raw_mps2[axis] = -1e30; break;
           default: s.temperature_c = 1e300; break;
         }
       }
@@ -554,12 +569,16 @@ void SimCompass::set_truncated_rate(double rate) {
 }
 
 void SimCompass::silence_for(std::chrono::milliseconds duration) {
-  std::lock_guard lock(impl_->mutex);
-  if (duration.count() > 0) {
-    impl_->silent_until = Clock::now() + duration;
-  } else {
-    impl_->silent_forever = true;
+  {
+    std::lock_guard lock(impl_->mutex);
+    if (duration.count() > 0) {
+      impl_->silent_until = Clock::now() + duration;
+    } else {
+      impl_->silent_forever = true;
+    }
   }
+  // a sentence being sent finishes (or is cut short, if it waits for the reader) first
+  std::lock_guard emitting(impl_->emit_mutex);
 }
 
 void SimCompass::clear_silence() {

@@ -88,6 +88,7 @@ TEST(CompassRoundTrip, Paper46ThroughTheDriverRecoversTheUnitsErrorModel) {
     config.seed = seed;
     config.rate_hz = 0.0;      // streaming starts once the driver listens (no partial line)
     config.time_scale = 40.0;  // 10 sim Hz -> 400 samples per wall second
+    config.wait_for_reader = true;  // a busy host loses nothing: every sample is accounted for
     compass::test::TrueAngles truth;
     sim::SimCompass unit_sim(config, [&truth] { return truth.get(); });
     unit_sim.start();
@@ -101,11 +102,7 @@ TEST(CompassRoundTrip, Paper46ThroughTheDriverRecoversTheUnitsErrorModel) {
 
     const auto data = sweep(io, *unit, truth, calib::paper46_schedule(), config.north_offset_deg);
     ASSERT_EQ(data.samples.size(), 46U * kSamplesPerPosition);
-    // Nothing is dropped but what a full pty cut short: on a busy machine the host may not read
-    // for a while, and the unit then loses what does not fit, as a UART does (output_overruns).
-    const auto drops = unit->drop_counters();
-    EXPECT_EQ(drops.total(), drops.malformed);
-    EXPECT_LE(drops.malformed, unit_sim.counters().output_overruns);
+    EXPECT_EQ(unit->drop_counters().total(), 0U);
 
     const Eigen::Matrix3d q_true = config.errors.true_mag_calibration();
     const Eigen::Vector3d b_true = config.errors.mag_offset_uT;

@@ -6,6 +6,7 @@
 #include <cmath>
 #include <filesystem>
 #include <random>
+#include <thread>
 #include <vector>
 
 #include "compass/calib/sensor_model.hpp"
@@ -36,6 +37,7 @@ sim::SimCompassConfig noise_free_config(std::uint64_t seed) {
   c.seed = seed;
   c.rate_hz = 0.0;       // the test starts streaming when the driver is listening
   c.time_scale = 10.0;   // 10 sim Hz -> 100 samples per wall second
+  c.wait_for_reader = true;  // the tests count sentences: a host slowed down by a busy machine loses none
   return c;
 }
 
@@ -48,10 +50,13 @@ class CompassSerial : public ::testing::Test {
     sim_->start();
   }
 
-  std::unique_ptr<drivers::CompassUnit> make_unit(std::string port = {}) {
+  /// A driver on the simulated unit (or `port`); replies are waited for as long as a busy
+  /// machine may need unless a test wants a command to time out.
+  std::unique_ptr<drivers::CompassUnit> make_unit(std::string port = {},
+                                                  std::chrono::milliseconds reply_timeout = kPatient) {
     drivers::CompassLinkConfig link;
     link.port = port.empty() ? sim_->port_path() : port;
-    link.reply_timeout = 300ms;
+    link.reply_timeout = reply_timeout;
     return drivers::make_compass_unit(io_.get_executor(), link);
   }
 
@@ -248,7 +253,7 @@ TEST_F(CompassSerial, CommandRepliesInterleaveWithSamplesWithoutLosingAny) {
 
 TEST_F(CompassSerial, SilenceTimesOutAndRecovers) {
   start(noise_free_config(5));
-  auto unit = make_unit();
+  auto unit = make_unit({}, 300ms);  // commands are to time out here
   ASSERT_FALSE(run_op(io_, unit->async_set_rate(10)));
   ASSERT_FALSE(run_op(io_, unit->async_next_sample(kPatient)).error);
   sim_->silence_for(0ms);  // until cleared
@@ -259,6 +264,11 @@ TEST_F(CompassSerial, SilenceTimesOutAndRecovers) {
   // A command is sent 1 + command_retries times, then times out.
   const auto commands_before = sim_->counters().commands_received;
   EXPECT_EQ(run_op(io_, unit->async_identify()).error, Errc::timeout);
+  // the unit counts a command when it has read it, which a busy machine may delay
+  const auto deadline = std::chrono::steady_clock::now() + kPatient;
+  while (sim_->counters().commands_received - commands_before < 3 && std::chrono::steady_clock::now() < deadline) {
+    std::this_thread::sleep_for(5ms);
+  }
   EXPECT_EQ(sim_->counters().commands_received - commands_before, 3U);
   EXPECT_TRUE(drivers::is_retryable(drivers::make_error_code(Errc::timeout)));
   sim_->clear_silence();
@@ -435,7 +445,7 @@ TEST_F(CompassSerial, CommandsSurviveCorruptedReplies) {
   start(config);
   drivers::CompassLinkConfig link;
   link.port = sim_->port_path();
-  link.reply_timeout = 100ms;
+  link.reply_timeout = 500ms;
   link.command_retries = 10;  // 0.3^11 ~ 2e-6: a command failing every attempt is negligible
   auto unit = drivers::make_compass_unit(io_.get_executor(), link);
   for (int i = 0; i < 10; ++i) {
@@ -488,14 +498,22 @@ TEST_F(CompassSerial, WorksThroughATcpSerialDeviceServer) {
   cal.mag_offset_uT = {10.5, -3.25, 7};
   EXPECT_FALSE(run_op(io_, unit->async_write_calibration(cal)));
 
-  // Discard drains what the socket holds.
+  // Discard drains what the socket holds. The unit falls silent and the device server passes
+  // on every byte it sent (into the socket, as the driver is not reading meanwhile); nothing
+  // sent before the discard may come after it.
   ASSERT_TRUE(sim_->wait_for_samples(sim_->counters().samples_sent + 20, kPatient));
+  sim_->silence_for(0ms);
+  const auto deadline = std::chrono::steady_clock::now() + kPatient;
+  while (server.bytes_to_client() < sim_->counters().bytes_written && std::chrono::steady_clock::now() < deadline) {
+    std::this_thread::sleep_for(5ms);
+  }
+  ASSERT_EQ(server.bytes_to_client(), sim_->counters().bytes_written);
   const auto sent_before = sim_->counters().samples_sent;
   run_op(io_, unit->async_discard_pending());
+  sim_->clear_silence();
   const auto after = run_op(io_, unit->async_next_sample(kPatient));
   ASSERT_FALSE(after.error);
-  // Bytes still inside the forwarder when the discard ran may belong to the last few samples.
-  EXPECT_GE(after.value.sequence + 3, sent_before);
+  EXPECT_GE(after.value.sequence, sent_before) << "a sample from before the discard came through";
 
   // The device server drops the connection: connection_lost, then a reconnect works.
   server.drop_client();

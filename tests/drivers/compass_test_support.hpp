@@ -109,6 +109,8 @@ class PtyTcpForwarder {
   std::string url() const { return "tcp://127.0.0.1:" + std::to_string(port_); }
   void drop_client() { drop_ = true; }
   int connections() const { return connections_; }
+  /// Bytes of the device passed on to the client so far (they are in the socket or read).
+  std::uint64_t bytes_to_client() const { return to_client_; }
 
  private:
   void serve() {
@@ -140,6 +142,7 @@ class PtyTcpForwarder {
         const ssize_t n = ::read(tty, buffer, sizeof buffer);
         if (n <= 0 && errno != EAGAIN) break;
         if (n > 0 && ::send(net, buffer, static_cast<std::size_t>(n), MSG_NOSIGNAL) != n) break;
+        if (n > 0) to_client_ += static_cast<std::uint64_t>(n);
       }
       if (fds[1].revents & (POLLIN | POLLHUP | POLLERR)) {
         const ssize_t n = ::recv(net, buffer, sizeof buffer, 0);
@@ -162,6 +165,7 @@ class PtyTcpForwarder {
   std::atomic<bool> stop_{false};
   std::atomic<bool> drop_{false};
   std::atomic<int> connections_{0};
+  std::atomic<std::uint64_t> to_client_{0};
 };
 
 }  // namespace compass::test

@@ -4,7 +4,8 @@
 // In: Modbus requests from any number of clients on 127.0.0.1:port, and with `rtu.enabled` from
 // the one RTU master on the client side of a pty (rtu_path()). Out: replies built from
 // the SimWorld (status, positions, counts) and register writes passed on to it (setpoints,
-// mailbox command, max rate, heartbeat). Requests for other unit ids get exception 11
+// mailbox command, max rate, heartbeat), before the write is acknowledged, as a device takes
+// a write before it answers. Requests for other unit ids get exception 11
 // (gateway target failed to respond). Communication faults (no reply, delayed reply,
 // exception replies, dropped connections) are injected by configuration and at run time.
 // One listener thread accepts; every connection is served on its own thread, so a delayed

@@ -82,6 +82,10 @@ struct SimCompassConfig {
   std::uint64_t seed = 1;            ///< noise and fault randomness
   /// Optional stable path: a symlink to the current pty, replaced atomically on reopen.
   std::string link_path;
+  /// When the pty is full (the host is not reading), wait until it reads, as a line with
+  /// hardware flow control would, instead of losing the bytes as a plain UART does
+  /// (SimCompassCounters::output_overruns). For tests that account for every sentence.
+  bool wait_for_reader = false;
   SimTemperature temperature;
   SimCompassFaults faults;
 };
@@ -99,6 +103,7 @@ struct SimCompassCounters {
   std::uint64_t errors_sent = 0;         ///< $CMERR replies
   std::uint64_t disconnects = 0;
   std::uint64_t output_overruns = 0;     ///< bytes dropped because nobody read the port
+  std::uint64_t bytes_written = 0;       ///< bytes written into the pty
 };
 
 /// The calibration the unit holds (as parsed from the last accepted $CMD,CAL).
@@ -141,7 +146,8 @@ class SimCompass {
   void set_garbage_rate(double rate);
   void set_bad_checksum_rate(double rate);
   void set_truncated_rate(double rate);
-  /// Silence now, for `duration` of wall time (zero = until clear_silence()).
+  /// Silence now, for `duration` of wall time (zero = until clear_silence()). Once it has
+  /// returned nothing more is sent until the silence ends.
   void silence_for(std::chrono::milliseconds duration);
   void clear_silence();
   /// Close the pty now and open a new one after the configured downtime.
