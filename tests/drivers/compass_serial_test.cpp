@@ -499,15 +499,17 @@ TEST_F(CompassSerial, WorksThroughATcpSerialDeviceServer) {
   EXPECT_FALSE(run_op(io_, unit->async_write_calibration(cal)));
 
   // Discard drains what the socket holds. The unit falls silent and the device server passes
-  // on every byte it sent (into the socket, as the driver is not reading meanwhile); nothing
-  // sent before the discard may come after it.
+  // on every byte it sent, until all of it is in the driver's socket (acknowledged: the driver
+  // is not reading meanwhile); nothing sent before the discard may come after it.
   ASSERT_TRUE(sim_->wait_for_samples(sim_->counters().samples_sent + 20, kPatient));
   sim_->silence_for(0ms);
   const auto deadline = std::chrono::steady_clock::now() + kPatient;
-  while (server.bytes_to_client() < sim_->counters().bytes_written && std::chrono::steady_clock::now() < deadline) {
+  while ((server.bytes_to_client() < sim_->counters().bytes_written || server.unacknowledged_bytes() > 0) &&
+         std::chrono::steady_clock::now() < deadline) {
     std::this_thread::sleep_for(5ms);
   }
   ASSERT_EQ(server.bytes_to_client(), sim_->counters().bytes_written);
+  ASSERT_EQ(server.unacknowledged_bytes(), 0);
   const auto sent_before = sim_->counters().samples_sent;
   run_op(io_, unit->async_discard_pending());
   sim_->clear_silence();

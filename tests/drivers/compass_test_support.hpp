@@ -10,6 +10,8 @@
 #include <termios.h>
 #include <unistd.h>
 
+#include <linux/sockios.h>
+#include <sys/ioctl.h>
 #include <sys/socket.h>
 
 #include <atomic>
@@ -109,8 +111,15 @@ class PtyTcpForwarder {
   std::string url() const { return "tcp://127.0.0.1:" + std::to_string(port_); }
   void drop_client() { drop_ = true; }
   int connections() const { return connections_; }
-  /// Bytes of the device passed on to the client so far (they are in the socket or read).
+  /// Bytes of the device passed on to the client so far (sent; see unacknowledged_bytes()).
   std::uint64_t bytes_to_client() const { return to_client_; }
+  /// Bytes sent to the client that its side has not acknowledged yet (still in flight in the
+  /// kernel, e.g. held back by Nagle's algorithm); 0 once everything sent is in its socket.
+  int unacknowledged_bytes() const {
+    int n = 0;
+    const int fd = net_fd_;
+    return fd >= 0 && ::ioctl(fd, SIOCOUTQ, &n) == 0 ? n : 0;
+  }
 
  private:
   void serve() {
@@ -134,6 +143,7 @@ class PtyTcpForwarder {
     ::cfmakeraw(&tio);
     ::tcsetattr(tty, TCSANOW, &tio);
     const int net = socket.native_handle();
+    net_fd_ = net;
     char buffer[4096];
     while (!stop_ && !drop_) {
       pollfd fds[2] = {{tty, POLLIN, 0}, {net, POLLIN, 0}};
@@ -151,6 +161,7 @@ class PtyTcpForwarder {
       }
     }
     drop_ = false;
+    net_fd_ = -1;
     ::close(tty);
     boost::system::error_code ignored;
     socket.shutdown(asio::ip::tcp::socket::shutdown_both, ignored);
@@ -166,6 +177,7 @@ class PtyTcpForwarder {
   std::atomic<bool> drop_{false};
   std::atomic<int> connections_{0};
   std::atomic<std::uint64_t> to_client_{0};
+  std::atomic<int> net_fd_{-1};
 };
 
 }  // namespace compass::test
