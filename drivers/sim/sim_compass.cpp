@@ -37,7 +37,7 @@ constexpr double kMaxRateHz = 1000.0;
 }  // namespace
 
 struct SimCompass::Impl {
-  Impl(SimCompassConfig cfg, std::function<AxisAngles()> angles)
+  Impl(SimCompassConfig cfg, TrueAnglesAgo angles)
       : config(std::move(cfg)),
         true_table_angles(std::move(angles)),
         faults(config.faults),
@@ -49,8 +49,11 @@ struct SimCompass::Impl {
 
   // ---- configuration (immutable after construction) ----
   const SimCompassConfig config;
-  const std::function<AxisAngles()> true_table_angles;
+  const TrueAnglesAgo true_table_angles;
 
+  /// Held while a sentence is sent: silence_for() waits on it, so that nothing is sent once it
+  /// has returned. Taken before `mutex`, never while holding it.
+  std::mutex emit_mutex;
   // ---- shared, guarded by mutex ----
   mutable std::mutex mutex;
   mutable std::condition_variable changed;
@@ -76,6 +79,7 @@ struct SimCompass::Impl {
   std::mt19937_64 fault_rng;
   protocol::LineFramer framer;
   std::uint64_t sequence = 0;
+  std::uint64_t absurd_turn = 0;
   std::uint64_t sentences_since_open = 0;
   std::uint64_t generation = 0;  ///< +1 for every pty opened
   Clock::time_point wall_start{};
@@ -221,6 +225,11 @@ struct SimCompass::Impl {
     return std::uniform_real_distribution<double>(0.0, 1.0)(fault_rng) < rate;
   }
 
+  bool disconnect_pending() {
+    std::lock_guard lock(mutex);
+    return disconnect_requested;
+  }
+
   void write_bytes(const std::string& bytes) {
     std::size_t done = 0;
     while (done < bytes.size() && master >= 0) {
@@ -229,18 +238,22 @@ struct SimCompass::Impl {
         done += static_cast<std::size_t>(n);
       } else if (n < 0 && errno == EINTR) {
         continue;
+      } else if (n < 0 && errno == EAGAIN && config.wait_for_reader && !stop_requested && !silent_now() &&
+                 !disconnect_pending()) {
+        pollfd p{master, POLLOUT, 0};  // flow control: wait until the host has read
+        ::poll(&p, 1, 100);
       } else {
         break;  // nobody is reading: a unit's UART does not wait either
       }
     }
-    if (done < bytes.size()) {
-      std::lock_guard lock(mutex);
-      counters.output_overruns += bytes.size() - done;
-    }
+    std::lock_guard lock(mutex);
+    counters.bytes_written += done;
+    counters.output_overruns += bytes.size() - done;
   }
 
   /// Sends one framed sentence, with the faults that apply to it.
-  void emit(std::string sentence, bool is_sample) {
+  void emit(std::string sentence, bool is_sample, bool absurd = false) {
+    std::unique_lock emitting(emit_mutex);
     if (master < 0 || silent_now()) return;
     SimCompassFaults f;
     {
@@ -286,7 +299,8 @@ struct SimCompass::Impl {
       counters.truncated += truncated;
       if (is_sample) {
         ++counters.samples_sent;
-        if (!bad_checksum && !truncated) ++counters.good_samples_sent;
+        counters.absurd_samples += absurd;
+        if (!bad_checksum && !truncated && !absurd) ++counters.good_samples_sent;
         if (faults.silence_from_sample && !silence_triggered && counters.samples_sent >= *faults.silence_from_sample) {
           silence_triggered = true;
           if (faults.silence_duration.count() > 0) {
@@ -302,6 +316,7 @@ struct SimCompass::Impl {
         go_away = true;
       }
     }
+    emitting.unlock();
     changed.notify_all();
     if (go_away) disconnect();
   }
@@ -309,7 +324,8 @@ struct SimCompass::Impl {
   void send_sample(double sim_time_s) {
     AxisAngles table;
     try {
-      table = true_table_angles ? true_table_angles() : AxisAngles{};
+      table = true_table_angles ? true_table_angles(std::chrono::duration<double>(config.latency_ms / 1000.0))
+                                : AxisAngles{};
     } catch (...) {
       return;  // no truth, no sample
     }
@@ -343,7 +359,25 @@ struct SimCompass::Impl {
       const Eigen::Vector3d ba(c.accel_offset_mps2[0], c.accel_offset_mps2[1], c.accel_offset_mps2[2]);
       s.unit_heading_deg = calib::tilt_compensated_heading_deg(q * (raw.mag_uT - b), u * (raw.accel_mps2 - ba));
     }
-    emit(protocol::format_sample(s), true);
+    bool absurd = false;
+    {
+      double rate = 0.0;
+      {
+        std::lock_guard lock(mutex);
+        rate = faults.absurd_rate;
+      }
+      if (chance(rate)) {  // the quantity in turn, each axis in turn
+        absurd = true;
+        const std::uint64_t turn = absurd_turn++;
+        const std::size_t axis = (turn / 3) % 3;
+        switch (turn % 3) {
+          case 0: s.mag_raw_uT[axis] = 1e30; break;
+          case 1: s.accel_raw_mps2[axis] = -1e30; break;
+          default: s.temperature_c = 1e300; break;
+        }
+      }
+    }
+    emit(protocol::format_sample(s), true, absurd);
   }
 
   void on_command(const std::string& line) {
@@ -477,10 +511,19 @@ struct SimCompass::Impl {
   }
 };
 
-SimCompass::SimCompass(SimCompassConfig config, std::function<AxisAngles()> true_table_angles)
-    : impl_(std::make_unique<Impl>(std::move(config), std::move(true_table_angles))) {
+SimCompass::SimCompass(SimCompassConfig config, TrueAnglesAgo true_table_angles_ago)
+    : impl_(std::make_unique<Impl>(std::move(config), std::move(true_table_angles_ago))) {
   if (!(impl_->config.time_scale > 0.0)) throw std::invalid_argument("SimCompass: time_scale must be > 0");
   if (!(impl_->config.rate_hz >= 0.0)) throw std::invalid_argument("SimCompass: rate_hz must be >= 0");
+  if (impl_->config.latency_ms < 0) throw std::invalid_argument("SimCompass: latency_ms must be >= 0");
+}
+
+SimCompass::SimCompass(SimCompassConfig config, std::function<AxisAngles()> true_table_angles)
+    : SimCompass(std::move(config), [angles = std::move(true_table_angles)](std::chrono::duration<double>) {
+        return angles ? angles() : AxisAngles{};
+      }) {
+  if (impl_->config.latency_ms > 0)
+    throw std::invalid_argument("SimCompass: latency_ms needs the true angles of the past (a TrueAnglesAgo)");
 }
 
 SimCompass::~SimCompass() = default;
@@ -526,12 +569,16 @@ void SimCompass::set_truncated_rate(double rate) {
 }
 
 void SimCompass::silence_for(std::chrono::milliseconds duration) {
-  std::lock_guard lock(impl_->mutex);
-  if (duration.count() > 0) {
-    impl_->silent_until = Clock::now() + duration;
-  } else {
-    impl_->silent_forever = true;
+  {
+    std::lock_guard lock(impl_->mutex);
+    if (duration.count() > 0) {
+      impl_->silent_until = Clock::now() + duration;
+    } else {
+      impl_->silent_forever = true;
+    }
   }
+  // a sentence being sent finishes (or is cut short, if it waits for the reader) first
+  std::lock_guard emitting(impl_->emit_mutex);
 }
 
 void SimCompass::clear_silence() {

@@ -6,6 +6,8 @@
 #include <cmath>
 #include <filesystem>
 #include <random>
+#include <thread>
+#include <vector>
 
 #include "compass/calib/sensor_model.hpp"
 #include "compass/drivers/compass_protocol.hpp"
@@ -22,6 +24,10 @@ using drivers::Errc;
 
 namespace {
 
+/// How long a test waits for something that must come (a sample, a reopened port): as long
+/// as a busy machine may need; it costs nothing when the machine is quick.
+constexpr auto kPatient = 10000ms;
+
 sim::SimCompassConfig noise_free_config(std::uint64_t seed) {
   sim::SimCompassConfig c;
   std::mt19937_64 rng(seed);
@@ -31,6 +37,7 @@ sim::SimCompassConfig noise_free_config(std::uint64_t seed) {
   c.seed = seed;
   c.rate_hz = 0.0;       // the test starts streaming when the driver is listening
   c.time_scale = 10.0;   // 10 sim Hz -> 100 samples per wall second
+  c.wait_for_reader = true;  // the tests count sentences: a host slowed down by a busy machine loses none
   return c;
 }
 
@@ -43,10 +50,13 @@ class CompassSerial : public ::testing::Test {
     sim_->start();
   }
 
-  std::unique_ptr<drivers::CompassUnit> make_unit(std::string port = {}) {
+  /// A driver on the simulated unit (or `port`); replies are waited for as long as a busy
+  /// machine may need unless a test wants a command to time out.
+  std::unique_ptr<drivers::CompassUnit> make_unit(std::string port = {},
+                                                  std::chrono::milliseconds reply_timeout = kPatient) {
     drivers::CompassLinkConfig link;
     link.port = port.empty() ? sim_->port_path() : port;
-    link.reply_timeout = 300ms;
+    link.reply_timeout = reply_timeout;
     return drivers::make_compass_unit(io_.get_executor(), link);
   }
 
@@ -131,7 +141,7 @@ TEST_F(CompassSerial, StreamsSamplesThatMatchTheSimulatedTruth) {
   EXPECT_DOUBLE_EQ(sim_->rate_hz(), 10.0);
   std::optional<std::uint64_t> previous;
   for (int i = 0; i < 30; ++i) {
-    const auto s = run_op(io_, unit->async_next_sample(1000ms));
+    const auto s = run_op(io_, unit->async_next_sample(kPatient));
     ASSERT_FALSE(s.error) << s.error.message();
     expect_matches_truth(s.value);
     EXPECT_FALSE(s.value.unit_heading_deg.has_value());  // no calibration stored yet
@@ -156,7 +166,7 @@ TEST_F(CompassSerial, NoCorruptedSentenceEverReachesTheCaller) {
   int received = 0;
   for (int i = 0; i < 150; ++i) {
     if (i % 50 == 0) truth_.set({i * 2.3, -20.0 + i * 0.3, 0.0});
-    const auto s = run_op(io_, unit->async_next_sample(1000ms));
+    const auto s = run_op(io_, unit->async_next_sample(kPatient));
     ASSERT_FALSE(s.error) << s.error.message();
     // The truth changes between samples; a sample taken just before the change may be queued.
     if (i % 50 != 0) expect_matches_truth(s.value);
@@ -180,20 +190,59 @@ TEST_F(CompassSerial, NoCorruptedSentenceEverReachesTheCaller) {
   EXPECT_EQ(drops.non_numeric, 0U);
 }
 
+TEST_F(CompassSerial, AbsurdValuesAreDroppedAndCountedNeverDelivered) {
+  auto config = noise_free_config(9);
+  config.faults.absurd_rate = 0.3;
+  start(config);
+  auto unit = make_unit();
+  ASSERT_FALSE(run_op(io_, unit->async_set_rate(10)));
+  int received = 0;
+  for (int i = 0; i < 100; ++i) {
+    const auto s = run_op(io_, unit->async_next_sample(kPatient));
+    ASSERT_FALSE(s.error) << s.error.message();
+    expect_matches_truth(s.value);
+    ++received;
+  }
+  // Stop the stream: the ack comes after every sample sent before it.
+  ASSERT_FALSE(run_op(io_, unit->async_set_rate(0)));
+  while (!run_op(io_, unit->async_next_sample(0ms)).error) ++received;
+  const auto sent = sim_->counters();
+  const auto drops = unit->drop_counters();
+  ASSERT_EQ(sent.output_overruns, 0U);
+  EXPECT_GT(sent.absurd_samples, 15U);
+  EXPECT_EQ(static_cast<std::uint64_t>(received), sent.good_samples_sent);
+  EXPECT_EQ(drops.implausible, sent.absurd_samples);
+  EXPECT_EQ(drops.total(), drops.implausible);
+}
+
+TEST_F(CompassSerial, PlausibilityLimitsAreTheLinksToConfigure) {
+  // A unit in a strong field: limits tighter than its readings drop every sample.
+  start(noise_free_config(10));
+  drivers::CompassLinkConfig link;
+  link.port = sim_->port_path();
+  link.reply_timeout = 300ms;
+  link.plausibility.max_abs_mag_uT = 1.0;
+  auto unit = drivers::make_compass_unit(io_.get_executor(), link);
+  ASSERT_FALSE(run_op(io_, unit->async_set_rate(10)));
+  ASSERT_TRUE(sim_->wait_for_samples(20, kPatient));
+  EXPECT_EQ(run_op(io_, unit->async_next_sample(200ms)).error, Errc::timeout);
+  EXPECT_GE(unit->drop_counters().implausible, 10U);
+}
+
 TEST_F(CompassSerial, CommandRepliesInterleaveWithSamplesWithoutLosingAny) {
   auto config = noise_free_config(4);
   config.time_scale = 20.0;  // 200 samples per wall second
   start(config);
   auto unit = make_unit();
   ASSERT_FALSE(run_op(io_, unit->async_set_rate(10)));
-  auto first = run_op(io_, unit->async_next_sample(1000ms));
+  auto first = run_op(io_, unit->async_next_sample(kPatient));
   ASSERT_FALSE(first.error);
   std::uint64_t last = first.value.sequence;
   for (int round = 0; round < 5; ++round) {
     ASSERT_FALSE(run_op(io_, unit->async_identify()).error);
     ASSERT_FALSE(run_op(io_, unit->async_set_rate(10)));
     for (int i = 0; i < 20; ++i) {
-      const auto s = run_op(io_, unit->async_next_sample(1000ms));
+      const auto s = run_op(io_, unit->async_next_sample(kPatient));
       ASSERT_FALSE(s.error);
       ASSERT_EQ(s.value.sequence, last + 1) << "a sample was lost around a command";
       last = s.value.sequence;
@@ -204,9 +253,9 @@ TEST_F(CompassSerial, CommandRepliesInterleaveWithSamplesWithoutLosingAny) {
 
 TEST_F(CompassSerial, SilenceTimesOutAndRecovers) {
   start(noise_free_config(5));
-  auto unit = make_unit();
+  auto unit = make_unit({}, 300ms);  // commands are to time out here
   ASSERT_FALSE(run_op(io_, unit->async_set_rate(10)));
-  ASSERT_FALSE(run_op(io_, unit->async_next_sample(1000ms)).error);
+  ASSERT_FALSE(run_op(io_, unit->async_next_sample(kPatient)).error);
   sim_->silence_for(0ms);  // until cleared
   run_op(io_, unit->async_discard_pending());
   const auto t0 = std::chrono::steady_clock::now();
@@ -215,32 +264,49 @@ TEST_F(CompassSerial, SilenceTimesOutAndRecovers) {
   // A command is sent 1 + command_retries times, then times out.
   const auto commands_before = sim_->counters().commands_received;
   EXPECT_EQ(run_op(io_, unit->async_identify()).error, Errc::timeout);
+  // the unit counts a command when it has read it, which a busy machine may delay
+  const auto deadline = std::chrono::steady_clock::now() + kPatient;
+  while (sim_->counters().commands_received - commands_before < 3 && std::chrono::steady_clock::now() < deadline) {
+    std::this_thread::sleep_for(5ms);
+  }
   EXPECT_EQ(sim_->counters().commands_received - commands_before, 3U);
   EXPECT_TRUE(drivers::is_retryable(drivers::make_error_code(Errc::timeout)));
   sim_->clear_silence();
-  EXPECT_FALSE(run_op(io_, unit->async_next_sample(1000ms)).error);
+  EXPECT_FALSE(run_op(io_, unit->async_next_sample(kPatient)).error);
   EXPECT_FALSE(run_op(io_, unit->async_identify()).error);
 }
 
 TEST_F(CompassSerial, SilenceFromSampleNForADuration) {
-  auto config = noise_free_config(6);
-  config.rate_hz = 10.0;
+  auto config = noise_free_config(6);  // not streaming until the driver sets the rate
   config.faults.silence_from_sample = 20;
-  config.faults.silence_duration = 1500ms;  // well beyond the 300 ms the driver waits below
+  config.faults.silence_duration = 1500ms;
   start(config);
   auto unit = make_unit();
-  // Whatever was sent before the port was opened is flushed; read until the silence.
-  std::error_code ec;
-  int got = 0;
-  while (!(ec = run_op(io_, unit->async_next_sample(300ms)).error)) ++got;
-  EXPECT_EQ(ec, Errc::timeout);
-  EXPECT_LE(got, 20);
-  EXPECT_EQ(sim_->counters().samples_sent, 20U);
-  const auto s = run_op(io_, unit->async_next_sample(5000ms));
-  ASSERT_FALSE(s.error) << "stream did not resume after the silence";
-  EXPECT_GE(s.value.sequence, 20U) << "a sample from before the silence arrived late";
-  // The simulator counts a sample just after writing it: wait for the count, do not race it.
-  EXPECT_TRUE(sim_->wait_for_samples(21, 2000ms));
+  const auto before_stream = std::chrono::steady_clock::now();
+  ASSERT_FALSE(run_op(io_, unit->async_set_rate(10)));
+  // The first 20 samples, each waited for as long as a busy machine may need.
+  std::vector<std::uint64_t> before_silence;
+  while (before_silence.size() < 20) {
+    const auto s = run_op(io_, unit->async_next_sample(kPatient));
+    ASSERT_FALSE(s.error) << s.error.message() << " after " << before_silence.size() << " samples";
+    ASSERT_LT(s.value.sequence, 20U) << "a 21st sample came before the silence";
+    before_silence.push_back(s.value.sequence);
+  }
+  for (std::size_t i = 0; i < before_silence.size(); ++i) EXPECT_EQ(before_silence[i], i);
+  // Then the unit is silent: the driver times out (unless this thread was stalled past the
+  // silence, when the next sample is the resumed stream, checked below like any other).
+  auto next = run_op(io_, unit->async_next_sample(300ms));
+  if (next.error) {
+    EXPECT_EQ(next.error, Errc::timeout);
+    next = run_op(io_, unit->async_next_sample(kPatient));
+  }
+  ASSERT_FALSE(next.error) << "stream did not resume after the silence";
+  EXPECT_GE(next.value.sequence, 20U) << "a sample from before the silence arrived late";
+  // The 20th sample leaves no earlier than 19 periods (10 ms of wall time each at 10 sim Hz x
+  // 10) after the rate was set, and the silence lasts 1500 ms of wall time from then: a lower
+  // bound that a stalled machine can only make later.
+  EXPECT_GE(next.value.host_time - before_stream, 1500ms + 190ms);
+  EXPECT_TRUE(sim_->wait_for_samples(21, kPatient));
 }
 
 TEST_F(CompassSerial, DisconnectGivesConnectionLostThenReopenSucceeds) {
@@ -252,7 +318,7 @@ TEST_F(CompassSerial, DisconnectGivesConnectionLostThenReopenSucceeds) {
   ASSERT_FALSE(run_op(io_, unit->async_set_rate(10)));
   std::error_code ec;
   int got = 0;
-  while (got < 100 && !(ec = run_op(io_, unit->async_next_sample(2000ms)).error)) ++got;
+  while (got < 100 && !(ec = run_op(io_, unit->async_next_sample(kPatient)).error)) ++got;
   EXPECT_EQ(ec, Errc::connection_lost) << ec.message();
   EXPECT_TRUE(drivers::is_retryable(ec));
   // 25 sentences: the rate ack, then 24 samples; like a cable pulled mid-stream, bytes still
@@ -262,11 +328,11 @@ TEST_F(CompassSerial, DisconnectGivesConnectionLostThenReopenSucceeds) {
   EXPECT_EQ(run_op(io_, unit->async_identify()).error, Errc::connection_lost);
 
   ASSERT_FALSE(run_op(io_, unit->async_reopen())) << "reopen through the symlink";
-  ASSERT_TRUE(sim_->wait_for_disconnects(1, 2000ms));
+  ASSERT_TRUE(sim_->wait_for_disconnects(1, kPatient));
   EXPECT_EQ(sim_->counters().disconnects, 1U);
   EXPECT_EQ(unit->link_description(), "termios " + sim_->pty_path());
   EXPECT_FALSE(run_op(io_, unit->async_identify()).error);
-  const auto s = run_op(io_, unit->async_next_sample(1000ms));
+  const auto s = run_op(io_, unit->async_next_sample(kPatient));
   ASSERT_FALSE(s.error);
   expect_matches_truth(s.value);
 }
@@ -275,20 +341,20 @@ TEST_F(CompassSerial, ReopenAfterDisconnectNowAndAfterSilence) {
   start(noise_free_config(8));
   auto unit = make_unit();
   ASSERT_FALSE(run_op(io_, unit->async_set_rate(10)));
-  ASSERT_FALSE(run_op(io_, unit->async_next_sample(1000ms)).error);
+  ASSERT_FALSE(run_op(io_, unit->async_next_sample(kPatient)).error);
   sim_->disconnect_now();
   std::error_code ec;
-  while (!(ec = run_op(io_, unit->async_next_sample(2000ms)).error)) {
+  while (!(ec = run_op(io_, unit->async_next_sample(kPatient)).error)) {
   }
   EXPECT_EQ(ec, Errc::connection_lost);
   ASSERT_FALSE(run_op(io_, unit->async_reopen()));
-  EXPECT_FALSE(run_op(io_, unit->async_next_sample(1000ms)).error);
+  EXPECT_FALSE(run_op(io_, unit->async_next_sample(kPatient)).error);
   // Reopening a silent unit works (the port is there) but it stays silent.
   sim_->silence_for(0ms);
   ASSERT_FALSE(run_op(io_, unit->async_reopen()));
   EXPECT_EQ(run_op(io_, unit->async_next_sample(200ms)).error, Errc::timeout);
   sim_->clear_silence();
-  EXPECT_FALSE(run_op(io_, unit->async_next_sample(1000ms)).error);
+  EXPECT_FALSE(run_op(io_, unit->async_next_sample(kPatient)).error);
 }
 
 TEST_F(CompassSerial, WrongIdentityIsReported) {
@@ -345,7 +411,7 @@ TEST_F(CompassSerial, CalibrationWriteIsCrcCheckedAndReadBack) {
 
   // The unit now reports a heading computed with the stored calibration.
   ASSERT_FALSE(run_op(io_, unit->async_set_rate(10)));
-  const auto s = run_op(io_, unit->async_next_sample(1000ms));
+  const auto s = run_op(io_, unit->async_next_sample(kPatient));
   ASSERT_FALSE(s.error);
   EXPECT_TRUE(s.value.unit_heading_deg.has_value());
 }
@@ -379,7 +445,7 @@ TEST_F(CompassSerial, CommandsSurviveCorruptedReplies) {
   start(config);
   drivers::CompassLinkConfig link;
   link.port = sim_->port_path();
-  link.reply_timeout = 100ms;
+  link.reply_timeout = 500ms;
   link.command_retries = 10;  // 0.3^11 ~ 2e-6: a command failing every attempt is negligible
   auto unit = drivers::make_compass_unit(io_.get_executor(), link);
   for (int i = 0; i < 10; ++i) {
@@ -401,12 +467,12 @@ TEST_F(CompassSerial, DiscardPendingDropsEverythingSentBefore) {
   ASSERT_FALSE(run_op(io_, unit->async_set_rate(10)));
   for (int round = 0; round < 3; ++round) {
     // Let samples pile up, partly in the driver's queue, partly in the pty.
-    ASSERT_FALSE(run_op(io_, unit->async_next_sample(1000ms)).error);
+    ASSERT_FALSE(run_op(io_, unit->async_next_sample(kPatient)).error);
     const auto pile = sim_->counters().samples_sent + 40;
-    ASSERT_TRUE(sim_->wait_for_samples(pile, 5000ms));
+    ASSERT_TRUE(sim_->wait_for_samples(pile, kPatient));
     const auto sent_before = sim_->counters().samples_sent;
     run_op(io_, unit->async_discard_pending());
-    const auto s = run_op(io_, unit->async_next_sample(1000ms));
+    const auto s = run_op(io_, unit->async_next_sample(kPatient));
     ASSERT_FALSE(s.error);
     EXPECT_GE(s.value.sequence, sent_before) << "a sample from before the discard came through";
   }
@@ -422,7 +488,7 @@ TEST_F(CompassSerial, WorksThroughATcpSerialDeviceServer) {
   EXPECT_EQ(unit->link_description(), "tcp 127.0.0.1:" + std::to_string(server.port()));
   ASSERT_FALSE(run_op(io_, unit->async_set_rate(10)));
   for (int i = 0; i < 20; ++i) {
-    const auto s = run_op(io_, unit->async_next_sample(1000ms));
+    const auto s = run_op(io_, unit->async_next_sample(kPatient));
     ASSERT_FALSE(s.error);
     expect_matches_truth(s.value);
   }
@@ -432,25 +498,35 @@ TEST_F(CompassSerial, WorksThroughATcpSerialDeviceServer) {
   cal.mag_offset_uT = {10.5, -3.25, 7};
   EXPECT_FALSE(run_op(io_, unit->async_write_calibration(cal)));
 
-  // Discard drains what the socket holds.
-  ASSERT_TRUE(sim_->wait_for_samples(sim_->counters().samples_sent + 20, 5000ms));
+  // Discard drains what the socket holds. The unit falls silent and the device server passes
+  // on every byte it sent, until all of it is in the driver's socket (acknowledged: the driver
+  // is not reading meanwhile); nothing sent before the discard may come after it.
+  ASSERT_TRUE(sim_->wait_for_samples(sim_->counters().samples_sent + 20, kPatient));
+  sim_->silence_for(0ms);
+  const auto deadline = std::chrono::steady_clock::now() + kPatient;
+  while ((server.bytes_to_client() < sim_->counters().bytes_written || server.unacknowledged_bytes() > 0) &&
+         std::chrono::steady_clock::now() < deadline) {
+    std::this_thread::sleep_for(5ms);
+  }
+  ASSERT_EQ(server.bytes_to_client(), sim_->counters().bytes_written);
+  ASSERT_EQ(server.unacknowledged_bytes(), 0);
   const auto sent_before = sim_->counters().samples_sent;
   run_op(io_, unit->async_discard_pending());
-  const auto after = run_op(io_, unit->async_next_sample(1000ms));
+  sim_->clear_silence();
+  const auto after = run_op(io_, unit->async_next_sample(kPatient));
   ASSERT_FALSE(after.error);
-  // Bytes still inside the forwarder when the discard ran may belong to the last few samples.
-  EXPECT_GE(after.value.sequence + 3, sent_before);
+  EXPECT_GE(after.value.sequence, sent_before) << "a sample from before the discard came through";
 
   // The device server drops the connection: connection_lost, then a reconnect works.
   server.drop_client();
   std::error_code ec;
-  while (!(ec = run_op(io_, unit->async_next_sample(2000ms)).error)) {
+  while (!(ec = run_op(io_, unit->async_next_sample(kPatient)).error)) {
   }
   EXPECT_EQ(ec, Errc::connection_lost);
   ASSERT_FALSE(run_op(io_, unit->async_reopen()));
   EXPECT_FALSE(run_op(io_, unit->async_identify()).error);
   EXPECT_EQ(server.connections(), 2);
-  EXPECT_FALSE(run_op(io_, unit->async_next_sample(1000ms)).error);
+  EXPECT_FALSE(run_op(io_, unit->async_next_sample(kPatient)).error);
 }
 
 TEST(SerialPorts, ListingNeverFailsAndNamesEveryPort) {

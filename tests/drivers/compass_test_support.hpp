@@ -10,6 +10,8 @@
 #include <termios.h>
 #include <unistd.h>
 
+#include <linux/sockios.h>
+#include <sys/ioctl.h>
 #include <sys/socket.h>
 
 #include <atomic>
@@ -109,6 +111,15 @@ class PtyTcpForwarder {
   std::string url() const { return "tcp://127.0.0.1:" + std::to_string(port_); }
   void drop_client() { drop_ = true; }
   int connections() const { return connections_; }
+  /// Bytes of the device passed on to the client so far (sent; see unacknowledged_bytes()).
+  std::uint64_t bytes_to_client() const { return to_client_; }
+  /// Bytes sent to the client that its side has not acknowledged yet (still in flight in the
+  /// kernel, e.g. held back by Nagle's algorithm); 0 once everything sent is in its socket.
+  int unacknowledged_bytes() const {
+    int n = 0;
+    const int fd = net_fd_;
+    return fd >= 0 && ::ioctl(fd, SIOCOUTQ, &n) == 0 ? n : 0;
+  }
 
  private:
   void serve() {
@@ -132,6 +143,7 @@ class PtyTcpForwarder {
     ::cfmakeraw(&tio);
     ::tcsetattr(tty, TCSANOW, &tio);
     const int net = socket.native_handle();
+    net_fd_ = net;
     char buffer[4096];
     while (!stop_ && !drop_) {
       pollfd fds[2] = {{tty, POLLIN, 0}, {net, POLLIN, 0}};
@@ -140,6 +152,7 @@ class PtyTcpForwarder {
         const ssize_t n = ::read(tty, buffer, sizeof buffer);
         if (n <= 0 && errno != EAGAIN) break;
         if (n > 0 && ::send(net, buffer, static_cast<std::size_t>(n), MSG_NOSIGNAL) != n) break;
+        if (n > 0) to_client_ += static_cast<std::uint64_t>(n);
       }
       if (fds[1].revents & (POLLIN | POLLHUP | POLLERR)) {
         const ssize_t n = ::recv(net, buffer, sizeof buffer, 0);
@@ -148,6 +161,7 @@ class PtyTcpForwarder {
       }
     }
     drop_ = false;
+    net_fd_ = -1;
     ::close(tty);
     boost::system::error_code ignored;
     socket.shutdown(asio::ip::tcp::socket::shutdown_both, ignored);
@@ -162,6 +176,8 @@ class PtyTcpForwarder {
   std::atomic<bool> stop_{false};
   std::atomic<bool> drop_{false};
   std::atomic<int> connections_{0};
+  std::atomic<std::uint64_t> to_client_{0};
+  std::atomic<int> net_fd_{-1};
 };
 
 }  // namespace compass::test
