@@ -1,4 +1,9 @@
 # rig: the station controller and the command-line app; the only component that knows all others.
+#
+# compass_station: the station engine (src/station/, headers in include/compass/rig/station/),
+# run_station() and the demo station, and what they record and report with: the station
+# configuration, the db <-> calib records, calibration files, the HTML report, the claims.
+# compass_rig: the command-line app on top of it (CLI11 stays here).
 
 # Software version (configure time) and git revision (every build), recorded with every run.
 configure_file(src/version.hpp.in ${CMAKE_CURRENT_BINARY_DIR}/generated/compass/rig/version.hpp @ONLY)
@@ -10,19 +15,48 @@ add_custom_target(compass_git_revision
   COMMENT "git revision"
   VERBATIM)
 
-add_library(compass_rig
-  # --- station controller (config, run, progress) ---
-  src/config/toml_reader.cpp
-  src/config/station_config.cpp
-  src/run_output.cpp
+add_library(compass_station
+  # --- station engine (one piece per file, see include/compass/rig/station/) ---
+  src/station/backoff.cpp
+  src/station/run_errors.cpp
+  src/station/recorder.cpp
+  src/station/run_log.cpp
+  src/station/table_link.cpp
+  src/station/unit_link.cpp
+  src/station/heartbeat.cpp
+  src/station/run_ledger.cpp
+  src/station/position_runner.cpp
+  src/station/certification.cpp
+  src/station/run_summary.cpp
+  src/station/engine.cpp
+  # --- end station engine ---
+  # --- one run in one process, the demo station, output ---
   src/station.cpp
   src/station_lock.cpp
   src/demo.cpp
-  # --- end station controller ---
+  src/run_output.cpp
+  # --- configuration ---
+  src/config/toml_reader.cpp
+  src/config/station_config.cpp
+  # --- records, files and reports shared with the commands ---
   src/calibration_io.cpp
   src/records.cpp
   src/report.cpp
   ${COMPASS_GIT_REVISION_CPP}
+)
+add_library(compass::station ALIAS compass_station)
+add_dependencies(compass_station compass_git_revision)
+target_include_directories(compass_station
+  PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include ${CMAKE_CURRENT_BINARY_DIR}/generated
+  PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
+target_link_libraries(compass_station
+  PUBLIC compass::calib compass::drivers compass::db nlohmann_json::nlohmann_json
+  PRIVATE tomlplusplus::tomlplusplus fmt::fmt compass_warnings)
+# g++ 12 takes Boost.Asio's awaitable frame allocator (its own operator new/delete pair) for a
+# mismatched pair in coroutines with large frames, as under ASan (see the top-level file).
+target_compile_options(compass_station PRIVATE -Wno-mismatched-new-delete)
+
+add_library(compass_rig
   src/cli/commands.cpp
   src/cli/calibrate_command.cpp
   src/cli/sim_command.cpp
@@ -36,12 +70,11 @@ add_library(compass_rig
   src/cli/report_command.cpp
 )
 add_library(compass::rig ALIAS compass_rig)
-add_dependencies(compass_rig compass_git_revision)
 target_include_directories(compass_rig
-  PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include ${CMAKE_CURRENT_BINARY_DIR}/generated
+  PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include
   PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
 target_link_libraries(compass_rig
-  PUBLIC compass::calib compass::drivers compass::db CLI11::CLI11
+  PUBLIC compass::station CLI11::CLI11
   PRIVATE tomlplusplus::tomlplusplus nlohmann_json::nlohmann_json fmt::fmt compass_warnings)
 
 add_executable(compass-rig app/main.cpp)

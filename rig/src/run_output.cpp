@@ -56,7 +56,7 @@ void RunOutput::print_line(std::string_view line) {
   out_ << std::flush;
 }
 
-void RunOutput::event(db::EventLevel level, std::string_view kind, std::string_view detail) {
+void RunOutput::event(db::EventLevel level, std::string_view kind, std::string_view detail, EventRole) {
   switch (mode_) {
     case OutputMode::json: {
       nlohmann::json j{{"type", "event"}, {"time", utc_timestamp()}, {"level", db::to_string(level)},
@@ -74,8 +74,7 @@ void RunOutput::event(db::EventLevel level, std::string_view kind, std::string_v
   print_line(fmt::format("{} {:<7} {}: {}", utc_timestamp(), db::to_string(level), kind, detail));
 }
 
-void RunOutput::position(std::string_view phase, int index, int count, double truth_heading_deg, double truth_pitch_deg,
-                         double truth_roll_deg, std::size_t samples, std::optional<double> heading_error_deg) {
+void RunOutput::position(const PositionReport& p) {
   const auto now = std::chrono::steady_clock::now();
   const double dt = std::chrono::duration<double>(now - last_position_time_).count();
   last_position_time_ = now;
@@ -83,18 +82,20 @@ void RunOutput::position(std::string_view phase, int index, int count, double tr
   seconds_per_position_ = positions_done_ == 1 ? dt : 0.8 * seconds_per_position_ + 0.2 * dt;
 
   if (mode_ == OutputMode::json) {
-    nlohmann::json j{{"type", "position"},   {"time", utc_timestamp()},     {"phase", std::string(phase)},
-                     {"index", index},       {"count", count},             {"truth_heading_deg", truth_heading_deg},
-                     {"truth_pitch_deg", truth_pitch_deg}, {"truth_roll_deg", truth_roll_deg}, {"samples", samples}};
-    if (heading_error_deg) j["heading_error_deg"] = *heading_error_deg;
+    nlohmann::json j{{"type", "position"},      {"time", utc_timestamp()},
+                     {"phase", p.phase},        {"index", p.index},
+                     {"count", p.count},        {"truth_heading_deg", p.truth_heading_deg},
+                     {"truth_pitch_deg", p.truth_pitch_deg}, {"truth_roll_deg", p.truth_roll_deg},
+                     {"samples", p.samples}};
+    if (p.heading_error_deg) j["heading_error_deg"] = *p.heading_error_deg;
     out_ << j.dump() << '\n' << std::flush;
     return;
   }
   if (mode_ != OutputMode::plain) return;
   std::string line = fmt::format("{} info    position: {} {}/{} heading {:.3f} pitch {:.3f} roll {:.3f}, {} samples",
-                                 utc_timestamp(), phase, index + 1, count, truth_heading_deg, truth_pitch_deg,
-                                 truth_roll_deg, samples);
-  if (heading_error_deg) line += fmt::format(", heading error {:+.3f} deg", *heading_error_deg);
+                                 utc_timestamp(), p.phase, p.index + 1, p.count, p.truth_heading_deg, p.truth_pitch_deg,
+                                 p.truth_roll_deg, p.samples);
+  if (p.heading_error_deg) line += fmt::format(", heading error {:+.3f} deg", *p.heading_error_deg);
   print_line(line);
 }
 
@@ -116,12 +117,12 @@ void RunOutput::progress(const ProgressState& state) {
   line_drawn_ = true;
 }
 
-void RunOutput::summary(std::string_view text, std::string_view json_line) {
+void RunOutput::summary(const RunSummary& s) {
   clear_line();
   if (mode_ == OutputMode::json) {
-    out_ << json_line << '\n' << std::flush;
+    out_ << summary_json(s).dump(-1, ' ', false, nlohmann::json::error_handler_t::replace) << '\n' << std::flush;
   } else {
-    out_ << text << std::flush;
+    out_ << summary_text(s) << std::flush;
   }
 }
 

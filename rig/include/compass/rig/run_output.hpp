@@ -6,6 +6,8 @@
 // {"type": "event" | "position" | "phase" | "summary", ...}). Everything goes to one stream
 // (stdout by default); the one-line error reason of a failed command goes to stderr (run_cli).
 //
+// RunOutput is the RunObserver of `run` and `demo`.
+//
 // Thread safety: none; used from the run's io_context thread only.
 #pragma once
 
@@ -17,39 +19,30 @@
 #include <string_view>
 
 #include "compass/db/run_store.hpp"
+#include "compass/rig/station/run_observer.hpp"
 
 namespace compass::rig {
 
 enum class OutputMode { automatic, progress, plain, quiet, json };
 
-/// Where a run stands, for the progress line.
-struct ProgressState {
-  std::string phase;  ///< "connect", "calibration", "verification", "certify", ...
-  int position = 0;   ///< positions done in this phase
-  int positions = 0;  ///< positions in this phase
-  int remaining_total = 0;  ///< positions left over both phases (for the ETA)
-  std::optional<double> last_heading_error_deg;  ///< verification: of the last position
-  std::string activity;  ///< "moving", "settling", "sampling", "fault: e-stop", ...
-};
-
-class RunOutput {
+class RunOutput final : public RunObserver {
  public:
   /// `automatic` picks progress on a terminal, plain otherwise.
   explicit RunOutput(OutputMode mode, std::ostream& out);
-  ~RunOutput();
+  ~RunOutput() override;
 
   OutputMode mode() const noexcept { return mode_; }
   std::ostream& stream() noexcept { return out_; }
 
   /// A log line (and in json mode an "event" object).
-  void event(db::EventLevel level, std::string_view kind, std::string_view detail);
+  void event(db::EventLevel level, std::string_view kind, std::string_view detail,
+             EventRole role = EventRole::log) override;
   /// A committed position.
-  void position(std::string_view phase, int index, int count, double truth_heading_deg, double truth_pitch_deg,
-                double truth_roll_deg, std::size_t samples, std::optional<double> heading_error_deg);
+  void position(const PositionReport& position) override;
   /// Redraws the progress line (progress mode only; rate-limited).
-  void progress(const ProgressState& state);
-  /// A block of text (the summary) or, in json mode, the given JSON object line.
-  void summary(std::string_view text, std::string_view json_line);
+  void progress(const ProgressState& state) override;
+  /// The summary block or, in json mode, its JSON object line.
+  void summary(const RunSummary& summary) override;
   /// Clears the progress line, if one is drawn.
   void clear_line();
 

@@ -1,4 +1,5 @@
-// The station controller: one unit, one run, from connecting the devices to the certificate.
+// The station controller of `run` and `demo`: one unit, one run, from connecting the devices to
+// the certificate, on the station engine (station/engine.hpp; docs/station.md).
 //
 // Flow (docs/station.md): connect the turntable, the encoder and the unit; check the unit's
 // identity against the serial the operator gave; clear a latched fault and home the table;
@@ -17,6 +18,10 @@
 // the database and a log line. SIGINT/SIGTERM stop the table, drop the position in progress
 // and leave the run `interrupted`; `--resume` continues it from its last committed position.
 //
+// run_station() holds what belongs to one process: the station claims, the io_context, the
+// signals (a second signal exits at once), the store and its RecordWriter, and the RunOutput;
+// the engine does the rest.
+//
 // Thread safety: run_station() is blocking and runs its own io_context on the calling thread.
 #pragma once
 
@@ -27,16 +32,10 @@
 
 #include "compass/db/run_store.hpp"
 #include "compass/rig/run_output.hpp"
+#include "compass/rig/station/engine.hpp"
 #include "compass/rig/station_config.hpp"
 
 namespace compass::rig {
-
-/// Exit codes of `run` and `demo` (docs/station.md).
-inline constexpr int kExitPass = 0;          ///< certified, verdict PASS
-inline constexpr int kExitError = 1;         ///< bad input, device or database error
-inline constexpr int kExitFail = 3;          ///< certified, verdict FAIL (or the fit failed)
-inline constexpr int kExitAborted = 4;       ///< a fault/lost device not cleared in time; resumable
-inline constexpr int kExitInterrupted = 130; ///< SIGINT (SIGTERM: 143); resumable
 
 struct RunOptions {
   std::string unit_serial;  ///< the unit the operator says is on the table (--unit)
@@ -45,16 +44,7 @@ struct RunOptions {
   std::ostream* out = nullptr;  ///< nullptr: std::cout
   bool handle_signals = true;   ///< SIGINT/SIGTERM interrupt the run
   std::string config_text;      ///< recorded with the run; empty: to_toml(config)
-};
-
-struct RunResult {
-  int exit_code = kExitError;
-  db::RunId run_id = 0;
-  std::optional<db::Verdict> verdict;
-  double peak_error_deg = 0.0;
-  double rms_error_deg = 0.0;
-  std::string message;  ///< one line: why the run did not end with a verdict (empty otherwise)
-  std::filesystem::path db_path;
+  bool can_resume = true;       ///< the command has --resume (false: `demo`)
 };
 
 /// Runs one unit through the whole sequence against the devices the configuration names.

@@ -1,0 +1,56 @@
+// The certification decision, pure: a calibration, the verification positions it is judged on,
+// the north offset and the limit in; the verdict, its reason and the statistics out. Used by
+// the station at the end of a run and meant for `replay`, so that both apply the same rule.
+//
+// The rule: calib::certify on the raw verification samples (per-position mean heading errors
+// against encoder truth + north offset; peak within the limit), AND the heading the unit
+// computes itself with the coefficients written into it (Sample::unit_heading_deg) within the
+// limit at every position where it reported one; a unit that reported no heading at all fails
+// (it does not apply what was written). Positions steeper than calib::kMaxHeadingPitchDeg have no
+// defined heading and are left out of both.
+#pragma once
+
+#include <cstddef>
+#include <string>
+#include <vector>
+
+#include <nlohmann/json.hpp>
+
+#include "compass/calib/calibration.hpp"
+#include "compass/calib/certify.hpp"
+#include "compass/db/run_store.hpp"
+
+namespace compass::rig {
+
+/// Errors of the unit's own heading, per position mean as in calib::heading_error_stats.
+struct UnitHeadingStats {
+  std::size_t positions = 0;
+  std::size_t samples = 0;
+  std::size_t missing = 0;  ///< samples without a unit heading
+  double peak_abs_deg = 0.0;
+  double rms_deg = 0.0;
+};
+
+UnitHeadingStats unit_heading_stats(const std::vector<db::Position>& positions, double north_offset_deg);
+
+struct CertificationResult {
+  bool pass = false;
+  std::string reason;          ///< one line
+  calib::Certificate certificate;  ///< the calibration's own verdict and its statistics
+  UnitHeadingStats unit;
+  double north_offset_deg = 0.0;
+
+  db::Verdict verdict() const { return pass ? db::Verdict::pass : db::Verdict::fail; }
+  /// The certificate's detail document (db::Certificate::detail_json).
+  nlohmann::json detail() const;
+};
+
+/// `verification` holds the verification positions (positions of other phases are ignored).
+CertificationResult certify_positions(const calib::Calibration& calibration, const std::vector<db::Position>& verification,
+                                      double north_offset_deg, double limit_deg);
+
+/// The certificate row for `result` (verdict, limit, errors, detail, the samples' SHA-256).
+db::Certificate to_db(const CertificationResult& result, db::RunId run, db::CalibrationId calibration,
+                      const std::string& samples_sha256, db::Source source);
+
+}  // namespace compass::rig

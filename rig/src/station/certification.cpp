@@ -1,0 +1,91 @@
+// The certification decision (certification.hpp).
+#include "compass/rig/station/certification.hpp"
+
+#include <algorithm>
+#include <cmath>
+
+#include <fmt/format.h>
+
+#include "compass/calib/heading.hpp"
+#include "records.hpp"
+
+namespace compass::rig {
+
+UnitHeadingStats unit_heading_stats(const std::vector<db::Position>& positions, double north_offset_deg) {
+  UnitHeadingStats st;
+  double sum_sq = 0.0;
+  for (const db::Position& p : positions) {
+    if (std::abs(p.truth_pitch_deg) > calib::kMaxHeadingPitchDeg) continue;
+    const auto with_heading = static_cast<std::size_t>(
+        std::count_if(p.samples.begin(), p.samples.end(), [](const db::Sample& s) { return s.unit_heading_deg.has_value(); }));
+    st.missing += p.samples.size() - with_heading;
+    const std::optional<double> mean = unit_heading_error_deg(p, north_offset_deg);
+    if (!mean) continue;
+    st.peak_abs_deg = std::max(st.peak_abs_deg, std::abs(*mean));
+    sum_sq += *mean * *mean;
+    st.samples += with_heading;
+    ++st.positions;
+  }
+  if (st.positions > 0) st.rms_deg = std::sqrt(sum_sq / static_cast<double>(st.positions));
+  return st;
+}
+
+CertificationResult certify_positions(const calib::Calibration& calibration, const std::vector<db::Position>& verification,
+                                      double north_offset_deg, double limit_deg) {
+  std::vector<db::Position> positions;
+  for (const db::Position& p : verification) {
+    if (p.phase == db::Phase::verification) positions.push_back(p);
+  }
+  CertificationResult r;
+  r.north_offset_deg = north_offset_deg;
+  const auto samples = to_calib_samples(positions, north_offset_deg);
+  // Truth headings already carry the north offset.
+  r.certificate = calib::certify(calibration, samples, 0.0, limit_deg);
+  r.unit = unit_heading_stats(positions, north_offset_deg);
+  r.pass = r.certificate.pass;
+  r.reason = r.certificate.reason;
+  if (r.pass && r.unit.positions > 0 && r.unit.peak_abs_deg > limit_deg) {
+    r.pass = false;
+    r.reason = fmt::format("the unit's own heading is off by {:.3f} deg (limit {:.3f})", r.unit.peak_abs_deg, limit_deg);
+  }
+  if (r.pass && r.unit.positions == 0) {
+    r.pass = false;
+    r.reason = "the unit reported no heading after the calibration was written";
+  }
+  return r;
+}
+
+nlohmann::json CertificationResult::detail() const {
+  const calib::HeadingErrorStats& e = certificate.errors;
+  return {{"reason", reason},
+          {"positions", e.per_position.size()},
+          {"samples", e.count},
+          {"excluded_samples", e.excluded},
+          {"sample_peak_abs_deg", e.sample_peak_abs_deg},
+          {"sample_rms_deg", e.sample_rms_deg},
+          {"north_offset_deg", north_offset_deg},
+          {"unit_heading",
+           {{"positions", unit.positions},
+            {"samples", unit.samples},
+            {"missing", unit.missing},
+            {"peak_abs_deg", unit.peak_abs_deg},
+            {"rms_deg", unit.rms_deg}}}};
+}
+
+db::Certificate to_db(const CertificationResult& result, db::RunId run, db::CalibrationId calibration,
+                      const std::string& samples_sha256, db::Source source) {
+  db::Certificate d;
+  d.run_id = run;
+  d.calibration_id = calibration;
+  d.verdict = result.verdict();
+  d.limit_deg = result.certificate.limit_deg;
+  d.peak_error_deg = result.certificate.errors.peak_abs_deg;
+  d.rms_error_deg = result.certificate.errors.rms_deg;
+  d.mean_error_deg = result.certificate.errors.mean_deg;
+  d.samples_sha256 = samples_sha256;
+  d.detail_json = result.detail().dump();
+  d.source = source;
+  return d;
+}
+
+}  // namespace compass::rig

@@ -1,0 +1,276 @@
+// The sequence of one unit's run and how it ends (engine.hpp).
+#include "compass/rig/station/engine.hpp"
+
+#include <filesystem>
+
+#include <boost/asio/dispatch.hpp>
+#include <fmt/format.h>
+
+#include "calibration_io.hpp"
+#include "compass/calib/calibration.hpp"
+#include "compass/rig/station/certification.hpp"
+#include "compass/rig/station/heartbeat.hpp"
+#include "compass/rig/station/position_runner.hpp"
+#include "compass/rig/station/run_log.hpp"
+#include "compass/rig/station/run_summary.hpp"
+#include "compass/rig/station/table_link.hpp"
+#include "compass/rig/station/unit_link.hpp"
+#include "records.hpp"
+#include "report.hpp"
+
+namespace compass::rig {
+
+namespace asio = boost::asio;
+
+/// Everything one run holds, from connecting to closing the devices.
+struct StationEngine::UnitRun {
+  UnitRun(StationEngine& e, const UnitRequest& r)
+      : request(r),
+        stop(e.stop_.token()),
+        log(e.observer_, e.recorder_),
+        table(e.executor_, e.config_, stop, log),
+        heartbeat(e.executor_, e.config_, stop, log),
+        unit(e.executor_, e.config_, r.unit_serial, stop, log),
+        ledger(e.config_, e.recorder_, log),
+        runner(e.config_, table, unit, e.recorder_, ledger, log, stop) {}
+
+  const UnitRequest& request;
+  StopToken stop;
+  RunLog log;
+  TableLink table;
+  Heartbeat heartbeat;
+  UnitLink unit;
+  RunLedger ledger;
+  PositionRunner runner;
+  std::optional<db::Calibration> calibration;
+  RunResult result;
+  SteadyClock::time_point started = SteadyClock::now();
+};
+
+StationEngine::StationEngine(asio::any_io_executor executor, const StationConfig& config, db::RunStore& store,
+                             db::RecordWriter& writer, RunObserver& observer)
+    : executor_(executor), config_(config), store_(store), observer_(observer), recorder_(executor, store, writer) {}
+
+StationEngine::~StationEngine() = default;
+
+void StationEngine::request_stop(StopRequest request) {
+  asio::dispatch(executor_, [this, request] { stop_.request_stop(request); });
+}
+
+std::string StationEngine::db_display_path() const {
+  std::error_code ec;
+  const auto absolute = std::filesystem::absolute(store_.path(), ec);
+  return ec ? store_.path().string() : absolute.string();
+}
+
+asio::awaitable<RunResult> StationEngine::run_unit(const UnitRequest& request) {
+  recorder_.start_run();
+  UnitRun run(*this, request);
+  run.result.db_path = store_.path();
+  run.log.set_remaining(static_cast<int>(config_.schedule.positions.size() + config_.verify.positions.size()));
+  std::exception_ptr failure;
+  try {
+    run.log.progress("connecting");
+    co_await run.table.connect_table();
+    co_await run.heartbeat.connect();
+    co_await run.table.connect_encoder();
+    co_await run.unit.connect();
+    run.heartbeat.start();
+    co_await run.ledger.begin(run.unit.identity(), request);
+    run.result.run_id = run.ledger.run_id();
+    co_await run.table.prepare();
+    co_await run.unit.start_streaming();
+    co_await run.runner.run_phase(db::Phase::calibration, config_.schedule.positions,
+                                  config_.schedule.samples_per_position);
+    co_await calibrate_and_write(run);
+    co_await run.runner.run_phase(db::Phase::verification, config_.verify.positions, config_.verify.samples_per_position);
+    co_await certify_and_finish(run);
+  } catch (...) {
+    failure = std::current_exception();
+  }
+  co_await end_run(run, failure);
+  stop_ = StopSource{};  // the next run starts without this one's stop
+  co_return run.result;
+}
+
+asio::awaitable<void> StationEngine::calibrate_and_write(UnitRun& run) {
+  co_await recorder_.check();
+  run.log.set_phase("calibrate", run.log.phase_done(), 0);
+  run.log.progress("fitting");
+  struct Fitted {
+    std::optional<db::Calibration> calibration;
+    std::string event;    ///< a new calibration was fitted and stored
+    std::string failure;  ///< why it could not be fitted
+  };
+  const db::RunId run_id = run.ledger.run_id();
+  const double north_offset_deg = run.ledger.north_offset_deg();
+  const std::string& serial = run.request.unit_serial;
+  const StationConfig& config = config_;
+  Fitted fitted = co_await recorder_.query([&](db::RunStore& store) {
+    Fitted f;
+    for (const db::Calibration& c : store.calibrations(run_id)) {
+      if (c.source == db::Source::run) f.calibration = c;
+    }
+    if (f.calibration) return f;
+    const auto positions = store.positions(run_id, db::Phase::calibration);
+    const auto samples = to_calib_samples(positions, north_offset_deg);
+    const calib::Method method = calib::parse_method(config.method).value_or(calib::Method::automatic);
+    calib::CalibrationOptions options;
+    options.field_magnitude_uT = config.field_magnitude_uT;
+    const calib::CalibrationOutcome outcome = calib::calibrate(samples, method, options);
+    if (outcome.status != calib::FitStatus::ok) {
+      f.failure = fmt::format("calibration ({}) failed: {}: {}", config.method, calib::to_string(outcome.status),
+                              outcome.message);
+      return f;
+    }
+    const calib::Calibration& cal = outcome.calibration;
+    db::Calibration d = to_db(cal, outcome.status, run_id, serial, db::Source::run);
+    d.id = store.store_calibration(d);
+    f.calibration = d;
+    f.event = fmt::format("method {}: {} samples used, {} rejected, field {:.2f} uT, dip {:.2f} deg", d.method,
+                          cal.quality.samples_used, cal.quality.samples_rejected, cal.quality.field_magnitude_mean_uT,
+                          cal.quality.dip_mean_deg);
+    return f;
+  });
+  if (!fitted.failure.empty()) throw FitFailed(fitted.failure);
+  if (!fitted.event.empty()) run.log.event(db::EventLevel::info, "calibration", fitted.event);
+  run.calibration = fitted.calibration;
+  run.runner.set_calibration(from_db(*run.calibration));
+
+  run.log.progress("writing the calibration into the unit");
+  const db::Calibration& c = *run.calibration;
+  const drivers::UnitCalibration wanted{c.mag_matrix, c.mag_offset_uT, c.accel_matrix, c.accel_offset_mps2};
+  co_await run.unit.write_calibration(wanted);
+  run.log.event(db::EventLevel::info, "calibration_write", "coefficients written into the unit and verified by read-back");
+}
+
+asio::awaitable<void> StationEngine::certify_and_finish(UnitRun& run) {
+  co_await recorder_.check();
+  run.log.set_phase("certify", run.log.phase_done(), run.log.phase_count());
+  struct Certified {
+    std::size_t positions = 0;
+    CertificationResult result;
+    db::Certificate stored;
+  };
+  const db::RunId run_id = run.ledger.run_id();
+  const double north_offset_deg = run.ledger.north_offset_deg();
+  const double limit_deg = run.ledger.limit_deg();
+  const db::Calibration& calibration = *run.calibration;
+  const Certified c = co_await recorder_.query([&](db::RunStore& store) {
+    Certified out;
+    const auto positions = store.positions(run_id, db::Phase::verification);
+    out.positions = positions.size();
+    out.result = certify_positions(from_db(calibration), positions, north_offset_deg, limit_deg);
+    std::optional<db::Certificate> existing;
+    for (const db::Certificate& k : store.certificates(run_id)) {
+      if (k.source == db::Source::run) existing = k;
+    }
+    if (existing) {
+      out.stored = *existing;
+    } else {
+      out.stored = to_db(out.result, run_id, calibration.id, store.samples_sha256(run_id), db::Source::run);
+      out.stored.id = store.store_certificate(out.stored);
+    }
+    return out;
+  });
+  const db::Certificate& d = c.stored;
+  const bool passed = d.verdict == db::Verdict::pass;
+  run.log.event(passed ? db::EventLevel::info : db::EventLevel::warning, "certificate",
+                fmt::format("{}: peak {:.3f} deg, rms {:.3f} deg, limit {:.3f} deg", passed ? "PASS" : "FAIL",
+                            d.peak_error_deg, d.rms_error_deg, d.limit_deg));
+  co_await run.ledger.finish(db::RunState::completed, passed ? "pass" : "fail");
+
+  run.result.verdict = d.verdict;
+  run.result.peak_error_deg = d.peak_error_deg;
+  run.result.rms_error_deg = d.rms_error_deg;
+  run.result.exit_code = passed ? kExitPass : kExitFail;
+
+  RunSummary s;
+  s.unit = run.request.unit_serial;
+  s.model = run.unit.identity().model;
+  s.firmware = run.unit.identity().firmware;
+  s.station = config_.station_id;
+  s.run_id = run_id;
+  s.verdict = d.verdict;
+  s.reason = c.result.reason;
+  s.peak_error_deg = d.peak_error_deg;
+  s.rms_error_deg = d.rms_error_deg;
+  s.mean_error_deg = d.mean_error_deg;
+  s.limit_deg = d.limit_deg;
+  s.unit_heading_peak_error_deg = c.result.unit.peak_abs_deg;
+  s.verification_positions = c.positions;
+  s.verification_samples = c.result.certificate.errors.count;
+  s.calibration_positions = config_.schedule.positions.size();
+  s.samples_sha256 = d.samples_sha256;
+  s.calibration = calibration;
+  s.warnings = run.log.warnings();
+  s.errors = run.log.errors();
+  s.db = db_display_path();
+  s.elapsed_s = std::chrono::duration<double>(SteadyClock::now() - run.started).count();
+  observer_.summary(s);
+
+  if (!config_.report_dir.empty()) {
+    const std::filesystem::path dir = config_.report_dir;
+    const std::string stem = fmt::format("{}-run{}", s.unit, run_id);
+    const std::string json = summary_json(s).dump(2) + "\n";
+    const std::string& db_name = s.db;
+    // After the query's flush: the certificate's event belongs in the report.
+    (void)co_await recorder_.query([&](db::RunStore& store) {
+      std::filesystem::create_directories(dir);
+      write_file_atomically(dir / (stem + ".json"), json);
+      write_file_atomically(dir / (stem + ".html"), unit_report_html(store, s.unit, run_id, db_name));
+    });
+  }
+}
+
+asio::awaitable<void> StationEngine::end_run(UnitRun& run, std::exception_ptr failure) {
+  RunResult& result = run.result;
+  int code = result.exit_code;
+  std::string message;
+  if (failure) {
+    const RunEnd end = classify(failure);
+    code = end.exit_code;
+    message = end.message;
+    // Leave the table stopped and the run resumable (or failed when the unit cannot be fitted).
+    if (run.table.connected() && run.table.commanded()) (void)co_await run.table.stop();
+    try {
+      co_await recorder_.drain();  // the events that led here go first
+      co_await run.ledger.end_unfinished(end.resumable, message);
+      const bool interrupted = end.interrupted_by.has_value();
+      run.log.event(interrupted ? db::EventLevel::warning : db::EventLevel::error, interrupted ? "interrupted" : "run_error",
+                    message);
+      co_await recorder_.check();
+    } catch (const std::exception& e) {
+      message += fmt::format(" (and recording it failed: {})", e.what());
+    }
+    result.message = message;
+    if (run.ledger.run_id() != 0 && end.resumable) {
+      result.message += fmt::format("; run {} can be continued with --resume", run.ledger.run_id());
+    }
+    if (!end.resumable) {
+      RunSummary s;
+      s.certified = false;
+      s.unit = run.request.unit_serial;
+      s.run_id = run.ledger.run_id();
+      s.verdict = db::Verdict::fail;
+      s.reason = message;
+      s.db = db_display_path();
+      observer_.summary(s);
+      result.verdict = db::Verdict::fail;
+    }
+  }
+  co_await recorder_.drain();
+  const std::string record_failure = recorder_.failure();
+  if (!record_failure.empty() && !failure) {  // the run passed, but its log is incomplete
+    code = kExitError;
+    result.message = record_failure;
+  }
+  result.exit_code = code;
+  (void)co_await run.heartbeat.stop(false);
+  // Close the devices while the executor still runs their completions.
+  run.unit.close();
+  run.table.close();
+  run.heartbeat.close();
+}
+
+}  // namespace compass::rig

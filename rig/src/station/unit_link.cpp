@@ -1,0 +1,171 @@
+// The compass unit of a run (unit_link.hpp).
+#include "compass/rig/station/unit_link.hpp"
+
+#include <algorithm>
+#include <cmath>
+
+#include <fmt/format.h>
+
+#include "compass/rig/station/run_errors.hpp"
+
+namespace compass::rig {
+
+namespace asio = boost::asio;
+using drivers::Errc;
+using std::chrono::milliseconds;
+
+namespace {
+
+std::int64_t steady_ns(SteadyClock::time_point t) {
+  return std::chrono::duration_cast<std::chrono::nanoseconds>(t.time_since_epoch()).count();
+}
+
+}  // namespace
+
+RetryPolicy unit_policy(const CompassConfig& compass) {
+  RetryPolicy p;
+  p.initial = milliseconds{50};
+  p.max = milliseconds{1000};
+  p.retries = 2;
+  p.deadline = std::chrono::seconds{compass.reopen_timeout_s};
+  return p;
+}
+
+UnitLink::UnitLink(asio::any_io_executor executor, const StationConfig& config, const std::string& expected_serial,
+                   const StopToken& stop, RunLog& log)
+    : executor_(std::move(executor)), config_(config), expected_serial_(expected_serial), stop_(stop), log_(log) {}
+
+UnitLink::~UnitLink() = default;
+
+asio::awaitable<void> UnitLink::connect() {
+  drivers::CompassLinkConfig link;
+  link.port = config_.compass.port;
+  link.baud = config_.compass.baud;
+  link.reply_timeout = milliseconds{config_.compass.reply_timeout_ms};
+  unit_ = drivers::make_compass_unit(executor_, link);
+  co_await identify(true);
+}
+
+asio::awaitable<void> UnitLink::identify(bool initial) {
+  drivers::Result<drivers::UnitIdentity> id;
+  for (int attempt = 0; attempt < 3; ++attempt) {
+    stop_.check();
+    id = co_await unit_->async_identify();
+    if (id || !drivers::is_retryable(id.error)) break;
+    if (!initial) co_await unit_->async_reopen();
+  }
+  if (!id) {
+    throw DeviceFailure(id.error,
+                        fmt::format("no identity from the unit on {}: {}", config_.compass.port, id.error.message()));
+  }
+  if (id.value.serial != expected_serial_) {
+    const std::string text = fmt::format("the unit on {} is {} (model {}, firmware {}), not {}: refusing to run",
+                                         config_.compass.port, id.value.serial, id.value.model, id.value.firmware,
+                                         expected_serial_);
+    log_.event(db::EventLevel::error, "identity_mismatch", text, initial);
+    throw DeviceFailure(make_error_code(Errc::identity_mismatch), text);
+  }
+  identity_ = id.value;
+}
+
+asio::awaitable<void> UnitLink::reopen(const std::string& why) {
+  log_.event(db::EventLevel::warning, "serial", fmt::format("{}; reopening {}", why, config_.compass.port));
+  const auto deadline = SteadyClock::now() + std::chrono::seconds(config_.compass.reopen_timeout_s);
+  milliseconds wait{50};
+  for (;;) {
+    stop_.check();
+    log_.progress("reopening serial port");
+    std::error_code ec = co_await unit_->async_reopen();
+    if (!ec) ec = co_await unit_->async_set_rate(config_.compass.stream_rate_hz);
+    if (!ec) {
+      co_await identify(false);
+      break;
+    }
+    if (SteadyClock::now() > deadline) {
+      throw Aborted(fmt::format("the unit on {} did not come back within {} s: {}", config_.compass.port,
+                                config_.compass.reopen_timeout_s, ec.message()));
+    }
+    co_await stop_.sleep_for(wait);
+    wait = std::min(wait * 2, milliseconds{1000});
+  }
+  ++serial_epoch_;
+  log_.event(db::EventLevel::info, "serial", fmt::format("reopened {}", config_.compass.port));
+}
+
+asio::awaitable<void> UnitLink::start_streaming() {
+  const std::error_code ec = co_await unit_->async_set_rate(config_.compass.stream_rate_hz);
+  const std::string why = fmt::format("setting the stream rate: {}", ec.message());
+  if (ec) co_await reopen(why);
+}
+
+asio::awaitable<std::vector<db::Sample>> UnitLink::collect_samples(int count) {
+  std::vector<db::Sample> samples;
+  co_await unit_->async_discard_pending();
+  const auto started = SteadyClock::now();
+  const std::uint64_t epoch = serial_epoch_;
+  log_.progress("sampling");
+  while (static_cast<int>(samples.size()) < count) {
+    stop_.check();
+    auto r = co_await unit_->async_next_sample(milliseconds{config_.compass.sample_timeout_ms});
+    if (!r) {
+      if (!drivers::is_retryable(r.error) && r.error != Errc::open_failed) {
+        throw DeviceFailure(r.error, fmt::format("unit on {}: {}", config_.compass.port, r.error.message()));
+      }
+      const std::string why = r.error == Errc::timeout
+                                  ? fmt::format("no sample from the unit for {} ms", config_.compass.sample_timeout_ms)
+                                  : fmt::format("serial link: {}", r.error.message());
+      co_await reopen(why);
+    }
+    if (serial_epoch_ != epoch) throw RestartPosition{"serial port reopened while sampling"};
+    if (!r) continue;
+    const drivers::CompassSample& s = r.value;
+    if (s.host_time < started) continue;
+    db::Sample d;
+    d.sequence = static_cast<std::int64_t>(s.sequence);
+    d.device_time_ms = static_cast<std::int64_t>(s.device_time_ms);
+    d.host_monotonic_ns = steady_ns(s.host_time);
+    d.mag_raw_uT = s.mag_raw_uT;
+    d.accel_raw_mps2 = s.accel_raw_mps2;
+    d.temperature_degC = s.temperature_c;
+    d.unit_heading_deg = s.unit_heading_deg;
+    samples.push_back(d);
+  }
+  co_return samples;
+}
+
+asio::awaitable<void> UnitLink::write_calibration(const drivers::UnitCalibration& wanted) {
+  for (int attempt = 1;; ++attempt) {
+    stop_.check();
+    std::error_code ec = co_await unit_->async_write_calibration(wanted);
+    if (!ec) {
+      auto back = co_await unit_->async_read_calibration();
+      ec = back.error;
+      if (!ec) {
+        auto close = [](const auto& a, const auto& b) {
+          for (std::size_t k = 0; k < a.size(); ++k) {
+            if (std::abs(a[k] - b[k]) > 1e-6 * std::max(1.0, std::abs(a[k]))) return false;
+          }
+          return true;
+        };
+        if (!close(wanted.mag_matrix, back.value.mag_matrix) || !close(wanted.mag_offset_uT, back.value.mag_offset_uT) ||
+            !close(wanted.accel_matrix, back.value.accel_matrix) ||
+            !close(wanted.accel_offset_mps2, back.value.accel_offset_mps2)) {
+          ec = make_error_code(Errc::verify_failed);
+        }
+      }
+    }
+    if (!ec) break;
+    if (attempt >= 3 || (!drivers::is_retryable(ec) && ec != Errc::verify_failed)) {
+      throw DeviceFailure(ec, fmt::format("writing the calibration into the unit failed: {}", ec.message()));
+    }
+    if (drivers::is_retryable(ec)) {
+      const std::string why = fmt::format("calibration write: {}", ec.message());
+      co_await reopen(why);
+    } else {
+      log_.event(db::EventLevel::warning, "calibration_write",
+                 fmt::format("read-back differs; writing again ({})", ec.message()));
+    }
+  }
+}
+
+}  // namespace compass::rig
