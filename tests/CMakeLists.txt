@@ -79,7 +79,9 @@ compass_add_test(test_rig
     rig/station_e2e_test.cpp
     rig/cli_process_test.cpp
     rig/station_lock_test.cpp
-  LIBS compass::rig compass::drivers compass::db fmt::fmt nlohmann_json::nlohmann_json)
+    rig/station_engine_test.cpp
+  LIBS compass::rig compass::drivers compass::db fmt::fmt nlohmann_json::nlohmann_json SQLite::SQLite3
+       PkgConfig::libmodbus)
 target_include_directories(test_rig PRIVATE ${PROJECT_SOURCE_DIR}/rig/src ${PROJECT_SOURCE_DIR}/tests/rig)
 add_dependencies(test_rig compass-rig)
 target_compile_definitions(test_rig PRIVATE COMPASS_RIG_BINARY="$<TARGET_FILE:compass-rig>")

@@ -7,6 +7,7 @@
 
 #include <gtest/gtest.h>
 #include <nlohmann/json.hpp>
+#include <sqlite3.h>
 
 #include "rig_test_support.hpp"
 
@@ -135,6 +136,35 @@ TEST(StationRun, SerialSilenceAndDisconnectReopenThePort) {
   expect_complete_run(t.config.db_path, r.run_id, t.config);
   EXPECT_TRUE(has_event(t.config.db_path, r.run_id, "serial"));
   EXPECT_GE(t.rig->compass().counters().disconnects, 1u);
+}
+
+TEST(StationRun, AStalledStoreDoesNotStarveTheHeartbeat) {
+  TestRig t;
+  t.config.turntable.heartbeat_period_ms = 100;
+  { db::RunStore::open(t.config.db_path); }  // the store exists: another writer's lock stalls every write
+  sqlite3* other = nullptr;
+  ASSERT_EQ(sqlite3_open(t.config.db_path.c_str(), &other), SQLITE_OK);
+  ASSERT_EQ(sqlite3_exec(other, "BEGIN IMMEDIATE", nullptr, nullptr, nullptr), SQLITE_OK);
+  std::ostringstream log;
+  auto future = std::async(std::launch::async, [&] { return run_quietly(t.config, "SIM-0001", log); });
+  // Connected, heartbeat started; the run now waits for the store to begin the run.
+  ASSERT_TRUE(wait_until([&] { return t.rig->modbus_server().counters().heartbeats >= 1; }, 60s));
+  const std::uint64_t beats = t.rig->modbus_server().counters().heartbeats;
+  // The store stays locked longer than the table's 2 s watchdog (and less than the store's 5 s
+  // busy timeout): the heartbeat must go on meanwhile.
+  EXPECT_FALSE(wait_until([&] { return t.rig->world().table_status().heartbeat_lost; }, 2500ms))
+      << "the table lost its heartbeat while the store was stalled";
+  EXPECT_GE(t.rig->modbus_server().counters().heartbeats, beats + 5);
+  {
+    db::RunStore reader = db::RunStore::open(t.config.db_path, db::RunStore::Mode::read_only);
+    EXPECT_TRUE(reader.runs().empty()) << "the store was not stalled";
+  }
+  ASSERT_EQ(sqlite3_exec(other, "ROLLBACK", nullptr, nullptr, nullptr), SQLITE_OK);
+  sqlite3_close(other);
+  const RunResult r = future.get();
+  ASSERT_EQ(r.exit_code, kExitPass) << r.message << "\n" << log.str();
+  expect_complete_run(t.config.db_path, r.run_id, t.config);
+  EXPECT_FALSE(has_event(t.config.db_path, r.run_id, "fault")) << log.str();
 }
 
 }  // namespace
