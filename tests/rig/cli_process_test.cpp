@@ -1,14 +1,23 @@
 // The compass-rig binary as a child process against an in-process simulated rig: SIGKILL at
 // several points and --resume, SIGINT, and configuration errors that must send nothing.
+#include <arpa/inet.h>
 #include <fcntl.h>
+#include <netinet/in.h>
+#include <poll.h>
 #include <signal.h>
+#include <sys/resource.h>
+#include <sys/socket.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
 #include <algorithm>
+#include <atomic>
 #include <fstream>
 #include <sstream>
+#include <thread>
 #include <vector>
+
+#include <nlohmann/json.hpp>
 
 #include <gtest/gtest.h>
 
@@ -186,6 +195,129 @@ TEST(CompassRigProcess, ConfigurationErrorsNameTheKeyAndSendNothing) {
   EXPECT_EQ(t.rig->modbus_server().counters().writes, 0u);
   EXPECT_EQ(t.rig->modbus_server().counters().connections_accepted, 0u);
   EXPECT_FALSE(std::filesystem::exists(t.config.db_path));
+}
+
+/// A TCP peer on 127.0.0.1 that accepts every connection and closes it at once (as a Modbus
+/// server with every connection slot taken does), counting the connections.
+class AcceptAndClose {
+ public:
+  AcceptAndClose() {
+    fd_ = ::socket(AF_INET, SOCK_STREAM, 0);
+    const int one = 1;
+    ::setsockopt(fd_, SOL_SOCKET, SO_REUSEADDR, &one, sizeof one);
+    sockaddr_in a{};
+    a.sin_family = AF_INET;
+    a.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+    if (::bind(fd_, reinterpret_cast<sockaddr*>(&a), sizeof a) != 0 || ::listen(fd_, 64) != 0) {
+      throw std::runtime_error("cannot listen on 127.0.0.1");
+    }
+    socklen_t len = sizeof a;
+    ::getsockname(fd_, reinterpret_cast<sockaddr*>(&a), &len);
+    port_ = ntohs(a.sin_port);
+    thread_ = std::thread([this] {
+      while (!stop_) {
+        pollfd p{fd_, POLLIN, 0};
+        if (::poll(&p, 1, 20) <= 0) continue;
+        const int c = ::accept(fd_, nullptr, nullptr);
+        if (c < 0) continue;
+        ++accepted_;
+        ::close(c);
+      }
+    });
+  }
+  ~AcceptAndClose() {
+    stop_ = true;
+    thread_.join();
+    ::close(fd_);
+  }
+  std::uint16_t port() const { return port_; }
+  int accepted() const { return accepted_; }
+
+ private:
+  int fd_ = -1;
+  std::uint16_t port_ = 0;
+  std::atomic<int> accepted_{0};
+  std::atomic<bool> stop_{false};
+  std::thread thread_;
+};
+
+/// Connection attempts a backoff schedule allows within `window` (the first one immediate).
+int attempts_within(std::chrono::milliseconds window, std::chrono::milliseconds initial, std::chrono::milliseconds max) {
+  int n = 1;
+  std::chrono::milliseconds t{0};
+  for (std::chrono::milliseconds d = initial; t + d <= window; d = std::min(d * 2, max)) {
+    t += d;
+    ++n;
+  }
+  return n;
+}
+
+TEST(CompassRigProcess, APeerThatAcceptsAndDropsEveryConnectionStopsTheRunResumableWithinTheTimeout) {
+  TestRig t;
+  AcceptAndClose peer;
+  t.config.turntable.link.port = peer.port();
+  t.config.encoder.link.port = peer.port();
+  t.config.turntable.reconnect_timeout_s = 3;
+  const auto config = t.write_config();
+  std::vector<std::string> args = run_args(t, config, false);
+  args.back() = "--json";  // instead of --plain
+  const auto t0 = std::chrono::steady_clock::now();
+  Child c = spawn(args, t.dir.path, "hot");
+  // Wait for it to end (a hot loop never ends by itself: give up long after the bound).
+  int status = 0;
+  rusage usage{};
+  bool ended = false;
+  while (std::chrono::steady_clock::now() - t0 < 60s) {
+    if (::wait4(c.pid, &status, WNOHANG, &usage) == c.pid) {
+      ended = true;
+      break;
+    }
+    std::this_thread::sleep_for(10ms);
+  }
+  const double elapsed_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  if (!ended) {
+    ::kill(c.pid, SIGKILL);
+    ::waitpid(c.pid, &status, 0);
+  }
+  ASSERT_TRUE(ended) << "still running after 60 s; " << peer.accepted() << " connections";
+  ASSERT_TRUE(WIFEXITED(status));
+  EXPECT_EQ(WEXITSTATUS(status), kExitAborted) << slurp(c.err);
+  const std::string err = slurp(c.err);
+  EXPECT_NE(err.find("no completed request"), std::string::npos) << err;
+  EXPECT_NE(err.find("--resume"), std::string::npos) << err;
+  // Within reconnect_timeout_s and a few seconds (connecting, stopping, closing).
+  EXPECT_LT(elapsed_s, t.config.turntable.reconnect_timeout_s + 8.0);
+  // Not spinning: the child used a small part of the time on the CPU.
+  const double cpu_s = static_cast<double>(usage.ru_utime.tv_sec + usage.ru_stime.tv_sec) +
+                       1e-6 * static_cast<double>(usage.ru_utime.tv_usec + usage.ru_stime.tv_usec);
+  EXPECT_LT(cpu_s, 0.5 * elapsed_s) << "cpu " << cpu_s << " s in " << elapsed_s << " s";
+  // Connections: the three first ones, the main link's backoff schedule over the outage, the
+  // heartbeat's (at most one a period), and a few while the run ends.
+  const std::chrono::milliseconds window{1000 * t.config.turntable.reconnect_timeout_s + 1000};
+  const int bound = 3 +
+                    attempts_within(window, std::chrono::milliseconds{t.config.turntable.link.backoff_initial_ms},
+                                    std::chrono::milliseconds{t.config.turntable.link.backoff_max_ms}) +
+                    static_cast<int>(window.count() / t.config.turntable.heartbeat_period_ms) + 1 + 4;
+  EXPECT_LE(peer.accepted(), bound);
+  EXPECT_GE(peer.accepted(), 4);  // it did try again
+  // Few events, in the store and in the output.
+  db::RunStore store = db::RunStore::open(t.config.db_path, db::RunStore::Mode::read_only);
+  const auto runs = store.runs("SIM-0001");
+  ASSERT_EQ(runs.size(), 1u);
+  EXPECT_EQ(runs[0].state, db::RunState::interrupted);
+  const auto events = store.events();
+  EXPECT_LT(events.size(), 50u);
+  EXPECT_EQ(std::count_if(events.begin(), events.end(), [](const db::Event& e) { return e.kind == "connection_lost"; }), 1);
+  std::istringstream out(slurp(c.out));
+  int lines = 0;
+  for (std::string line; std::getline(out, line);) {
+    ++lines;
+    EXPECT_TRUE(nlohmann::json::accept(line)) << line;
+  }
+  EXPECT_LT(lines, 50);
+  std::cout << "accept-and-close peer: exit " << WEXITSTATUS(status) << " after " << elapsed_s << " s (timeout "
+            << t.config.turntable.reconnect_timeout_s << " s), cpu " << cpu_s << " s, " << peer.accepted()
+            << " connections (bound " << bound << "), " << events.size() << " events, " << lines << " output lines\n";
 }
 
 }  // namespace

@@ -138,6 +138,34 @@ TEST(StationRun, SerialSilenceAndDisconnectReopenThePort) {
   EXPECT_GE(t.rig->compass().counters().disconnects, 1u);
 }
 
+TEST(StationRun, ATableThatStopsAnsweringAbortsResumableWithinTheReconnectTimeout) {
+  TestRig t;
+  t.config.turntable.reconnect_timeout_s = 2;
+  std::ostringstream log;
+  auto future = std::async(std::launch::async, [&] { return run_quietly(t.config, "SIM-0001", log); });
+  ASSERT_TRUE(wait_until([&] { return t.rig->world().commands_taken() >= 10; }, 60s));
+  // Connections are accepted, requests never answered: reconnecting succeeds every time, yet
+  // no request completes.
+  t.rig->modbus_server().set_no_reply_for(600s);
+  const bool ended = future.wait_for(60s) == std::future_status::ready;
+  t.rig->modbus_server().clear_faults();  // lets a run that did not give up finish
+  ASSERT_TRUE(ended) << "the run kept reconnecting to a table that never answers";
+  const RunResult r = future.get();
+  EXPECT_EQ(r.exit_code, kExitAborted) << r.message;
+  EXPECT_NE(r.message.find("no completed request"), std::string::npos) << r.message;
+  db::RunStore store = db::RunStore::open(t.config.db_path, db::RunStore::Mode::read_only);
+  EXPECT_EQ(store.run(r.run_id)->state, db::RunState::interrupted);
+  int retries = 0;
+  int lost = 0;
+  for (const db::Event& e : store.events(r.run_id)) {
+    retries += e.kind == "retry" ? 1 : 0;
+    lost += e.kind == "connection_lost" ? 1 : 0;
+  }
+  EXPECT_LE(retries, 2 * t.config.turntable.link.retries);  // one outage: the retries once per link
+  EXPECT_LE(lost, 2);
+  EXPECT_GE(lost, 1);
+}
+
 TEST(StationRun, AStalledStoreDoesNotStarveTheHeartbeat) {
   TestRig t;
   t.config.turntable.heartbeat_period_ms = 100;

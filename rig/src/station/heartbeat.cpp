@@ -50,21 +50,27 @@ asio::awaitable<void> Heartbeat::loop() {
 
 asio::awaitable<void> Heartbeat::body() {
   const milliseconds period{config_.turntable.heartbeat_period_ms};
+  RetryPolicy policy = modbus_policy(config_.turntable.link, config_.turntable.reconnect_timeout_s);
+  Backoff backoff(policy);
   bool failing = false;
   while (!stopping_) {
     const std::error_code ec = co_await table_->async_heartbeat();
     if (stopping_) break;
+    milliseconds wait = period;
     if (ec) {
       if (!failing) log_.event(db::EventLevel::warning, "heartbeat", fmt::format("heartbeat write failed: {}", ec.message()));
       failing = true;
+      backoff.failed();
+      wait = std::max(period, backoff.next_delay());
       if (is_link_loss(ec) || ec == Errc::timeout) (void)co_await table_->async_reconnect();
       if (stopping_) break;
     } else {
       ++writes_;
       if (failing) log_.event(db::EventLevel::info, "heartbeat", "heartbeat restored");
       failing = false;
+      backoff.reset();
     }
-    wake_.expires_after(period);
+    wake_.expires_after(wait);
     boost::system::error_code ignored;
     co_await wake_.async_wait(asio::redirect_error(asio::use_awaitable, ignored));
   }

@@ -65,13 +65,18 @@ bool is_link_loss(const std::error_code& ec) {
 
 asio::awaitable<void> connect_with_retries(const std::function<asio::awaitable<std::error_code>()>& connect,
                                            const std::string& name, const drivers::ModbusEndpoint& endpoint,
-                                           const RetryPolicy&, const StopToken& stop) {
+                                           const RetryPolicy& policy, const StopToken& stop) {
+  RetryPolicy attempts = policy;
+  attempts.deadline = milliseconds{0};  // bounded by the retries: nothing has started yet
+  Backoff backoff(attempts);
   std::error_code ec;
-  for (int attempt = 0; attempt < 3; ++attempt) {
+  for (;;) {
     stop.check();
     ec = co_await connect();
     if (!ec) co_return;
-    co_await stop.sleep_for(milliseconds{200 * (attempt + 1)});
+    backoff.failed();
+    if (!backoff.may_retry()) break;
+    co_await stop.sleep_for(backoff.next_delay());
   }
   throw DeviceFailure(ec, fmt::format("cannot connect to the {} at {}: {}", name, endpoint.describe(), ec.message()));
 }
@@ -85,13 +90,39 @@ double angle_gap_deg(const AxisAngles& a, const AxisAngles& b) {
 
 }  // namespace
 
+/// The state of a link from its first failed request to its next completed one.
+struct TableLink::Outage {
+  explicit Outage(const RetryPolicy& policy) : backoff(policy) {}
+  Backoff backoff;
+  int retries = 0;           ///< retries of failed requests (each a `retry` event)
+  int connects = 0;          ///< connection attempts
+  int drops = 0;             ///< links lost again after a successful connect
+  bool lost = false;         ///< `connection_lost` reported
+  bool reconnected = false;  ///< connected again; `reconnect` is reported with the next completed request
+
+  void clear() {
+    backoff.reset();
+    retries = 0;
+    connects = 0;
+    drops = 0;
+    lost = false;
+    reconnected = false;
+  }
+};
+
 TableLink::TableLink(asio::any_io_executor executor, const StationConfig& config, const StopToken& stop, RunLog& log)
     : executor_(std::move(executor)),
       config_(config),
       stop_(stop),
-      log_(log) {}
+      log_(log),
+      table_outage_(std::make_unique<Outage>(modbus_policy(config.turntable.link, config.turntable.reconnect_timeout_s))),
+      encoder_outage_(std::make_unique<Outage>(modbus_policy(config.encoder.link, config.turntable.reconnect_timeout_s))) {}
 
 TableLink::~TableLink() = default;
+
+TableLink::Outage& TableLink::outage(Device device) {
+  return device == Device::turntable ? *table_outage_ : *encoder_outage_;
+}
 
 void TableLink::close() {
   encoder_.reset();
@@ -115,12 +146,25 @@ asio::awaitable<void> TableLink::connect_encoder() {
 asio::awaitable<void> TableLink::call(Device device, const char* what, const Operation& op, Access) {
   const ModbusLinkConfig& cfg = device == Device::turntable ? config_.turntable.link : config_.encoder.link;
   const char* name = device == Device::turntable ? "turntable" : "encoder";
-  int attempts = 0;
-  milliseconds backoff{cfg.backoff_initial_ms};
+  Outage& o = outage(device);
   for (;;) {
     stop_.check();
     const std::error_code ec = co_await op();
-    if (!ec) co_return;
+    if (!ec) {
+      if (o.reconnected) {
+        std::string text = fmt::format("{} reconnected to {}", name, to_endpoint(cfg).describe());
+        if (o.connects > 1 || o.drops > 0) {
+          const double seconds =
+              std::chrono::duration<double>(SteadyClock::now() - o.backoff.first_failure().value_or(SteadyClock::now()))
+                  .count();
+          text += fmt::format(" (after {} connection attempts, {} links dropped at once, {:.1f} s)", o.connects, o.drops,
+                              seconds);
+        }
+        log_.event(db::EventLevel::info, "reconnect", text);
+      }
+      o.clear();
+      co_return;
+    }
     if (ec == Errc::device_fault) {
       drivers::TableStatus st = co_await read_status();
       throw TableFaulted{st};
@@ -129,45 +173,52 @@ asio::awaitable<void> TableLink::call(Device device, const char* what, const Ope
         ec == Errc::illegal_value || ec == Errc::device_failure || ec == Errc::cancelled) {
       throw DeviceFailure(ec, fmt::format("{} {}: {}", name, what, ec.message()));
     }
+    o.backoff.failed();
     const bool lost = is_link_loss(ec);
-    if (!lost && attempts < cfg.retries) {
-      ++attempts;
+    if (!lost && o.retries < cfg.retries) {
+      ++o.retries;
+      const milliseconds delay = o.backoff.next_delay();
       log_.event(db::EventLevel::warning, "retry",
-                 fmt::format("{} {}: {} (attempt {} of {}, next in {} ms)", name, what, ec.message(), attempts,
-                             cfg.retries, backoff.count()));
-      co_await stop_.sleep_for(backoff);
-      backoff = std::min(backoff * 2, milliseconds{cfg.backoff_max_ms});
+                 fmt::format("{} {}: {} (attempt {} of {}, next in {} ms)", name, what, ec.message(), o.retries,
+                             cfg.retries, delay.count()));
+      co_await stop_.sleep_for(delay);
       continue;
     }
+    // The link is gone (or stays silent after every retry): reconnect, then go on.
     co_await reconnect(device, what, ec);
-    attempts = 0;
-    backoff = milliseconds{cfg.backoff_initial_ms};
   }
 }
 
 asio::awaitable<void> TableLink::reconnect(Device device, const char* what, const std::error_code& ec) {
   const ModbusLinkConfig& cfg = device == Device::turntable ? config_.turntable.link : config_.encoder.link;
   const char* name = device == Device::turntable ? "turntable" : "encoder";
-  // The link is gone (or stays silent after every retry): reconnect, then go on.
-  log_.event(db::EventLevel::warning, "connection_lost",
-             fmt::format("{} {}: {}; reconnecting to {}", name, what, ec.message(), to_endpoint(cfg).describe()));
-  const auto deadline = SteadyClock::now() + std::chrono::seconds(config_.turntable.reconnect_timeout_s);
-  milliseconds wait{cfg.backoff_initial_ms};
+  const std::string endpoint = to_endpoint(cfg).describe();
+  Outage& o = outage(device);
+  if (!o.lost) {
+    o.lost = true;
+    log_.event(db::EventLevel::warning, "connection_lost",
+               fmt::format("{} {}: {}; reconnecting to {}", name, what, ec.message(), endpoint));
+  } else if (o.reconnected) {
+    ++o.drops;  // connected, and lost again before a request completed
+  }
+  o.reconnected = false;
+  std::string last = ec.message();
   for (;;) {
     stop_.check();
+    if (o.connects > 0) co_await stop_.sleep_for(o.backoff.next_delay());
+    if (o.backoff.expired()) {
+      throw Aborted(fmt::format("{} link lost: no completed request from {} within {} s ({} connection attempts, last: {})",
+                                name, endpoint, config_.turntable.reconnect_timeout_s, o.connects, last));
+    }
     log_.progress(fmt::format("reconnecting {}", name));
     const std::error_code rc =
         device == Device::turntable ? co_await table_->async_reconnect() : co_await encoder_->async_reconnect();
+    ++o.connects;
     if (!rc) break;
-    if (SteadyClock::now() > deadline) {
-      throw Aborted(fmt::format("{} link lost: no connection to {} within {} s ({})", name, to_endpoint(cfg).describe(),
-                                config_.turntable.reconnect_timeout_s, rc.message()));
-    }
-    co_await stop_.sleep_for(wait);
-    wait = std::min(wait * 2, milliseconds{cfg.backoff_max_ms});
+    last = rc.message();
   }
   ++link_epoch_;
-  log_.event(db::EventLevel::info, "reconnect", fmt::format("{} reconnected to {}", name, to_endpoint(cfg).describe()));
+  o.reconnected = true;
 }
 
 asio::awaitable<drivers::TableStatus> TableLink::read_status() {

@@ -1,8 +1,6 @@
 // The compass unit of a run (unit_link.hpp).
 #include "compass/rig/station/unit_link.hpp"
 
-#include <algorithm>
-#include <cmath>
 
 #include <fmt/format.h>
 
@@ -47,11 +45,15 @@ asio::awaitable<void> UnitLink::connect() {
 }
 
 asio::awaitable<void> UnitLink::identify(bool initial) {
+  Backoff backoff(unit_policy(config_.compass));
   drivers::Result<drivers::UnitIdentity> id;
-  for (int attempt = 0; attempt < 3; ++attempt) {
+  for (;;) {
     stop_.check();
     id = co_await unit_->async_identify();
     if (id || !drivers::is_retryable(id.error)) break;
+    backoff.failed();
+    if (!backoff.retries_left()) break;
+    co_await stop_.sleep_for(backoff.next_delay());
     if (!initial) co_await unit_->async_reopen();
   }
   if (!id) {
@@ -70,8 +72,9 @@ asio::awaitable<void> UnitLink::identify(bool initial) {
 
 asio::awaitable<void> UnitLink::reopen(const std::string& why) {
   log_.event(db::EventLevel::warning, "serial", fmt::format("{}; reopening {}", why, config_.compass.port));
-  const auto deadline = SteadyClock::now() + std::chrono::seconds(config_.compass.reopen_timeout_s);
-  milliseconds wait{50};
+  RetryPolicy policy = unit_policy(config_.compass);
+  policy.retries = -1;  // bounded by the deadline: the port may take a while to come back
+  Backoff backoff(policy);
   for (;;) {
     stop_.check();
     log_.progress("reopening serial port");
@@ -81,12 +84,12 @@ asio::awaitable<void> UnitLink::reopen(const std::string& why) {
       co_await identify(false);
       break;
     }
-    if (SteadyClock::now() > deadline) {
+    backoff.failed();
+    if (!backoff.may_retry()) {
       throw Aborted(fmt::format("the unit on {} did not come back within {} s: {}", config_.compass.port,
                                 config_.compass.reopen_timeout_s, ec.message()));
     }
-    co_await stop_.sleep_for(wait);
-    wait = std::min(wait * 2, milliseconds{1000});
+    co_await stop_.sleep_for(backoff.next_delay());
   }
   ++serial_epoch_;
   log_.event(db::EventLevel::info, "serial", fmt::format("reopened {}", config_.compass.port));
@@ -134,28 +137,14 @@ asio::awaitable<std::vector<db::Sample>> UnitLink::collect_samples(int count) {
 }
 
 asio::awaitable<void> UnitLink::write_calibration(const drivers::UnitCalibration& wanted) {
-  for (int attempt = 1;; ++attempt) {
+  Backoff backoff(unit_policy(config_.compass));
+  for (;;) {
     stop_.check();
-    std::error_code ec = co_await unit_->async_write_calibration(wanted);
-    if (!ec) {
-      auto back = co_await unit_->async_read_calibration();
-      ec = back.error;
-      if (!ec) {
-        auto close = [](const auto& a, const auto& b) {
-          for (std::size_t k = 0; k < a.size(); ++k) {
-            if (std::abs(a[k] - b[k]) > 1e-6 * std::max(1.0, std::abs(a[k]))) return false;
-          }
-          return true;
-        };
-        if (!close(wanted.mag_matrix, back.value.mag_matrix) || !close(wanted.mag_offset_uT, back.value.mag_offset_uT) ||
-            !close(wanted.accel_matrix, back.value.accel_matrix) ||
-            !close(wanted.accel_offset_mps2, back.value.accel_offset_mps2)) {
-          ec = make_error_code(Errc::verify_failed);
-        }
-      }
-    }
+    // The driver checks the CRC the unit acknowledges and reads the calibration back.
+    const std::error_code ec = co_await unit_->async_write_calibration(wanted);
     if (!ec) break;
-    if (attempt >= 3 || (!drivers::is_retryable(ec) && ec != Errc::verify_failed)) {
+    backoff.failed();
+    if (!backoff.retries_left() || (!drivers::is_retryable(ec) && ec != Errc::verify_failed)) {
       throw DeviceFailure(ec, fmt::format("writing the calibration into the unit failed: {}", ec.message()));
     }
     if (drivers::is_retryable(ec)) {
@@ -164,6 +153,7 @@ asio::awaitable<void> UnitLink::write_calibration(const drivers::UnitCalibration
     } else {
       log_.event(db::EventLevel::warning, "calibration_write",
                  fmt::format("read-back differs; writing again ({})", ec.message()));
+      co_await stop_.sleep_for(backoff.next_delay());
     }
   }
 }

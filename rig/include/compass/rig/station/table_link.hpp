@@ -101,6 +101,8 @@ class TableLink {
   void close();
 
  private:
+  struct Outage;
+  Outage& outage(Device device);
   boost::asio::awaitable<void> reconnect(Device device, const char* what, const std::error_code& ec);
 
   boost::asio::any_io_executor executor_;
@@ -109,6 +111,8 @@ class TableLink {
   RunLog& log_;
   std::unique_ptr<drivers::Turntable> table_;
   std::unique_ptr<drivers::Encoder> encoder_;
+  std::unique_ptr<Outage> table_outage_;
+  std::unique_ptr<Outage> encoder_outage_;
   std::uint64_t link_epoch_ = 0;
   bool commanded_ = false;
 };
