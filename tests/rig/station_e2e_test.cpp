@@ -166,6 +166,43 @@ TEST(StationRun, ATableThatStopsAnsweringAbortsResumableWithinTheReconnectTimeou
   EXPECT_GE(lost, 1);
 }
 
+TEST(StationRun, ATransientDeviceFailureOfAReadIsRetried) {
+  TestRig t;
+  t.config.encoder.link.backoff_initial_ms = 300;  // a wide window to lift the fault in
+  std::ostringstream log;
+  auto future = std::async(std::launch::async, [&] { return run_quietly(t.config, "SIM-0001", log); });
+  ASSERT_TRUE(wait_until([&] { return t.rig->world().commands_taken() >= 10; }, 60s));
+  const std::uint64_t before = t.rig->modbus_server().counters().exceptions;
+  // Every encoder read answers with exception 4 (server device failure) until lifted.
+  t.rig->modbus_server().set_exception_on_register(2, 6, 4, drivers::sim::RegisterKind::input);
+  const bool hit = wait_until([&] { return t.rig->modbus_server().counters().exceptions > before; }, 60s);
+  t.rig->modbus_server().clear_faults();
+  ASSERT_TRUE(hit);
+  const RunResult r = future.get();
+  ASSERT_EQ(r.exit_code, kExitPass) << r.message << "\n" << log.str();
+  expect_complete_run(t.config.db_path, r.run_id, t.config);
+  EXPECT_NE(log.str().find("encoder read: device failure (attempt 1 of"), std::string::npos) << log.str();
+}
+
+TEST(StationRun, APersistentDeviceFailureAbortsResumableAndTheRunResumes) {
+  TestRig t;
+  t.config.encoder.link.retries = 2;
+  std::ostringstream log;
+  auto future = std::async(std::launch::async, [&] { return run_quietly(t.config, "SIM-0001", log); });
+  ASSERT_TRUE(wait_until([&] { return t.rig->world().commands_taken() >= 10; }, 60s));
+  t.rig->modbus_server().set_exception_on_register(2, 6, 4, drivers::sim::RegisterKind::input);
+  const RunResult r = future.get();
+  t.rig->modbus_server().clear_faults();
+  EXPECT_EQ(r.exit_code, kExitAborted) << r.message << "\n" << log.str();
+  EXPECT_NE(r.message.find("device failure (Modbus exception 4) after 2 retries"), std::string::npos) << r.message;
+  EXPECT_NE(r.message.find("can be continued with --resume"), std::string::npos) << r.message;
+  std::ostringstream again;
+  const RunResult resumed = run_quietly(t.config, "SIM-0001", again, true);
+  ASSERT_EQ(resumed.exit_code, kExitPass) << resumed.message << "\n" << again.str();
+  EXPECT_EQ(resumed.run_id, r.run_id);
+  expect_complete_run(t.config.db_path, r.run_id, t.config);
+}
+
 TEST(StationRun, AStalledStoreDoesNotStarveTheHeartbeat) {
   TestRig t;
   t.config.turntable.heartbeat_period_ms = 100;

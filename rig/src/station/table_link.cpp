@@ -143,7 +143,7 @@ asio::awaitable<void> TableLink::connect_encoder() {
   co_await connect_with_retries(connect, "encoder", to_endpoint(config_.encoder.link), policy, stop_);
 }
 
-asio::awaitable<void> TableLink::call(Device device, const char* what, const Operation& op, Access) {
+asio::awaitable<void> TableLink::call(Device device, const char* what, const Operation& op, Access access) {
   const ModbusLinkConfig& cfg = device == Device::turntable ? config_.turntable.link : config_.encoder.link;
   const char* name = device == Device::turntable ? "turntable" : "encoder";
   Outage& o = outage(device);
@@ -169,9 +169,14 @@ asio::awaitable<void> TableLink::call(Device device, const char* what, const Ope
       drivers::TableStatus st = co_await read_status();
       throw TableFaulted{st};
     }
+    const bool device_failed = ec == Errc::device_failure;
     if (ec == Errc::out_of_travel || ec == Errc::illegal_function || ec == Errc::illegal_address ||
-        ec == Errc::illegal_value || ec == Errc::device_failure || ec == Errc::cancelled) {
+        ec == Errc::illegal_value || ec == Errc::cancelled) {
       throw DeviceFailure(ec, fmt::format("{} {}: {}", name, what, ec.message()));
+    }
+    if (device_failed && access == Access::command) {
+      // The device failed while executing a command: nothing is known about what it did.
+      throw Aborted(fmt::format("{} {}: {} (Modbus exception 4)", name, what, ec.message()));
     }
     o.backoff.failed();
     const bool lost = is_link_loss(ec);
@@ -183,6 +188,9 @@ asio::awaitable<void> TableLink::call(Device device, const char* what, const Ope
                              cfg.retries, delay.count()));
       co_await stop_.sleep_for(delay);
       continue;
+    }
+    if (device_failed) {
+      throw Aborted(fmt::format("{} {}: {} (Modbus exception 4) after {} retries", name, what, ec.message(), o.retries));
     }
     // The link is gone (or stays silent after every retry): reconnect, then go on.
     co_await reconnect(device, what, ec);
