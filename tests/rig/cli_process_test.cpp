@@ -144,6 +144,18 @@ TEST(CompassRigProcess, ASecondRunOnTheSameTableIsRefusedWhileTheFirstGoesOn) {
   ASSERT_EQ(wait_exit(first), kExitPass) << slurp(first.out) << slurp(first.err);
 }
 
+TEST(CompassRigProcess, SigintStopsTheTableThenDisarmsItsHeartbeat) {
+  TestRig t;
+  const auto config = t.write_config();
+  Child c = spawn(run_args(t, config, false), t.dir.path, "int");
+  ASSERT_TRUE(wait_until([&] { return t.rig->world().commands_taken() >= 10; }, 60s));
+  EXPECT_NE(read_holding_register(t.rig->modbus_port(), 1, 8), 0);
+  ::kill(c.pid, SIGINT);
+  EXPECT_EQ(wait_exit(c), kExitInterrupted) << slurp(c.out) << slurp(c.err);
+  EXPECT_FALSE(t.rig->world().table_status().moving);
+  EXPECT_EQ(read_holding_register(t.rig->modbus_port(), 1, 8), 0);
+}
+
 struct BadConfig {
   std::string extra;
   std::string expected;  ///< in the one-line error

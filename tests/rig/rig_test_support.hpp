@@ -15,6 +15,7 @@
 #include <thread>
 
 #include <gtest/gtest.h>
+#include <modbus/modbus.h>
 
 #include "compass/db/run_store.hpp"
 #include "compass/drivers/sim/sim_rig.hpp"
@@ -153,6 +154,20 @@ inline bool has_event_any(const std::filesystem::path& db_path, const std::strin
     if (e.kind == kind) return true;
   }
   return false;
+}
+
+/// One holding register of a Modbus TCP server on 127.0.0.1 (a real client), -1 on failure.
+inline int read_holding_register(std::uint16_t port, int unit_id, int address) {
+  modbus_t* ctx = modbus_new_tcp("127.0.0.1", port);
+  if (ctx == nullptr) return -1;
+  int value = -1;
+  std::uint16_t reg = 0;
+  if (modbus_set_slave(ctx, unit_id) == 0 && modbus_connect(ctx) == 0) {
+    if (modbus_read_registers(ctx, address, 1, &reg) == 1) value = reg;
+    modbus_close(ctx);
+  }
+  modbus_free(ctx);
+  return value;
 }
 
 }  // namespace compass::rig::test

@@ -138,6 +138,18 @@ TEST(StationRun, SerialSilenceAndDisconnectReopenThePort) {
   EXPECT_GE(t.rig->compass().counters().disconnects, 1u);
 }
 
+TEST(StationRun, ACleanEndDisarmsTheHeartbeat) {
+  TestRig t;
+  std::ostringstream log;
+  auto future = std::async(std::launch::async, [&] { return run_quietly(t.config, "SIM-0001", log); });
+  ASSERT_TRUE(wait_until([&] { return t.rig->world().commands_taken() >= 5; }, 60s));
+  EXPECT_NE(read_holding_register(t.rig->modbus_port(), 1, 8), 0) << "armed while the run goes";
+  const RunResult r = future.get();
+  ASSERT_EQ(r.exit_code, kExitPass) << r.message << "\n" << log.str();
+  EXPECT_EQ(read_holding_register(t.rig->modbus_port(), 1, 8), 0) << "the heartbeat register after the run";
+  EXPECT_FALSE(t.rig->world().table_status().moving);
+}
+
 TEST(StationRun, ATableThatStopsAnsweringAbortsResumableWithinTheReconnectTimeout) {
   TestRig t;
   t.config.turntable.reconnect_timeout_s = 2;

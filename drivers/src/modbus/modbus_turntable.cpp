@@ -133,8 +133,12 @@ class ModbusTurntable final : public Turntable {
   }
 
   asio::awaitable<std::error_code> async_heartbeat() override {
-    ++heartbeat_;
+    if (++heartbeat_ == 0) heartbeat_ = 1;  // 0 would disarm the watchdog
     co_return co_await link_.async_write_register(config_.registers.heartbeat, heartbeat_);
+  }
+
+  asio::awaitable<std::error_code> async_disarm_heartbeat() override {
+    co_return co_await link_.async_write_register(config_.registers.heartbeat, 0);
   }
 
   asio::awaitable<std::error_code> async_reconnect() override { co_return co_await link_.async_reconnect(); }

@@ -227,12 +227,13 @@ asio::awaitable<void> StationEngine::end_run(UnitRun& run, std::exception_ptr fa
   RunResult& result = run.result;
   int code = result.exit_code;
   std::string message;
+  bool table_stopped = true;  ///< at rest: never commanded, settled at the last position, or stopped
   if (failure) {
     const RunEnd end = classify(failure);
     code = end.exit_code;
     message = end.message;
     // Leave the table stopped and the run resumable (or failed when the unit cannot be fitted).
-    if (run.table.connected() && run.table.commanded()) (void)co_await run.table.stop();
+    if (run.table.connected() && run.table.commanded()) table_stopped = !(co_await run.table.stop());
     try {
       co_await recorder_.drain();  // the events that led here go first
       co_await run.ledger.end_unfinished(end.resumable, message);
@@ -259,6 +260,13 @@ asio::awaitable<void> StationEngine::end_run(UnitRun& run, std::exception_ptr fa
       result.verdict = db::Verdict::fail;
     }
   }
+  // A clean end with the table stopped disarms its watchdog (register 0): the next run does not
+  // find fault 5 latched. A table that could not be stopped keeps it armed and stops itself.
+  const bool disarm = table_stopped && run.heartbeat.started();
+  if (const std::error_code ec = co_await run.heartbeat.stop(disarm)) {
+    run.log.event(db::EventLevel::warning, "heartbeat",
+                  fmt::format("disarming the heartbeat failed: {}; the table will latch fault 5", ec.message()));
+  }
   co_await recorder_.drain();
   const std::string record_failure = recorder_.failure();
   if (!record_failure.empty() && !failure) {  // the run passed, but its log is incomplete
@@ -266,7 +274,6 @@ asio::awaitable<void> StationEngine::end_run(UnitRun& run, std::exception_ptr fa
     result.message = record_failure;
   }
   result.exit_code = code;
-  (void)co_await run.heartbeat.stop(false);
   // Close the devices while the executor still runs their completions.
   run.unit.close();
   run.table.close();

@@ -83,8 +83,8 @@ asio::awaitable<std::error_code> Heartbeat::stop(bool disarm) {
     boost::system::error_code ignored;
     co_await done_.async_wait(asio::redirect_error(asio::use_awaitable, ignored));
   }
-  (void)disarm;
-  co_return std::error_code{};
+  if (!disarm || !table_ || !started_) co_return std::error_code{};
+  co_return co_await table_->async_disarm_heartbeat();
 }
 
 }  // namespace compass::rig

@@ -72,8 +72,11 @@ class Turntable {
   virtual asio::awaitable<std::error_code> async_clear_fault() = 0;
   virtual asio::awaitable<std::error_code> async_set_max_rate(double rate_deg_per_s) = 0;
   virtual asio::awaitable<Result<TableStatus>> async_read_status() = 0;
-  /// Writes the next heartbeat value; call at least once a second.
+  /// Writes the next heartbeat value (never 0); call at least once a second.
   virtual asio::awaitable<std::error_code> async_heartbeat() = 0;
+  /// Writes 0 to the heartbeat register: disarms the table's watchdog when the controller ends
+  /// its session cleanly with the table stopped. The next async_heartbeat() arms it again.
+  virtual asio::awaitable<std::error_code> async_disarm_heartbeat() = 0;
   /// Drops the connection (if any) and connects again.
   virtual asio::awaitable<std::error_code> async_reconnect() = 0;
 
