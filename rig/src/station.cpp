@@ -14,6 +14,7 @@
 #include <boost/asio/signal_set.hpp>
 
 #include "compass/db/record_writer.hpp"
+#include "compass/rig/station/unit_serial.hpp"
 #include "compass/rig/station_lock.hpp"
 
 namespace compass::rig {
@@ -21,7 +22,8 @@ namespace compass::rig {
 namespace asio = boost::asio;
 
 RunResult run_station(const StationConfig& config, const RunOptions& options) {
-  if (options.unit_serial.empty()) throw std::invalid_argument("--unit: the serial number of the unit must not be empty");
+  // Before anything else: the serial names files and claims.
+  check_unit_serial(options.unit_serial);
   // Before the store or any device is touched: nobody else is driving this table, reading this
   // port or recording this unit in this store.
   const std::vector<ResourceLock> claims = claim_station(config, options.unit_serial);

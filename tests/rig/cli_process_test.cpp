@@ -156,6 +156,29 @@ TEST(CompassRigProcess, SigintStopsTheTableThenDisarmsItsHeartbeat) {
   EXPECT_EQ(read_holding_register(t.rig->modbus_port(), 1, 8), 0);
 }
 
+TEST(CompassRigProcess, AnUnsafeSerialIsRefusedBeforeAnythingIsTouched) {
+  TestRig t;
+  const auto config = t.write_config();
+  const std::string serials[] = {"../../x", "a/b", std::string(900, 'S'), ".hidden", "two words"};
+  int k = 0;
+  for (const std::string& serial : serials) {
+    Child c = spawn({"run", "--config", config.string(), "--unit", serial, "--db", t.config.db_path.string(), "--plain"},
+                    t.dir.path, "serial" + std::to_string(k++));
+    EXPECT_EQ(wait_exit(c), kExitError);
+    const std::string err = slurp(c.err);
+    EXPECT_EQ(err.rfind("compass-rig: --unit: the serial number '", 0), 0u) << err;
+    EXPECT_EQ(std::count(err.begin(), err.end(), '\n'), 1) << err;
+    EXPECT_EQ(err.find("--resume"), std::string::npos) << err;
+  }
+  Child demo = spawn({"demo", "--unit", "../x", "--db", (t.dir.path / "demo.db").string()}, t.dir.path, "demo-serial");
+  EXPECT_EQ(wait_exit(demo), kExitError);
+  EXPECT_EQ(slurp(demo.err).rfind("compass-rig: --unit: the serial number '../x' has '/'", 0), 0u) << slurp(demo.err);
+  EXPECT_FALSE(std::filesystem::exists(t.dir.path / "demo.db"));
+  EXPECT_FALSE(std::filesystem::exists(t.config.db_path));
+  EXPECT_EQ(t.rig->modbus_server().counters().connections_accepted, 0u);
+  EXPECT_EQ(t.rig->compass().counters().commands_received, 0u);
+}
+
 struct BadConfig {
   std::string extra;
   std::string expected;  ///< in the one-line error

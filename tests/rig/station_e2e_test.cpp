@@ -60,6 +60,20 @@ TEST(StationRun, ReportDirGetsTheJsonSummaryAndTheHtmlCertificate) {
   EXPECT_NE(html.find(">certificate<"), std::string::npos);  // the certificate's own event is listed
 }
 
+TEST(StationRun, ACompletedRunWhoseReportCannotBeWrittenNeverSuggestsResume) {
+  TestRig t;
+  t.dir.write("not-a-directory", "x");
+  t.config.report_dir = t.dir.path / "not-a-directory" / "reports";
+  std::ostringstream log;
+  const RunResult r = run_quietly(t.config, "SIM-0001", log);
+  EXPECT_EQ(r.exit_code, kExitError);
+  EXPECT_NE(r.message.find("is complete (PASS), but its report could not be written"), std::string::npos) << r.message;
+  EXPECT_EQ(r.message.find("--resume"), std::string::npos) << r.message;
+  ASSERT_TRUE(r.verdict.has_value());
+  EXPECT_EQ(*r.verdict, db::Verdict::pass);
+  expect_complete_run(t.config.db_path, r.run_id, t.config);
+}
+
 TEST(StationRun, TightLimitFailsWithTheFailVerdict) {
   TestRig t;
   t.config.max_heading_error_deg = 0.001;

@@ -22,6 +22,7 @@
 #include "compass/rig/station/certification.hpp"
 #include "compass/rig/station/recorder.hpp"
 #include "compass/rig/station/run_errors.hpp"
+#include "compass/rig/station/unit_serial.hpp"
 
 namespace compass::rig {
 namespace {
@@ -200,6 +201,41 @@ TEST(Recorder, AnEventTheStoreRefusesFailsTheNextCheck) {
   EXPECT_EQ(recorder.failure(), failure);
   recorder.start_run();
   EXPECT_EQ(recorder.failure(), "");
+}
+
+TEST(UnitSerial, SafeFileNameCharactersUpToSixtyFourAreAccepted) {
+  const std::string accepted[] = {"SIM-0001", "A.b_c-9", "0", std::string(64, 'x'), "x..y"};
+  for (const std::string& ok : accepted) {
+    EXPECT_EQ(unit_serial_problem(ok), "") << ok;
+    EXPECT_NO_THROW(check_unit_serial(ok));
+  }
+}
+
+TEST(UnitSerial, PathsControlCharactersLongAndHiddenNamesAreRefusedInOneLine) {
+  const std::pair<std::string, std::string> cases[] = {
+      {"", "must not be empty"},
+      {"../../x", "has '/' at position 3"},
+      {"a/b", "has '/' at position 2"},
+      {"with space", "has ' ' at position 5"},
+      {std::string("ok\x01", 3), "'ok\\x01' has '\\x01' at position 3"},
+      {"caf\xc3\xa9", "has '\\xc3' at position 4"},
+      {std::string(65, 'x'), "is 65 characters long (at most 64)"},
+      {std::string(900, '7'), "is 900 characters long"},
+      {".hidden", "must not start with '.'"},
+      {"..", "must not start with '.'"},
+  };
+  for (const auto& [serial, expected] : cases) {
+    const std::string problem = unit_serial_problem(serial);
+    EXPECT_NE(problem.find(expected), std::string::npos) << problem;
+    EXPECT_EQ(problem.find('\n'), std::string::npos);
+    EXPECT_LT(problem.size(), 200u);
+    try {
+      check_unit_serial(serial);
+      ADD_FAILURE() << "accepted: " << problem;
+    } catch (const std::invalid_argument& e) {
+      EXPECT_EQ(std::string(e.what()), "--unit: " + problem);
+    }
+  }
 }
 
 // ---- certification ----

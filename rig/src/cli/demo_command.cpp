@@ -10,6 +10,7 @@
 #include "cli/commands.hpp"
 #include "compass/drivers/sim/sim_rig.hpp"
 #include "compass/rig/demo.hpp"
+#include "compass/rig/station/unit_serial.hpp"
 #include "compass/rig/station.hpp"
 
 namespace compass::rig::cli {
@@ -37,6 +38,7 @@ void add_demo_command(CLI::App& app, int& exit_code) {
   add_output_flags(*sub, args->output);
   sub->callback([args, &exit_code] {
     if (args->unit.empty()) throw UsageError("--unit: the serial number must not be empty");
+    check_unit_serial(args->unit);  // before the simulated unit is made with it
     drivers::sim::SimRigConfig sim_config = demo_sim_config(args->unit, args->time_scale);
     drivers::sim::SimRig rig(sim_config);
     rig.start();

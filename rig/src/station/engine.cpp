@@ -216,9 +216,14 @@ asio::awaitable<void> StationEngine::certify_and_finish(UnitRun& run) {
     const std::string& db_name = s.db;
     // After the query's flush: the certificate's event belongs in the report.
     (void)co_await recorder_.query([&](db::RunStore& store) {
-      std::filesystem::create_directories(dir);
-      write_file_atomically(dir / (stem + ".json"), json);
-      write_file_atomically(dir / (stem + ".html"), unit_report_html(store, s.unit, run_id, db_name));
+      try {
+        std::filesystem::create_directories(dir);
+        write_file_atomically(dir / (stem + ".json"), json);
+        write_file_atomically(dir / (stem + ".html"), unit_report_html(store, s.unit, run_id, db_name));
+      } catch (const std::exception& e) {
+        throw std::runtime_error(fmt::format("run {} is complete ({}), but its report could not be written into {}: {}",
+                                             run_id, passed ? "PASS" : "FAIL", dir.string(), e.what()));
+      }
     });
   }
 }
@@ -245,7 +250,7 @@ asio::awaitable<void> StationEngine::end_run(UnitRun& run, std::exception_ptr fa
       message += fmt::format(" (and recording it failed: {})", e.what());
     }
     result.message = message;
-    if (run.ledger.run_id() != 0 && end.resumable) {
+    if (run.ledger.run_id() != 0 && end.resumable && !run.ledger.completed()) {
       result.message += fmt::format("; run {} can be continued with --resume", run.ledger.run_id());
     }
     if (!end.resumable) {
