@@ -42,26 +42,35 @@ RunOutput::RunOutput(OutputMode mode, std::ostream& out) : mode_(mode), out_(out
 
 RunOutput::~RunOutput() { clear_line(); }
 
+void RunOutput::check_stream() {
+  if (!out_) closed_ = true;
+}
+
 void RunOutput::clear_line() {
-  if (line_drawn_) {
+  if (line_drawn_ && !closed_) {
     out_ << "\r\033[K" << std::flush;
-    line_drawn_ = false;
+    check_stream();
   }
+  line_drawn_ = false;
 }
 
 void RunOutput::print_line(std::string_view line) {
   clear_line();
+  if (closed_) return;
   out_ << line << '\n';
   if (mode_ == OutputMode::progress) progress(last_state_);
   out_ << std::flush;
+  check_stream();
 }
 
 void RunOutput::event(db::EventLevel level, std::string_view kind, std::string_view detail, EventRole) {
+  if (closed_) return;
   switch (mode_) {
     case OutputMode::json: {
       nlohmann::json j{{"type", "event"}, {"time", utc_timestamp()}, {"level", db::to_string(level)},
                        {"kind", std::string(kind)}, {"detail", std::string(detail)}};
       out_ << j.dump(-1, ' ', false, nlohmann::json::error_handler_t::replace) << '\n' << std::flush;
+      check_stream();
       return;
     }
     case OutputMode::quiet:
@@ -81,6 +90,7 @@ void RunOutput::position(const PositionReport& p) {
   ++positions_done_;
   seconds_per_position_ = positions_done_ == 1 ? dt : 0.8 * seconds_per_position_ + 0.2 * dt;
 
+  if (closed_) return;
   if (mode_ == OutputMode::json) {
     nlohmann::json j{{"type", "position"},      {"time", utc_timestamp()},
                      {"phase", p.phase},        {"index", p.index},
@@ -89,6 +99,7 @@ void RunOutput::position(const PositionReport& p) {
                      {"samples", p.samples}};
     if (p.heading_error_deg) j["heading_error_deg"] = *p.heading_error_deg;
     out_ << j.dump() << '\n' << std::flush;
+    check_stream();
     return;
   }
   if (mode_ != OutputMode::plain) return;
@@ -101,7 +112,7 @@ void RunOutput::position(const PositionReport& p) {
 
 void RunOutput::progress(const ProgressState& state) {
   last_state_ = state;
-  if (mode_ != OutputMode::progress) return;
+  if (mode_ != OutputMode::progress || closed_) return;
   const auto now = std::chrono::steady_clock::now();
   if (line_drawn_ && now - last_draw_ < std::chrono::milliseconds(100)) return;
   last_draw_ = now;
@@ -115,15 +126,18 @@ void RunOutput::progress(const ProgressState& state) {
   if (line.size() > 100) line.resize(100);
   out_ << "\r\033[K" << line << std::flush;
   line_drawn_ = true;
+  check_stream();
 }
 
 void RunOutput::summary(const RunSummary& s) {
   clear_line();
+  if (closed_) return;
   if (mode_ == OutputMode::json) {
     out_ << summary_json(s).dump(-1, ' ', false, nlohmann::json::error_handler_t::replace) << '\n' << std::flush;
   } else {
     out_ << summary_text(s) << std::flush;
   }
+  check_stream();
 }
 
 }  // namespace compass::rig

@@ -37,6 +37,11 @@ RunResult run_station(const StationConfig& config, const RunOptions& options) {
   asio::signal_set signals(io);
   std::function<void(const boost::system::error_code&, int)> on_signal;
   if (options.handle_signals) {
+    // A closed output (`run --json | head`) is the end of the output, not of the run: writes
+    // fail (RunOutput stops writing) and the run goes on to its end, table and store intact.
+    struct sigaction ignore {};
+    ignore.sa_handler = SIG_IGN;
+    ::sigaction(SIGPIPE, &ignore, nullptr);
     signals.add(SIGINT);
     signals.add(SIGTERM);
     on_signal = [&](const boost::system::error_code& ec, int signal_number) {

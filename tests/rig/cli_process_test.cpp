@@ -179,6 +179,57 @@ TEST(CompassRigProcess, AnUnsafeSerialIsRefusedBeforeAnythingIsTouched) {
   EXPECT_EQ(t.rig->compass().counters().commands_received, 0u);
 }
 
+TEST(CompassRigProcess, AReaderThatGoesAwayEndsTheOutputNotTheRun) {
+  TestRig t;
+  const auto config = t.write_config();
+  int fds[2];
+  ASSERT_EQ(::pipe(fds), 0);
+  const auto err_path = t.dir.path / "pipe.err";
+  const auto head_path = t.dir.path / "head.out";
+  std::vector<std::string> args = run_args(t, config, false);
+  args.back() = "--json";
+  const pid_t run = ::fork();
+  if (run == 0) {  // compass-rig run --json | ...
+    ::dup2(fds[1], 1);
+    ::close(fds[0]);
+    ::close(fds[1]);
+    const int e = ::open(err_path.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+    ::dup2(e, 2);
+    std::string binary = COMPASS_RIG_BINARY;
+    std::vector<char*> argv{binary.data()};
+    for (auto& a : args) argv.push_back(a.data());
+    argv.push_back(nullptr);
+    ::execv(binary.c_str(), argv.data());
+    ::_exit(127);
+  }
+  const pid_t head = ::fork();
+  if (head == 0) {  // ... | head -n 3
+    ::dup2(fds[0], 0);
+    ::close(fds[0]);
+    ::close(fds[1]);
+    const int o = ::open(head_path.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+    ::dup2(o, 1);
+    ::execlp("head", "head", "-n", "3", static_cast<char*>(nullptr));
+    ::_exit(127);
+  }
+  ::close(fds[0]);
+  ::close(fds[1]);
+  int status = 0;
+  ASSERT_EQ(::waitpid(head, &status, 0), head);
+  EXPECT_TRUE(WIFEXITED(status) && WEXITSTATUS(status) == 0);
+  ASSERT_EQ(::waitpid(run, &status, WNOHANG), 0) << "the run ended before its reader went away";
+  ASSERT_EQ(::waitpid(run, &status, 0), run);
+  ASSERT_TRUE(WIFEXITED(status)) << "killed by signal " << WTERMSIG(status);
+  EXPECT_EQ(WEXITSTATUS(status), kExitPass) << slurp(err_path);
+  const std::string shown = slurp(head_path);
+  EXPECT_EQ(std::count(shown.begin(), shown.end(), '\n'), 3);
+  db::RunStore store = db::RunStore::open(t.config.db_path, db::RunStore::Mode::read_only);
+  const auto runs = store.runs("SIM-0001");
+  ASSERT_EQ(runs.size(), 1u);
+  expect_complete_run(t.config.db_path, runs[0].id, t.config);
+  EXPECT_FALSE(t.rig->world().table_status().moving);
+}
+
 struct BadConfig {
   std::string extra;
   std::string expected;  ///< in the one-line error

@@ -5,6 +5,8 @@
 // `quiet` (warnings, errors and the summary only) and `json` (one JSON object per line:
 // {"type": "event" | "position" | "phase" | "summary", ...}). Everything goes to one stream
 // (stdout by default); the one-line error reason of a failed command goes to stderr (run_cli).
+// An output that cannot be written any more (a closed pipe, a full disk) ends the output, not
+// the run: RunOutput stops writing and the run goes on.
 //
 // RunOutput is the RunObserver of `run` and `demo`.
 //
@@ -32,6 +34,8 @@ class RunOutput final : public RunObserver {
   ~RunOutput() override;
 
   OutputMode mode() const noexcept { return mode_; }
+  /// True once a write failed (the reader went away); nothing more is written.
+  bool closed() const noexcept { return closed_; }
   std::ostream& stream() noexcept { return out_; }
 
   /// A log line (and in json mode an "event" object).
@@ -48,10 +52,13 @@ class RunOutput final : public RunObserver {
 
  private:
   void print_line(std::string_view line);
+  /// After a write: a failed stream stays closed.
+  void check_stream();
 
   OutputMode mode_;
   std::ostream& out_;
   bool line_drawn_ = false;
+  bool closed_ = false;
   std::chrono::steady_clock::time_point started_;
   std::chrono::steady_clock::time_point last_draw_{};
   std::chrono::steady_clock::time_point last_position_time_{};
