@@ -63,8 +63,10 @@ void RunOutput::print_line(std::string_view line) {
   check_stream();
 }
 
-void RunOutput::event(db::EventLevel level, std::string_view kind, std::string_view detail, EventRole) {
+void RunOutput::event(db::EventLevel level, std::string_view kind, std::string_view detail, EventRole role) {
   if (closed_) return;
+  // The command prints the reason the run ends as its one-line error: a person reads it once.
+  if (role == EventRole::ending_reason && mode_ != OutputMode::json) return;
   switch (mode_) {
     case OutputMode::json: {
       nlohmann::json j{{"type", "event"}, {"time", utc_timestamp()}, {"level", db::to_string(level)},

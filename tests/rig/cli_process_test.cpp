@@ -230,6 +230,64 @@ TEST(CompassRigProcess, AReaderThatGoesAwayEndsTheOutputNotTheRun) {
   EXPECT_FALSE(t.rig->world().table_status().moving);
 }
 
+TEST(CompassRigProcess, AWrongUnitIsReportedOnce) {
+  TestRig t("SIM-0042");
+  const auto config = t.write_config();
+  for (const char* mode : {"--plain", "--json", "--quiet"}) {
+    std::vector<std::string> args = run_args(t, config, false);
+    args.back() = mode;
+    Child c = spawn(args, t.dir.path, std::string("wrong") + mode);
+    EXPECT_EQ(wait_exit(c), kExitError);
+    const std::string out = slurp(c.out);
+    const std::string err = slurp(c.err);
+    auto count = [](const std::string& text) {
+      std::size_t n = 0;
+      for (auto at = text.find("refusing to run"); at != std::string::npos; at = text.find("refusing to run", at + 1)) ++n;
+      return n;
+    };
+    EXPECT_EQ(count(err), 1u) << err;
+    EXPECT_EQ(std::count(err.begin(), err.end(), '\n'), 1) << err;
+    // The log leaves it to the error line; json has the one event record for programs.
+    EXPECT_EQ(count(out), std::string(mode) == "--json" ? 1u : 0u) << mode << "\n" << out;
+  }
+  db::RunStore store = db::RunStore::open(t.config.db_path, db::RunStore::Mode::read_only);
+  const auto events = store.events();
+  ASSERT_EQ(events.size(), 3u);  // one per attempt, nothing else
+  for (const db::Event& e : events) EXPECT_EQ(e.kind, "identity_mismatch");
+}
+
+TEST(CompassRigProcess, AnInterruptedDemoGivesTheDemosAdviceNotResume) {
+  TempDir dir;
+  const auto db_path = dir.path / "demo.db";
+  for (int attempt = 0; attempt < 2; ++attempt) {
+    Child c = spawn({"demo", "--db", db_path.string(), "--plain"}, dir.path, "demo" + std::to_string(attempt));
+    // Interrupt it once its run has begun (the second one has superseded the first by then).
+    const bool begun = wait_until(
+        [&] {
+          if (!std::filesystem::exists(db_path)) return false;
+          db::RunStore store = db::RunStore::open(db_path, db::RunStore::Mode::read_only);
+          return store.runs().size() == static_cast<std::size_t>(attempt + 1);
+        },
+        60s);
+    ::kill(c.pid, SIGINT);
+    EXPECT_EQ(wait_exit(c), kExitInterrupted) << slurp(c.err);
+    ASSERT_TRUE(begun) << slurp(c.out) << slurp(c.err);
+    const std::string err = slurp(c.err);
+    EXPECT_EQ(err.find("--resume"), std::string::npos) << err;
+    EXPECT_NE(err.find("stays interrupted in"), std::string::npos) << err;
+    const std::string out = slurp(c.out);
+    EXPECT_EQ(out.find("--resume"), std::string::npos) << out;
+  }
+  db::RunStore store = db::RunStore::open(db_path, db::RunStore::Mode::read_only);
+  bool superseded = false;
+  for (const db::Event& e : store.events()) {
+    if (e.kind != "superseded") continue;
+    superseded = true;
+    EXPECT_EQ(e.detail.find("--resume"), std::string::npos) << e.detail;
+  }
+  EXPECT_TRUE(superseded);
+}
+
 struct BadConfig {
   std::string extra;
   std::string expected;  ///< in the one-line error

@@ -47,6 +47,7 @@ void add_demo_command(CLI::App& app, int& exit_code) {
     RunOptions options;
     options.unit_serial = args->unit;
     options.output = output_mode(args->output);
+    options.can_resume = false;  // demo has no --resume: its messages say what fits
     if (options.output != OutputMode::json && options.output != OutputMode::quiet) {
       std::cout << fmt::format("simulated rig: Modbus on {}:{}, unit {} on {}, time x{:g}\n", rig.modbus_host(),
                                rig.modbus_port(), args->unit, rig.compass_pty_path(), args->time_scale)

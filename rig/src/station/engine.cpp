@@ -243,15 +243,20 @@ asio::awaitable<void> StationEngine::end_run(UnitRun& run, std::exception_ptr fa
       co_await recorder_.drain();  // the events that led here go first
       co_await run.ledger.end_unfinished(end.resumable, message);
       const bool interrupted = end.interrupted_by.has_value();
-      run.log.event(interrupted ? db::EventLevel::warning : db::EventLevel::error, interrupted ? "interrupted" : "run_error",
-                    message);
+      if (!end.recorded) {
+        run.log.event(interrupted ? db::EventLevel::warning : db::EventLevel::error,
+                      interrupted ? "interrupted" : "run_error", message);
+      }
       co_await recorder_.check();
     } catch (const std::exception& e) {
       message += fmt::format(" (and recording it failed: {})", e.what());
     }
     result.message = message;
     if (run.ledger.run_id() != 0 && end.resumable && !run.ledger.completed()) {
-      result.message += fmt::format("; run {} can be continued with --resume", run.ledger.run_id());
+      result.message += run.request.can_resume
+                            ? fmt::format("; run {} can be continued with --resume", run.ledger.run_id())
+                            : fmt::format("; run {} stays interrupted in {} (the next run of the unit starts anew)",
+                                          run.ledger.run_id(), db_display_path());
     }
     if (!end.resumable) {
       RunSummary s;

@@ -99,8 +99,8 @@ asio::awaitable<void> RunLedger::begin(const drivers::UnitIdentity& identity, co
   } else {
     if (o.superseded) {
       log_.event(db::EventLevel::warning, "superseded",
-                 fmt::format("unfinished run {} of unit {} marked aborted (use --resume to continue a run)", *o.superseded,
-                             request.unit_serial),
+                 fmt::format("unfinished run {} of unit {} marked aborted{}", *o.superseded, request.unit_serial,
+                             request.can_resume ? " (use --resume to continue a run)" : ""),
                  true);
     } else if (request.resume) {
       log_.event(db::EventLevel::info, "resume",

@@ -64,8 +64,9 @@ asio::awaitable<void> UnitLink::identify(bool initial) {
     const std::string text = fmt::format("the unit on {} is {} (model {}, firmware {}), not {}: refusing to run",
                                          config_.compass.port, id.value.serial, id.value.model, id.value.firmware,
                                          expected_serial_);
-    log_.event(db::EventLevel::error, "identity_mismatch", text, initial);
-    throw DeviceFailure(make_error_code(Errc::identity_mismatch), text);
+    // Recorded once, as the reason the run ends (the command prints it as its error).
+    log_.event(db::EventLevel::error, "identity_mismatch", text, initial, EventRole::ending_reason);
+    throw DeviceFailure(make_error_code(Errc::identity_mismatch), text, true);
   }
   identity_ = id.value;
 }

@@ -4,9 +4,10 @@
 // it), `plain` (not a terminal: one timestamped line per event and per committed position),
 // `quiet` (warnings, errors and the summary only) and `json` (one JSON object per line:
 // {"type": "event" | "position" | "phase" | "summary", ...}). Everything goes to one stream
-// (stdout by default); the one-line error reason of a failed command goes to stderr (run_cli).
-// An output that cannot be written any more (a closed pipe, a full disk) ends the output, not
-// the run: RunOutput stops writing and the run goes on.
+// (stdout by default); the one-line error reason of a failed command goes to stderr (run_cli),
+// so an event that is that reason (EventRole::ending_reason) is not printed again, except as
+// a json record. An output that cannot be written any more (a closed pipe, a full disk) ends
+// the output, not the run: RunOutput stops writing and the run goes on.
 //
 // RunOutput is the RunObserver of `run` and `demo`.
 //
