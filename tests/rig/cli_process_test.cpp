@@ -396,6 +396,135 @@ int attempts_within(std::chrono::milliseconds window, std::chrono::milliseconds 
   return n;
 }
 
+/// A TCP proxy in front of a Modbus TCP server that passes one request and its reply per
+/// connection, then closes it: every connection works once, then drops (a flapping link).
+class OneReplyPerConnection {
+ public:
+  explicit OneReplyPerConnection(std::uint16_t server_port) : server_port_(server_port) {
+    fd_ = ::socket(AF_INET, SOCK_STREAM, 0);
+    const int one = 1;
+    ::setsockopt(fd_, SOL_SOCKET, SO_REUSEADDR, &one, sizeof one);
+    sockaddr_in a{};
+    a.sin_family = AF_INET;
+    a.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+    if (::bind(fd_, reinterpret_cast<sockaddr*>(&a), sizeof a) != 0 || ::listen(fd_, 64) != 0) {
+      throw std::runtime_error("cannot listen on 127.0.0.1");
+    }
+    socklen_t len = sizeof a;
+    ::getsockname(fd_, reinterpret_cast<sockaddr*>(&a), &len);
+    port_ = ntohs(a.sin_port);
+    thread_ = std::thread([this] {
+      while (!stop_) {
+        pollfd p{fd_, POLLIN, 0};
+        if (::poll(&p, 1, 20) <= 0) continue;
+        const int c = ::accept(fd_, nullptr, nullptr);
+        if (c < 0) continue;
+        ++accepted_;
+        connections_.emplace_back([this, c] {  // each connection on its own, as a server does
+          if (pass_one(c)) ++passed_;
+          ::close(c);
+        });
+      }
+    });
+  }
+  ~OneReplyPerConnection() {
+    stop_ = true;
+    thread_.join();
+    for (auto& t : connections_) t.join();
+    ::close(fd_);
+  }
+  std::uint16_t port() const { return port_; }
+  int accepted() const { return accepted_; }
+  int passed() const { return passed_; }
+
+ private:
+  /// Reads exactly n bytes (2 s at most).
+  static bool read_exactly(int fd, std::uint8_t* out, std::size_t n) {
+    std::size_t got = 0;
+    while (got < n) {
+      pollfd p{fd, POLLIN, 0};
+      if (::poll(&p, 1, 2000) <= 0) return false;
+      const ssize_t r = ::read(fd, out + got, n - got);
+      if (r <= 0) return false;
+      got += static_cast<std::size_t>(r);
+    }
+    return true;
+  }
+  /// One Modbus TCP frame: the 7-byte header (its length field counts the unit id and the PDU).
+  static bool read_frame(int fd, std::vector<std::uint8_t>& frame) {
+    frame.assign(7, 0);
+    if (!read_exactly(fd, frame.data(), 7)) return false;
+    const std::size_t length = (static_cast<std::size_t>(frame[4]) << 8) | frame[5];
+    if (length < 2 || length > 260) return false;
+    frame.resize(6 + length);
+    return read_exactly(fd, frame.data() + 7, length - 1);
+  }
+  bool pass_one(int client) const {
+    std::vector<std::uint8_t> request;
+    if (!read_frame(client, request)) return false;
+    const int server = ::socket(AF_INET, SOCK_STREAM, 0);
+    sockaddr_in a{};
+    a.sin_family = AF_INET;
+    a.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+    a.sin_port = htons(server_port_);
+    std::vector<std::uint8_t> reply;
+    const bool ok = ::connect(server, reinterpret_cast<sockaddr*>(&a), sizeof a) == 0 &&
+                    ::write(server, request.data(), request.size()) == static_cast<ssize_t>(request.size()) &&
+                    read_frame(server, reply) &&
+                    ::write(client, reply.data(), reply.size()) == static_cast<ssize_t>(reply.size());
+    ::close(server);
+    return ok;
+  }
+
+  std::uint16_t server_port_;
+  int fd_ = -1;
+  std::uint16_t port_ = 0;
+  std::atomic<int> accepted_{0};
+  std::atomic<int> passed_{0};
+  std::atomic<bool> stop_{false};
+  std::vector<std::thread> connections_;  ///< touched by thread_ only, until it is joined
+  std::thread thread_;
+};
+
+TEST(CompassRigProcess, ALinkThatDropsAfterEveryReplyBacksOffAndStopsTheRunResumable) {
+  TestRig t;
+  OneReplyPerConnection flapping(t.rig->modbus_port());
+  t.config.turntable.link.port = flapping.port();
+  t.config.encoder.link.port = flapping.port();
+  t.config.turntable.reconnect_timeout_s = 4;
+  const auto config = t.write_config();
+  std::vector<std::string> args = run_args(t, config, false);
+  args.back() = "--json";
+  const auto t0 = std::chrono::steady_clock::now();
+  Child c = spawn(args, t.dir.path, "flap");
+  int status = 0;
+  bool ended = false;
+  while (std::chrono::steady_clock::now() - t0 < 90s) {
+    if (::waitpid(c.pid, &status, WNOHANG) == c.pid) {
+      ended = true;
+      break;
+    }
+    std::this_thread::sleep_for(10ms);
+  }
+  const double elapsed_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  if (!ended) {
+    ::kill(c.pid, SIGKILL);
+    ::waitpid(c.pid, &status, 0);
+  }
+  ASSERT_TRUE(ended) << "still running after 90 s; " << flapping.accepted() << " connections";
+  ASSERT_TRUE(WIFEXITED(status));
+  EXPECT_EQ(WEXITSTATUS(status), kExitAborted) << slurp(c.err);
+  EXPECT_NE(slurp(c.err).find("unstable"), std::string::npos) << slurp(c.err);
+  EXPECT_GT(flapping.passed(), 3);  // the link did work, once per connection
+  // Backing off: connections at most at the heartbeat's period and the backoff's cap.
+  EXPECT_LT(flapping.accepted(), 25 * static_cast<int>(elapsed_s) + 10);
+  db::RunStore store = db::RunStore::open(t.config.db_path, db::RunStore::Mode::read_only);
+  const auto events = store.events();
+  EXPECT_LT(events.size(), 50u);
+  std::cout << "one reply per connection: exit " << WEXITSTATUS(status) << " after " << elapsed_s << " s, "
+            << flapping.accepted() << " connections, " << events.size() << " events\n";
+}
+
 TEST(CompassRigProcess, APeerThatAcceptsAndDropsEveryConnectionStopsTheRunResumableWithinTheTimeout) {
   TestRig t;
   AcceptAndClose peer;

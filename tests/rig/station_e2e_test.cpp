@@ -9,6 +9,13 @@
 #include <nlohmann/json.hpp>
 #include <sqlite3.h>
 
+#include <utility>  // before asio awaitable (Boost 1.74, g++ 12)
+
+#include <boost/asio/co_spawn.hpp>
+#include <boost/asio/io_context.hpp>
+
+#include "compass/db/record_writer.hpp"
+#include "compass/rig/station/engine.hpp"
 #include "rig_test_support.hpp"
 
 namespace compass::rig::test {
@@ -256,6 +263,45 @@ TEST(StationRun, AStalledStoreDoesNotStarveTheHeartbeat) {
   ASSERT_EQ(r.exit_code, kExitPass) << r.message << "\n" << log.str();
   expect_complete_run(t.config.db_path, r.run_id, t.config);
   EXPECT_FALSE(has_event(t.config.db_path, r.run_id, "fault")) << log.str();
+}
+
+TEST(StationEngine, TwoStationsOnOneIoContextAndOneStoreBothFinish) {
+  TestRig a("SIM-0001");
+  TestRig b("SIM-0002");
+  b.config.station_id = "line1-st2";
+  db::RunStore store = db::RunStore::open(a.config.db_path);
+  db::RecordWriter writer(store);  // one writer per store, shared by its stations
+  std::ostringstream log_a;
+  std::ostringstream log_b;
+  RunOutput out_a(OutputMode::plain, log_a);
+  RunOutput out_b(OutputMode::plain, log_b);
+  boost::asio::io_context io;  // one thread for both stations, heartbeats included
+  StationEngine station_a(io.get_executor(), a.config, store, writer, out_a);
+  StationEngine station_b(io.get_executor(), b.config, store, writer, out_b);
+  UnitRequest unit_a;
+  unit_a.unit_serial = "SIM-0001";
+  UnitRequest unit_b;
+  unit_b.unit_serial = "SIM-0002";
+  std::optional<RunResult> result_a;
+  std::optional<RunResult> result_b;
+  boost::asio::co_spawn(io, station_a.run_unit(unit_a), [&](std::exception_ptr e, RunResult r) {
+    EXPECT_FALSE(e);
+    result_a = r;
+  });
+  boost::asio::co_spawn(io, station_b.run_unit(unit_b), [&](std::exception_ptr e, RunResult r) {
+    EXPECT_FALSE(e);
+    result_b = r;
+  });
+  io.run();
+  ASSERT_TRUE(result_a && result_b);
+  ASSERT_EQ(result_a->exit_code, kExitPass) << result_a->message << "\n" << log_a.str();
+  ASSERT_EQ(result_b->exit_code, kExitPass) << result_b->message << "\n" << log_b.str();
+  EXPECT_NE(result_a->run_id, result_b->run_id);
+  expect_complete_run(a.config.db_path, result_a->run_id, a.config);
+  expect_complete_run(a.config.db_path, result_b->run_id, b.config);
+  EXPECT_EQ(store.run(result_b->run_id)->station_id, "line1-st2");
+  EXPECT_EQ(read_holding_register(a.rig->modbus_port(), 1, 8), 0);
+  EXPECT_EQ(read_holding_register(b.rig->modbus_port(), 1, 8), 0);
 }
 
 }  // namespace

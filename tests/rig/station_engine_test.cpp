@@ -22,6 +22,7 @@
 #include "compass/rig/station/certification.hpp"
 #include "compass/rig/station/recorder.hpp"
 #include "compass/rig/station/run_errors.hpp"
+#include "compass/rig/station/run_log.hpp"
 #include "compass/rig/station/unit_serial.hpp"
 
 namespace compass::rig {
@@ -236,6 +237,37 @@ TEST(UnitSerial, PathsControlCharactersLongAndHiddenNamesAreRefusedInOneLine) {
       EXPECT_EQ(std::string(e.what()), "--unit: " + problem);
     }
   }
+}
+
+/// Collects what a run shows.
+struct SeenEvents final : RunObserver {
+  std::vector<std::string> details;
+  void event(db::EventLevel, std::string_view, std::string_view detail, EventRole) override {
+    details.emplace_back(detail);
+  }
+  void progress(const ProgressState&) override {}
+  void position(const PositionReport&) override {}
+  void summary(const RunSummary&) override {}
+};
+
+TEST(RunLog, AFloodOfOneKindIsCoalescedIntoACountAndCountedInFull) {
+  db::RunStore store = db::RunStore::open_memory();
+  db::RecordWriter writer(store);
+  asio::io_context io;
+  Recorder recorder(io.get_executor(), store, writer);
+  SeenEvents seen;
+  RunLog log(seen, recorder);
+  for (int k = 0; k < 25; ++k) log.event(db::EventLevel::warning, "recheck", "again " + std::to_string(k));
+  log.event(db::EventLevel::info, "other", "a different kind is not held back");
+  EXPECT_EQ(seen.details.size(), static_cast<std::size_t>(kEventBurst) + 1);
+  log.flush();
+  ASSERT_EQ(seen.details.size(), static_cast<std::size_t>(kEventBurst) + 2);
+  EXPECT_EQ(seen.details.back(), "15 more recheck events");
+  EXPECT_EQ(log.warnings(), 25);  // every one counts
+  log.flush();  // nothing left
+  EXPECT_EQ(seen.details.size(), static_cast<std::size_t>(kEventBurst) + 2);
+  writer.flush();
+  EXPECT_EQ(store.events().size(), static_cast<std::size_t>(kEventBurst) + 2);
 }
 
 // ---- certification ----

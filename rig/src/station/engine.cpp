@@ -277,6 +277,7 @@ asio::awaitable<void> StationEngine::end_run(UnitRun& run, std::exception_ptr fa
     run.log.event(db::EventLevel::warning, "heartbeat",
                   fmt::format("disarming the heartbeat failed: {}; the table will latch fault 5", ec.message()));
   }
+  run.log.flush();
   co_await recorder_.drain();
   const std::string record_failure = recorder_.failure();
   if (!record_failure.empty() && !failure) {  // the run passed, but its log is incomplete

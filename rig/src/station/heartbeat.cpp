@@ -2,6 +2,7 @@
 #include "compass/rig/station/heartbeat.hpp"
 
 #include <algorithm>
+#include <optional>
 
 #include <boost/asio/co_spawn.hpp>
 #include <boost/asio/detached.hpp>
@@ -50,9 +51,11 @@ asio::awaitable<void> Heartbeat::loop() {
 
 asio::awaitable<void> Heartbeat::body() {
   const milliseconds period{config_.turntable.heartbeat_period_ms};
-  RetryPolicy policy = modbus_policy(config_.turntable.link, config_.turntable.reconnect_timeout_s);
+  const RetryPolicy policy = modbus_policy(config_.turntable.link, config_.turntable.reconnect_timeout_s);
+  const milliseconds stable = std::max(period, policy.max);  // restored: writing again for this long
   Backoff backoff(policy);
   bool failing = false;
+  std::optional<SteadyClock::time_point> ok_since;
   while (!stopping_) {
     const std::error_code ec = co_await table_->async_heartbeat();
     if (stopping_) break;
@@ -60,15 +63,20 @@ asio::awaitable<void> Heartbeat::body() {
     if (ec) {
       if (!failing) log_.event(db::EventLevel::warning, "heartbeat", fmt::format("heartbeat write failed: {}", ec.message()));
       failing = true;
+      ok_since.reset();
       backoff.failed();
       wait = std::max(period, backoff.next_delay());
       if (is_link_loss(ec) || ec == Errc::timeout) (void)co_await table_->async_reconnect();
       if (stopping_) break;
     } else {
       ++writes_;
-      if (failing) log_.event(db::EventLevel::info, "heartbeat", "heartbeat restored");
-      failing = false;
-      backoff.reset();
+      const auto now = SteadyClock::now();
+      if (failing && !ok_since) ok_since = now;
+      if (failing && now - *ok_since >= stable) {
+        log_.event(db::EventLevel::info, "heartbeat", "heartbeat restored");
+        failing = false;
+        backoff.reset();
+      }
     }
     wake_.expires_after(wait);
     boost::system::error_code ignored;

@@ -90,24 +90,22 @@ double angle_gap_deg(const AxisAngles& a, const AxisAngles& b) {
 
 }  // namespace
 
-/// The state of a link from its first failed request to its next completed one.
+/// The state of a link from its first failed request until it carries requests again: a link
+/// that was reconnected is on probation for the backoff's cap, and one that drops again meanwhile
+/// (a flap) is still in the same outage, with the same backoff and deadline.
 struct TableLink::Outage {
   explicit Outage(const RetryPolicy& policy) : backoff(policy) {}
   Backoff backoff;
   int retries = 0;           ///< retries of failed requests (each a `retry` event)
   int connects = 0;          ///< connection attempts
-  int drops = 0;             ///< links lost again after a successful connect
+  int drops = 0;             ///< links lost again after a successful connect, before a request completed
+  int flaps = 0;             ///< links lost again on probation, after requests completed
   bool lost = false;         ///< `connection_lost` reported
   bool reconnected = false;  ///< connected again; `reconnect` is reported with the next completed request
+  bool recovery_reported = false;
+  std::optional<SteadyClock::time_point> probation_since;  ///< first completed request after a reconnect
 
-  void clear() {
-    backoff.reset();
-    retries = 0;
-    connects = 0;
-    drops = 0;
-    lost = false;
-    reconnected = false;
-  }
+  void clear() { *this = Outage(backoff.policy()); }
 };
 
 TableLink::TableLink(asio::any_io_executor executor, const StationConfig& config, const StopToken& stop, RunLog& log)
@@ -151,19 +149,34 @@ asio::awaitable<void> TableLink::call(Device device, const char* what, const Ope
     stop_.check();
     const std::error_code ec = co_await op();
     if (!ec) {
+      const auto now = SteadyClock::now();
+      const double seconds = std::chrono::duration<double>(now - o.backoff.first_failure().value_or(now)).count();
+      const std::string endpoint = to_endpoint(cfg).describe();
       if (o.reconnected) {
-        std::string text = fmt::format("{} reconnected to {}", name, to_endpoint(cfg).describe());
-        if (o.connects > 1 || o.drops > 0) {
-          const double seconds =
-              std::chrono::duration<double>(SteadyClock::now() - o.backoff.first_failure().value_or(SteadyClock::now()))
-                  .count();
-          text += fmt::format(" (after {} connection attempts, {} links dropped at once, {:.1f} s)", o.connects, o.drops,
-                              seconds);
+        o.reconnected = false;
+        o.probation_since = now;
+        if (!o.recovery_reported) {
+          o.recovery_reported = true;
+          std::string text = fmt::format("{} reconnected to {}", name, endpoint);
+          if (o.connects > 1 || o.drops > 0) {
+            text += fmt::format(" (after {} connection attempts, {} links dropped at once, {:.1f} s)", o.connects,
+                                o.drops, seconds);
+          }
+          log_.event(db::EventLevel::info, "reconnect", text);
         }
-        log_.event(db::EventLevel::info, "reconnect", text);
+      } else if (!o.probation_since || now - *o.probation_since >= o.backoff.policy().max) {
+        if (o.flaps > 0) {
+          log_.event(db::EventLevel::info, "reconnect",
+                     fmt::format("{} link to {} stable again (dropped {} times after reconnecting, {:.1f} s)", name,
+                                 endpoint, o.flaps, seconds));
+        }
+        o.clear();
       }
-      o.clear();
       co_return;
+    }
+    if (o.probation_since) {  // dropped again soon after it came back: the same outage
+      ++o.flaps;
+      o.probation_since.reset();
     }
     if (ec == Errc::device_fault) {
       drivers::TableStatus st = co_await read_status();
@@ -215,6 +228,11 @@ asio::awaitable<void> TableLink::reconnect(Device device, const char* what, cons
     stop_.check();
     if (o.connects > 0) co_await stop_.sleep_for(o.backoff.next_delay());
     if (o.backoff.expired()) {
+      if (o.flaps > 0) {
+        throw Aborted(fmt::format("{} link to {} unstable: dropped {} times within {} s of reconnecting ({} connection "
+                                  "attempts, last: {})",
+                                  name, endpoint, o.flaps, config_.turntable.reconnect_timeout_s, o.connects, last));
+      }
       throw Aborted(fmt::format("{} link lost: no completed request from {} within {} s ({} connection attempts, last: {})",
                                 name, endpoint, config_.turntable.reconnect_timeout_s, o.connects, last));
     }

@@ -5,8 +5,9 @@
 // link busy with a long command or reconnecting never starves it. start() spawns the loop; it
 // sleeps on a timer that stop() cancels, and stop() waits for the loop on a second timer the
 // loop cancels when it ends (no polled flags). A failing write is one `heartbeat` event (and
-// one more when it is restored); while it fails, the connection is reconnected and the write
-// tried again after the link's backoff (at least one period, at most the backoff's cap). On a
+// one more once it has been writing again for the backoff's cap); while it fails, the
+// connection is reconnected and the write tried again after the link's backoff (at least one
+// period, at most the backoff's cap). On a
 // clean end, stop(disarm) writes 0 once the loop has ended, which disarms the table's
 // watchdog: the next run does not find fault 5 latched.
 //

@@ -3,9 +3,16 @@
 // the progress state (phase, positions done, positions left, last verification error) is kept
 // here and shown with each activity.
 //
+// Repeated events are coalesced: beyond kEventBurst events of one kind within kEventWindow,
+// further ones are only counted, and the next one shown and recorded says how many it stands
+// for ("(+N more <kind> events)"); flush() records what is still counted when the run ends. A
+// device that fails in a tight loop can neither flood the store nor the output.
+//
 // Thread safety: none; used from the engine's executor only.
 #pragma once
 
+#include <chrono>
+#include <map>
 #include <optional>
 #include <string>
 
@@ -14,6 +21,9 @@
 #include "compass/rig/station/run_observer.hpp"
 
 namespace compass::rig {
+
+inline constexpr int kEventBurst = 10;
+inline constexpr std::chrono::seconds kEventWindow{10};
 
 class RunLog {
  public:
@@ -26,6 +36,8 @@ class RunLog {
   /// Counted, shown and recorded; `station_level`: recorded without the run.
   void event(db::EventLevel level, const std::string& kind, const std::string& detail, bool station_level = false,
              EventRole role = EventRole::log);
+  /// Records, for every kind, the events still only counted.
+  void flush();
   /// Shown only (neither counted nor recorded).
   void show(db::EventLevel level, const std::string& kind, const std::string& detail) {
     observer_.event(level, kind, detail);
@@ -51,7 +63,18 @@ class RunLog {
  private:
   RunObserver& observer_;
   Recorder& recorder_;
+  struct Rate {
+    std::chrono::steady_clock::time_point window_start{};
+    int in_window = 0;
+    int coalesced = 0;  ///< counted, not yet shown
+    db::EventLevel level = db::EventLevel::info;
+    bool station_level = false;
+  };
+  void emit(db::EventLevel level, const std::string& kind, const std::string& detail, bool station_level,
+            EventRole role);
+
   db::RunId run_id_ = 0;
+  std::map<std::string, Rate> rates_;
   std::string phase_ = "connect";
   int done_ = 0;
   int count_ = 0;

@@ -8,9 +8,11 @@
 // retry) is reconnected, with the same backoff between connection attempts. A connection is
 // not a recovery: only a completed request ends an outage, so the backoff, the retry count and
 // the `reconnect_timeout_s` deadline run from the first failure to the next completed request,
-// however often the peer accepts and drops the connection meanwhile. One outage is one
-// `connection_lost` event and one `reconnect` event (with the count of attempts), whatever the
-// number of attempts in between. An outage that outlasts the deadline aborts the run resumable.
+// however often the peer accepts and drops the connection meanwhile. A reconnected link is on
+// probation for the backoff's cap: dropping again meanwhile continues the same outage (a
+// flapping link backs off too). One outage is one `connection_lost` event and one `reconnect`
+// event (with the count of attempts), whatever the number of attempts in between. An outage
+// that outlasts the deadline aborts the run resumable.
 //
 // Thread safety: none; used by one run on the engine's executor.
 #pragma once
