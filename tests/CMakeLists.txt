@@ -92,7 +92,9 @@ compass_add_test(test_rig
     rig/station_lock_test.cpp
     rig/config_paths_test.cpp
     rig/example_config_test.cpp
-  LIBS compass::rig compass::drivers compass::db fmt::fmt nlohmann_json::nlohmann_json)
+    rig/station_engine_test.cpp
+  LIBS compass::rig compass::drivers compass::db fmt::fmt nlohmann_json::nlohmann_json SQLite::SQLite3
+       PkgConfig::libmodbus)
 target_include_directories(test_rig PRIVATE ${PROJECT_SOURCE_DIR}/rig/src ${PROJECT_SOURCE_DIR}/tests/rig
                            ${PROJECT_SOURCE_DIR}/tests)
 add_dependencies(test_rig compass-rig)
