@@ -155,7 +155,9 @@ TEST(CompassRigProcess, SigintStopsTheTableThenDisarmsItsHeartbeat) {
   EXPECT_NE(read_holding_register(t.rig->modbus_port(), 1, 8), 0);
   ::kill(c.pid, SIGINT);
   EXPECT_EQ(wait_exit(c), kExitInterrupted) << slurp(c.out) << slurp(c.err);
-  EXPECT_FALSE(t.rig->world().table_status().moving);
+  // The stop was commanded before the disarm; the table then decelerates to rest.
+  EXPECT_FALSE(t.rig->world().table_status().in_position);
+  EXPECT_TRUE(wait_until([&] { return !t.rig->world().table_status().moving; }, 30s));
   EXPECT_EQ(read_holding_register(t.rig->modbus_port(), 1, 8), 0);
 }
 
