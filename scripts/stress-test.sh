@@ -14,8 +14,8 @@ build_dir="$root/build"
 repeat=20
 # Suites that run real time, real sockets, ptys, threads or child processes: the simulator and
 # the drivers, the record writer, whole station runs, the command line as a process, the
-# station claims, the crash tests.
-tests='^(SimWorld|SimRig|SimModbusServer|ModbusTurntable|ModbusFaults|ModbusEncoder|ModbusRtu|Mbpoll|CompassSerial|CompassRoundTrip|RecordWriter|RunStoreCrash|StationRun|CompassRigProcess|SimCommand|LockDir)\.'
+# station claims, the crash tests, the station engine and its recorder, concurrent store creation.
+tests='^(SimWorld|SimRig|SimModbusServer|ModbusTurntable|ModbusFaults|ModbusEncoder|ModbusRtu|Mbpoll|CompassSerial|CompassRoundTrip|RecordWriter|RunStoreCrash|StationRun|CompassRigProcess|SimCommand|LockDir|Recorder|StationEngine|StopToken|RunStoreCreation)\.'
 
 while [ $# -gt 0 ]; do
   case "$1" in
