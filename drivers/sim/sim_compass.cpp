@@ -17,6 +17,7 @@
 #include <cstdlib>
 #include <mutex>
 #include <numbers>
+#include <optional>
 #include <random>
 #include <stdexcept>
 #include <system_error>
@@ -252,9 +253,15 @@ struct SimCompass::Impl {
   }
 
   /// Sends one framed sentence, with the faults that apply to it.
-  void emit(std::string sentence, bool is_sample, bool absurd = false) {
+  /// A sample measured at `measured_at` whose sentence would leave later than kFreshness after
+  /// it (this thread was preempted, or waited for the lock) is not sent: false, and the caller
+  /// measures again. At a time scale of 50 a 4 ms stall is 200 ms of table motion, so a sample
+  /// measured on the move would otherwise reach a host that has seen the table settle since.
+  static constexpr auto kFreshness = std::chrono::microseconds(200);
+  bool emit(std::string sentence, bool is_sample, bool absurd = false,
+            std::optional<Clock::time_point> measured_at = std::nullopt) {
     std::unique_lock emitting(emit_mutex);
-    if (master < 0 || silent_now()) return;
+    if (master < 0 || silent_now()) return true;
     SimCompassFaults f;
     {
       std::lock_guard lock(mutex);
@@ -289,6 +296,7 @@ struct SimCompass::Impl {
       sentence.resize(cut);
     }
     out += sentence;
+    if (measured_at && Clock::now() - *measured_at > kFreshness) return false;
     write_bytes(out);
     bool go_away = false;
     {
@@ -319,15 +327,26 @@ struct SimCompass::Impl {
     emitting.unlock();
     changed.notify_all();
     if (go_away) disconnect();
+    return true;
   }
 
   void send_sample(double sim_time_s) {
+    // Measured and sent at once, like a unit; a try that went stale is measured again.
+    for (int attempt = 0;; ++attempt) {
+      const auto measured_at = Clock::now();
+      if (try_send_sample(sim_time_s, attempt < kSampleAttempts ? std::optional(measured_at) : std::nullopt)) return;
+    }
+  }
+  static constexpr int kSampleAttempts = 50;
+
+  /// False when the sample went stale before it left (nothing was sent).
+  bool try_send_sample(double sim_time_s, std::optional<Clock::time_point> measured_at) {
     AxisAngles table;
     try {
       table = true_table_angles ? true_table_angles(std::chrono::duration<double>(config.latency_ms / 1000.0))
                                 : AxisAngles{};
     } catch (...) {
-      return;  // no truth, no sample
+      return true;  // no truth, no sample
     }
     const calib::Attitude truth{calib::wrap_deg_360(table.heading_deg + config.north_offset_deg), table.pitch_deg,
                                 table.roll_deg};
@@ -337,7 +356,7 @@ struct SimCompass::Impl {
                          : t.base_c;
     const calib::RawReading raw = calib::simulate_reading(config.errors, config.field, truth, &noise_rng, temperature_c);
     CompassSample s;
-    s.sequence = sequence++;
+    s.sequence = sequence;
     s.device_time_ms = static_cast<std::uint64_t>(std::llround(sim_time_s * 1000.0));
     s.mag_raw_uT = {raw.mag_uT.x(), raw.mag_uT.y(), raw.mag_uT.z()};
     s.accel_raw_mps2 = {raw.accel_mps2.x(), raw.accel_mps2.y(), raw.accel_mps2.z()};
@@ -377,7 +396,9 @@ struct SimCompass::Impl {
         }
       }
     }
-    emit(protocol::format_sample(s), true, absurd);
+    if (!emit(protocol::format_sample(s), true, absurd, measured_at)) return false;
+    ++sequence;
+    return true;
   }
 
   void on_command(const std::string& line) {

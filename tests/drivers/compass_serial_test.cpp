@@ -6,6 +6,7 @@
 #include <cmath>
 #include <filesystem>
 #include <random>
+#include <atomic>
 #include <thread>
 #include <vector>
 
@@ -61,12 +62,23 @@ class CompassSerial : public ::testing::Test {
   }
 
   /// The raw reading a noise-free unit gives at the current true angles.
-  calib::RawReading expected_reading(double temperature_c) const {
-    const auto t = truth_.get();
+  calib::RawReading expected_reading(double temperature_c) const { return expected_reading(truth_.get(), temperature_c); }
+
+  calib::RawReading expected_reading(const drivers::AxisAngles& t, double temperature_c) const {
     const auto& c = sim_->config();
     return calib::simulate_reading(c.errors, c.field,
                                    {calib::wrap_deg_360(t.heading_deg + c.north_offset_deg), t.pitch_deg, t.roll_deg},
                                    nullptr, temperature_c);
+  }
+
+  bool matches(const drivers::CompassSample& s, const drivers::AxisAngles& t) const {
+    const auto r = expected_reading(t, s.temperature_c);
+    for (int i = 0; i < 3; ++i) {
+      if (std::abs(s.mag_raw_uT[i] - r.mag_uT[i]) > 6e-5 || std::abs(s.accel_raw_mps2[i] - r.accel_mps2[i]) > 6e-6) {
+        return false;
+      }
+    }
+    return true;
   }
 
   void expect_matches_truth(const drivers::CompassSample& s) const {
@@ -155,6 +167,37 @@ TEST_F(CompassSerial, StreamsSamplesThatMatchTheSimulatedTruth) {
   EXPECT_DOUBLE_EQ(sim_->rate_hz(), 0.0);
 }
 
+TEST_F(CompassSerial, ASampleMeasuredBeforeAStallIsMeasuredAgainNotSentStale) {
+  // The unit's thread stalls between measuring and sending (a preempted simulator at a time
+  // scale is the table moving on meanwhile): the stale sample must not be sent.
+  auto config = noise_free_config(4);
+  config.link_path = compass::test::temp_link_path("stale-sample");
+  const drivers::AxisAngles stalled{123.0, -41.0, 0.0};  // returned once, by the read that stalls
+  std::atomic<int> reads{0};
+  truth_.set({30.0, 10.0, 0.0});
+  sim_ = std::make_unique<sim::SimCompass>(config, [&] {
+    if (++reads != 5) return truth_.get();
+    truth_.set({200.0, 20.0, 0.0});
+    std::this_thread::sleep_for(20ms);
+    return stalled;
+  });
+  sim_->start();
+  auto unit = make_unit();
+  ASSERT_FALSE(run_op(io_, unit->async_set_rate(10)));
+  std::optional<std::uint64_t> previous;
+  for (int i = 0; i < 12; ++i) {
+    const auto s = run_op(io_, unit->async_next_sample(kPatient));
+    ASSERT_FALSE(s.error) << s.error.message();
+    EXPECT_FALSE(matches(s.value, stalled)) << "seq " << s.value.sequence << " was measured before the stall";
+    if (previous) {
+      EXPECT_EQ(s.value.sequence, *previous + 1);  // a sample measured again keeps its number
+    }
+    previous = s.value.sequence;
+  }
+  ASSERT_FALSE(run_op(io_, unit->async_set_rate(0)));
+  EXPECT_GE(reads.load(), 5);
+}
+
 TEST_F(CompassSerial, NoCorruptedSentenceEverReachesTheCaller) {
   auto config = noise_free_config(3);
   config.faults.garbage_rate = 0.5;
@@ -164,12 +207,22 @@ TEST_F(CompassSerial, NoCorruptedSentenceEverReachesTheCaller) {
   auto unit = make_unit();
   ASSERT_FALSE(run_op(io_, unit->async_set_rate(10)));
   int received = 0;
+  drivers::AxisAngles before = truth_.get();
+  bool changed = false;  // samples taken before the change may still be queued (a busy host)
   for (int i = 0; i < 150; ++i) {
-    if (i % 50 == 0) truth_.set({i * 2.3, -20.0 + i * 0.3, 0.0});
+    if (i % 50 == 0) {
+      before = truth_.get();
+      truth_.set({i * 2.3, -20.0 + i * 0.3, 0.0});
+      changed = true;
+    }
     const auto s = run_op(io_, unit->async_next_sample(kPatient));
     ASSERT_FALSE(s.error) << s.error.message();
-    // The truth changes between samples; a sample taken just before the change may be queued.
-    if (i % 50 != 0) expect_matches_truth(s.value);
+    if (changed && !matches(s.value, truth_.get())) {
+      EXPECT_TRUE(matches(s.value, before)) << "seq " << s.value.sequence << ": neither the old nor the new truth";
+    } else {
+      changed = false;  // from the first sample of the new truth on, every one has it
+      expect_matches_truth(s.value);
+    }
     ++received;
   }
   // Stop the stream: the ack comes after every sample sent before it.
