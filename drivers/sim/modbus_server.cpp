@@ -321,12 +321,13 @@ struct SimModbusServer::Impl {
     {
       std::lock_guard lock(mutex);
       ++counters.requests;
-      if (faults.drop_after_requests == 0) {
+      const bool droppable = faults.drop_function_code == 0 || query[header] == faults.drop_function_code;
+      if (droppable && faults.drop_after_requests == 0) {
         faults.drop_after_requests = -1;
         ++counters.dropped_connections;
         return Outcome::close;
       }
-      if (faults.drop_after_requests > 0) --faults.drop_after_requests;
+      if (droppable && faults.drop_after_requests > 0) --faults.drop_after_requests;
       if (faults.no_reply_requests > 0) {
         --faults.no_reply_requests;
         ++counters.ignored;
@@ -711,9 +712,10 @@ void SimModbusServer::set_exception_on_register(int unit_id, int address, std::u
   impl_->faults.exception_address = address;
 }
 
-void SimModbusServer::drop_connection_after(int requests) {
+void SimModbusServer::drop_connection_after(int requests, int function_code) {
   std::lock_guard lock(impl_->mutex);
   impl_->faults.drop_after_requests = requests;
+  impl_->faults.drop_function_code = function_code;
 }
 
 void SimModbusServer::close_on_accept(int connections) {

@@ -118,6 +118,7 @@ void read(TomlDocument& doc, SimRigConfig& c) {
     mf.exception_kind = kind == "input" ? drivers::sim::RegisterKind::input : drivers::sim::RegisterKind::holding;
     mf.drop_after_requests =
         static_cast<int>(m.get_int("drop_after_requests", mf.drop_after_requests, -1, 1'000'000'000));
+    mf.drop_function_code = static_cast<int>(m.get_int("drop_function_code", mf.drop_function_code, 0, 127));
     mf.accept_and_close = static_cast<int>(m.get_int("accept_and_close", mf.accept_and_close, -1, 1'000'000'000));
     m.check_unknown();
     s.check_unknown();

@@ -226,6 +226,22 @@ TEST(SimModbusServer, AReplyDelayLongerThanTheIdleTimeoutIsNotIdleness) {
   EXPECT_EQ(server.counters().idle_connections_closed, 0u);
 }
 
+TEST(SimModbusServer, ADropForOneFunctionCodeLeavesTheOthersAlone) {
+  sim::SimWorld world(test::Station::quiet_world());
+  sim::SimModbusServer server({}, world);
+  server.start();
+  Client heartbeat(server.port());
+  Client reader(server.port());
+  ASSERT_TRUE(heartbeat.connected() && reader.connected());
+  server.drop_connection_after(1, 4);  // one more read, then the next read's connection closes
+  for (int i = 0; i < 5; ++i) EXPECT_TRUE(heartbeat.write(8, static_cast<std::uint16_t>(i + 1)));  // writes: not counted
+  EXPECT_TRUE(reader.status().has_value());
+  EXPECT_FALSE(reader.status().has_value());  // dropped
+  EXPECT_TRUE(heartbeat.write(8, 9));         // the writer's connection is untouched
+  EXPECT_EQ(server.counters().dropped_connections, 1u);
+  server.stop();
+}
+
 TEST(SimModbusServer, AcceptAndCloseForNConnectionsAlwaysOrWhenTheSlotsAreFull) {
   sim::SimWorld world(test::Station::quiet_world());
   sim::SimServerConfig sc;

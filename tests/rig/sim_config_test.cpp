@@ -70,6 +70,7 @@ estop = true
 [faults.modbus]
 reply_delay_ms = 40
 drop_after_requests = 12
+drop_function_code = 4
 exception_code = 6
 exception_address = 8
 exception_register = "input"
@@ -95,6 +96,7 @@ bad_checksum_rate = 0.25
   EXPECT_TRUE(c.world.faults.estop);
   EXPECT_EQ(c.server.faults.reply_delay.count(), 40);
   EXPECT_EQ(c.server.faults.drop_after_requests, 12);
+  EXPECT_EQ(c.server.faults.drop_function_code, 4);
   EXPECT_EQ(c.server.faults.exception_code, 6);
   EXPECT_EQ(c.server.faults.exception_address, 8);
   EXPECT_EQ(c.server.faults.exception_kind, drivers::sim::RegisterKind::input);

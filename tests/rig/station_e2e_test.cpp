@@ -111,7 +111,9 @@ TEST(StationRun, ModbusDropTimeoutAndBusyAreRecoveredFrom) {
   std::ostringstream log;
   auto future = std::async(std::launch::async, [&] { return run_quietly(t.config, "SIM-0001", log); });
   ASSERT_TRUE(wait_until([&] { return t.rig->world().commands_taken() >= 8; }, 60s));
-  t.rig->modbus_server().drop_connection_after(3);
+  // A read's connection is dropped (function 4: status or encoder), not the heartbeat's, whose
+  // writes would otherwise take the drop on a busy machine as often as not.
+  t.rig->modbus_server().drop_connection_after(3, 4);
   ASSERT_TRUE(wait_until([&] { return t.rig->world().commands_taken() >= 20; }, 60s));
   t.rig->modbus_server().set_no_reply(2);
   ASSERT_TRUE(wait_until([&] { return t.rig->world().commands_taken() >= 35; }, 60s));

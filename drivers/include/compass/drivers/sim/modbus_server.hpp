@@ -49,6 +49,9 @@ struct ModbusFaults {
   RegisterKind exception_kind = RegisterKind::holding;  ///< (and its table)
   int drop_after_requests = -1;         ///< answer N more requests, then close the connection
                                         ///< on which the next one arrives (-1: never)
+  int drop_function_code = 0;           ///< only requests with this Modbus function code count
+                                        ///< and are dropped (e.g. 4: a status or encoder read,
+                                        ///< never a heartbeat write); 0: any request
   int accept_and_close = 0;             ///< close the next N TCP connections as soon as they are
                                         ///< accepted (-1: every one, 0: none)
 };
@@ -124,7 +127,9 @@ class SimModbusServer {
   void set_exception(std::uint8_t code, int requests);
   void set_exception_on_register(int unit_id, int address, std::uint8_t code,
                                  RegisterKind kind = RegisterKind::holding);
-  void drop_connection_after(int requests);
+  /// Answers `requests` more requests (with `function_code`, or any when 0), then closes the
+  /// connection of the next one.
+  void drop_connection_after(int requests, int function_code = 0);
   /// Closes the next `connections` TCP connections as soon as they are accepted (-1: every
   /// one, 0: none).
   void close_on_accept(int connections);
