@@ -11,6 +11,8 @@ add_library(compass_db
   src/writers.cpp
   src/readers.cpp
   src/canonical_samples.cpp
+  src/signing.cpp
+  src/certificate_payload.cpp
   src/record_writer.cpp
 )
 add_library(compass::db ALIAS compass_db)

@@ -29,7 +29,8 @@ compass_add_test(test_db
     db/crash_test.cpp
     db/record_writer_test.cpp
     db/read_only_test.cpp
-  LIBS compass::db SQLite::SQLite3)
+    db/signing_test.cpp
+  LIBS compass::db SQLite::SQLite3 nlohmann_json::nlohmann_json)
 # The migration tests make stores of earlier versions with the store's own (private) migrations.
 target_include_directories(test_db PRIVATE ${PROJECT_SOURCE_DIR}/db/src)
 # The crash test SIGKILLs this writer process at random moments.

@@ -81,8 +81,7 @@ CanonicalSamples::CanonicalSamples(std::optional<Phase> phase, std::string* text
   (text_ ? *text_ : buffer_).append(canonical_domain(phase));
 }
 
-void CanonicalSamples::add(const Row& r) {
-  std::string& out = text_ ? *text_ : buffer_;
+void CanonicalSamples::append_record(std::string& out, const Row& r) {
   put_le<std::uint8_t>(out, r.phase == Phase::calibration ? 0 : 1);
   put_le<std::int32_t>(out, r.index);
   put_le<std::uint32_t>(out, r.ordinal);
@@ -95,6 +94,11 @@ void CanonicalSamples::add(const Row& r) {
   put_f64(out, r.temperature_degC);
   put_le<std::uint8_t>(out, r.unit_heading_deg ? 1 : 0);
   put_f64(out, r.unit_heading_deg.value_or(0.0));
+}
+
+void CanonicalSamples::add(const Row& r) {
+  std::string& out = text_ ? *text_ : buffer_;
+  append_record(out, r);
   if (!text_ && buffer_.size() >= kHashChunk) flush();
 }
 
@@ -108,15 +112,46 @@ std::string CanonicalSamples::sha256_hex() {
   return sha_.hex_digest();
 }
 
+CanonicalDigests::Scope::Scope(std::optional<Phase> phase) {
+  buffer.reserve(kHashChunk + CanonicalSamples::kRecordBytes);
+  buffer.append(canonical_domain(phase));
+}
+
+void CanonicalDigests::Scope::flush() {
+  sha.update(buffer);
+  buffer.clear();
+}
+
+CanonicalDigests::CanonicalDigests() : all_(std::nullopt), calibration_(Phase::calibration), verification_(Phase::verification) {
+  record_.reserve(CanonicalSamples::kRecordBytes);
+}
+
+void CanonicalDigests::add(const CanonicalSamples::Row& row) {
+  record_.clear();
+  CanonicalSamples::append_record(record_, row);
+  for (Scope* scope : {&all_, row.phase == Phase::calibration ? &calibration_ : &verification_}) {
+    scope->buffer.append(record_);
+    if (scope->buffer.size() >= kHashChunk) scope->flush();
+  }
+}
+
+SamplesDigests CanonicalDigests::digests() {
+  SamplesDigests d;
+  for (auto [scope, out] : {std::pair{&all_, &d.all}, std::pair{&calibration_, &d.calibration},
+                            std::pair{&verification_, &d.verification}}) {
+    scope->flush();
+    *out = scope->sha.hex_digest();
+  }
+  return d;
+}
+
 }  // namespace detail
 
-std::string RunStore::canonical_samples_text(const std::vector<Position>& positions, std::optional<Phase> phase) {
-  std::size_t n = 0;
-  for (const auto& p : positions)
-    if (!phase || p.phase == *phase) n += p.samples.size();
-  std::string out;
-  out.reserve(detail::canonical_domain(phase).size() + n * detail::CanonicalSamples::kRecordBytes);
-  detail::CanonicalSamples canonical(phase, &out);
+namespace {
+
+/// Calls f(row) for every sample of `positions` (only those of `phase`, if given), in order.
+template <class F>
+void for_each_row(const std::vector<Position>& positions, std::optional<Phase> phase, F&& f) {
   detail::CanonicalSamples::Row row;
   for (const auto& p : positions) {
     if (phase && p.phase != *phase) continue;
@@ -132,11 +167,29 @@ std::string RunStore::canonical_samples_text(const std::vector<Position>& positi
       row.accel_raw_mps2 = s.accel_raw_mps2;
       row.temperature_degC = s.temperature_degC;
       row.unit_heading_deg = s.unit_heading_deg;
-      canonical.add(row);
+      f(row);
       ++row.ordinal;
     }
   }
+}
+
+}  // namespace
+
+std::string RunStore::canonical_samples_text(const std::vector<Position>& positions, std::optional<Phase> phase) {
+  std::size_t n = 0;
+  for (const auto& p : positions)
+    if (!phase || p.phase == *phase) n += p.samples.size();
+  std::string out;
+  out.reserve(detail::canonical_domain(phase).size() + n * detail::CanonicalSamples::kRecordBytes);
+  detail::CanonicalSamples canonical(phase, &out);
+  for_each_row(positions, phase, [&](const detail::CanonicalSamples::Row& row) { canonical.add(row); });
   return out;
+}
+
+SamplesDigests RunStore::samples_digests(const std::vector<Position>& positions) {
+  detail::CanonicalDigests digests;
+  for_each_row(positions, std::nullopt, [&](const detail::CanonicalSamples::Row& row) { digests.add(row); });
+  return digests.digests();
 }
 
 std::string RunStore::sha256_hex(std::string_view bytes) {
@@ -149,71 +202,91 @@ std::string RunStore::sha256_hex(std::string_view bytes) {
 
 using detail::StatementUse;
 
+namespace {
+
+/// Steps the store's rows of a run's samples (one phase, or both) in (phase, index, ordinal)
+/// order and calls f(row) for each: the same rows, in the same order, as positions(run, phase)
+/// and canonical_samples_text(), and no Sample is built. As in positions(), the positions
+/// first, then only the samples' own columns. `impl` is the store's (its type is deduced: it is
+/// private to RunStore).
+template <class Impl, class F>
+void stream_rows(Impl& impl, RunId run, std::optional<Phase> phase, F&& f) {
+  const char* const first = phase ? to_string(*phase) : "calibration";
+  const char* const last = phase ? to_string(*phase) : "verification";
+  struct Where {
+    PositionId id;
+    Phase phase;
+    std::int32_t index;
+    std::array<double, 3> truth;
+  };
+  std::vector<Where> where;
+  {
+    StatementUse s(impl.stmt(
+        "SELECT id, phase, idx, truth_heading_deg, truth_pitch_deg, truth_roll_deg FROM positions "
+        "WHERE run_id = ?1 AND phase BETWEEN ?2 AND ?3 ORDER BY phase, idx"));
+    s->bind(1, run);
+    s->bind(2, first);
+    s->bind(3, last);
+    while (s->step())
+      where.push_back({s->column_int(0), s->column_bytes(1) == "calibration" ? Phase::calibration : Phase::verification,
+                       static_cast<std::int32_t>(s->column_int(2)),
+                       {s->column_double(3), s->column_double(4), s->column_double(5)}});
+  }
+  StatementUse s(impl.stmt(
+      "SELECT s.position_id, s.sequence, s.device_time_ms, s.host_monotonic_ns, s.mag_x_uT, s.mag_y_uT, "
+      "s.mag_z_uT, s.accel_x_mps2, s.accel_y_mps2, s.accel_z_mps2, s.temperature_degC, s.unit_heading_deg "
+      "FROM positions p JOIN samples s ON s.position_id = p.id "
+      "WHERE p.run_id = ?1 AND p.phase BETWEEN ?2 AND ?3 ORDER BY p.phase, p.idx, s.ordinal"));
+  s->bind(1, run);
+  s->bind(2, first);
+  s->bind(3, last);
+  detail::CanonicalSamples::Row row;
+  std::size_t k = 0;
+  bool started = false;
+  while (s->step()) {
+    const PositionId id = s->column_int(0);
+    if (!started || where[k].id != id) {
+      if (started) ++k;
+      while (k < where.size() && where[k].id != id) ++k;
+      if (k == where.size())
+        throw DbError(DbErrorKind::damaged, impl.file() + ": samples of run " + std::to_string(run) + " out of position order");
+      started = true;
+      row.phase = where[k].phase;
+      row.index = where[k].index;
+      row.truth = where[k].truth;
+      row.ordinal = 0;
+    }
+    row.sequence = s->column_int(1);
+    row.device_time_ms = s->column_int(2);
+    row.host_monotonic_ns = s->column_int(3);
+    row.mag_raw_uT = {s->column_double(4), s->column_double(5), s->column_double(6)};
+    row.accel_raw_mps2 = {s->column_double(7), s->column_double(8), s->column_double(9)};
+    row.temperature_degC = s->column_double(10);
+    row.unit_heading_deg = s->column_optional_double(11);
+    f(row);
+    ++row.ordinal;
+  }
+}
+
+}  // namespace
+
 std::string RunStore::samples_sha256(RunId run, std::optional<Phase> phase) const {
   return impl_->read([&]() -> std::string {
     if (!this->run(run))
       throw DbError(DbErrorKind::not_found, impl_->file() + ": run " + std::to_string(run) + " does not exist");
-    // The same rows, in the same order, as positions(run, phase) and canonical_samples_text(),
-    // serialized as they are stepped: no Sample is built. As in positions(), the positions
-    // first, then only the samples' own columns.
-    const char* const first = phase ? to_string(*phase) : "calibration";
-    const char* const last = phase ? to_string(*phase) : "verification";
-    struct Where {
-      PositionId id;
-      Phase phase;
-      std::int32_t index;
-      std::array<double, 3> truth;
-    };
-    std::vector<Where> where;
-    {
-      StatementUse s(impl_->stmt(
-          "SELECT id, phase, idx, truth_heading_deg, truth_pitch_deg, truth_roll_deg FROM positions "
-          "WHERE run_id = ?1 AND phase BETWEEN ?2 AND ?3 ORDER BY phase, idx"));
-      s->bind(1, run);
-      s->bind(2, first);
-      s->bind(3, last);
-      while (s->step())
-        where.push_back({s->column_int(0), s->column_bytes(1) == "calibration" ? Phase::calibration : Phase::verification,
-                         static_cast<std::int32_t>(s->column_int(2)),
-                         {s->column_double(3), s->column_double(4), s->column_double(5)}});
-    }
-    StatementUse s(impl_->stmt(
-        "SELECT s.position_id, s.sequence, s.device_time_ms, s.host_monotonic_ns, s.mag_x_uT, s.mag_y_uT, "
-        "s.mag_z_uT, s.accel_x_mps2, s.accel_y_mps2, s.accel_z_mps2, s.temperature_degC, s.unit_heading_deg "
-        "FROM positions p JOIN samples s ON s.position_id = p.id "
-        "WHERE p.run_id = ?1 AND p.phase BETWEEN ?2 AND ?3 ORDER BY p.phase, p.idx, s.ordinal"));
-    s->bind(1, run);
-    s->bind(2, first);
-    s->bind(3, last);
     detail::CanonicalSamples canonical(phase);
-    detail::CanonicalSamples::Row row;
-    std::size_t k = 0;
-    bool started = false;
-    while (s->step()) {
-      const PositionId id = s->column_int(0);
-      if (!started || where[k].id != id) {
-        if (started) ++k;
-        while (k < where.size() && where[k].id != id) ++k;
-        if (k == where.size())
-          throw DbError(DbErrorKind::damaged,
-                        impl_->file() + ": samples of run " + std::to_string(run) + " out of position order");
-        started = true;
-        row.phase = where[k].phase;
-        row.index = where[k].index;
-        row.truth = where[k].truth;
-        row.ordinal = 0;
-      }
-      row.sequence = s->column_int(1);
-      row.device_time_ms = s->column_int(2);
-      row.host_monotonic_ns = s->column_int(3);
-      row.mag_raw_uT = {s->column_double(4), s->column_double(5), s->column_double(6)};
-      row.accel_raw_mps2 = {s->column_double(7), s->column_double(8), s->column_double(9)};
-      row.temperature_degC = s->column_double(10);
-      row.unit_heading_deg = s->column_optional_double(11);
-      canonical.add(row);
-      ++row.ordinal;
-    }
+    stream_rows(*impl_, run, phase, [&](const detail::CanonicalSamples::Row& row) { canonical.add(row); });
     return canonical.sha256_hex();
+  });
+}
+
+SamplesDigests RunStore::samples_digests(RunId run) const {
+  return impl_->read([&]() -> SamplesDigests {
+    if (!this->run(run))
+      throw DbError(DbErrorKind::not_found, impl_->file() + ": run " + std::to_string(run) + " does not exist");
+    detail::CanonicalDigests digests;
+    stream_rows(*impl_, run, std::nullopt, [&](const detail::CanonicalSamples::Row& row) { digests.add(row); });
+    return digests.digests();
   });
 }
 

@@ -49,6 +49,8 @@ class CanonicalSamples {
     std::optional<double> unit_heading_deg;
   };
   static constexpr std::size_t kRecordBytes = 122;
+  /// Appends the 122-byte record of `row` to `out`.
+  static void append_record(std::string& out, const Row& row);
 
   /// Hashes the records (the default); with `text`, appends them to *text instead.
   explicit CanonicalSamples(std::optional<Phase> phase, std::string* text = nullptr);
@@ -61,6 +63,24 @@ class CanonicalSamples {
   std::string* text_;
   std::string buffer_;  ///< records not yet hashed
   Sha256 sha_;
+};
+
+/// The three digests of SamplesDigests from one sequence of rows (both phases, in order).
+class CanonicalDigests {
+ public:
+  CanonicalDigests();
+  void add(const CanonicalSamples::Row& row);
+  SamplesDigests digests();
+
+ private:
+  struct Scope {
+    explicit Scope(std::optional<Phase> phase);
+    void flush();
+    std::string buffer;
+    Sha256 sha;
+  };
+  std::string record_;
+  Scope all_, calibration_, verification_;
 };
 
 }  // namespace compass::db::detail

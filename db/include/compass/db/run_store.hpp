@@ -187,6 +187,16 @@ struct Calibration {
 /// Length of an Ed25519 signature (RFC 8032).
 inline constexpr std::size_t kEd25519SignatureBytes = 64;
 
+/// The SHA-256 digests (lower-case hex) of a run's raw samples a certificate rests on: both
+/// phases (Certificate::samples_sha256) and each phase alone, each in the canonical
+/// serialization with its own domain line (RunStore::samples_sha256).
+struct SamplesDigests {
+  std::string all;
+  std::string calibration;
+  std::string verification;
+  bool operator==(const SamplesDigests&) const = default;
+};
+
 /// A unit's verdict on its verification positions, and the hash of the raw data it rests on.
 /// A run has at most one certificate of its own (source run), resting on the run's own
 /// calibration; replays add rows with source replay.
@@ -331,6 +341,11 @@ class RunStore {
   /// after a domain line naming what is covered. Certificate::samples_sha256 is that of both
   /// phases. Streamed from the store (no copy of the samples is built).
   std::string samples_sha256(RunId run, std::optional<Phase> phase = std::nullopt) const;
+  /// The three digests of samples_sha256(run), samples_sha256(run, calibration) and
+  /// samples_sha256(run, verification), from one pass over the run's samples.
+  SamplesDigests samples_digests(RunId run) const;
+  /// The same of positions in memory (as positions() returns them).
+  static SamplesDigests samples_digests(const std::vector<Position>& positions);
   /// The canonical serialization itself (what samples_sha256 hashes), of `positions` or of
   /// those of `phase` among them.
   static std::string canonical_samples_text(const std::vector<Position>& positions,
