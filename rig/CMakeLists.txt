@@ -27,6 +27,7 @@ add_library(compass_station
   src/station/run_ledger.cpp
   src/station/position_runner.cpp
   src/station/certification.cpp
+  src/station/certificate_signing.cpp
   src/station/unit_serial.cpp
   src/station/run_summary.cpp
   src/station/engine.cpp

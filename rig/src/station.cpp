@@ -24,6 +24,8 @@ namespace asio = boost::asio;
 RunResult run_station(const StationConfig& config, const RunOptions& options) {
   // Before anything else: the serial names files and claims.
   check_unit_serial(options.unit_serial);
+  // A key that is configured but cannot be used refuses the run before anything is touched.
+  const StationKey key = load_station_key(config);
   // Before the store or any device is touched: nobody else is driving this table, reading this
   // port or recording this unit in this store.
   const std::vector<ResourceLock> claims = claim_station(config, options.unit_serial);
@@ -32,7 +34,7 @@ RunResult run_station(const StationConfig& config, const RunOptions& options) {
   db::RecordWriter writer(store);
 
   asio::io_context io;
-  StationEngine engine(io.get_executor(), config, store, writer, output);
+  StationEngine engine(io.get_executor(), config, store, writer, output, key);
 
   asio::signal_set signals(io);
   std::function<void(const boost::system::error_code&, int)> on_signal;

@@ -12,6 +12,7 @@
 #include "compass/rig/demo.hpp"
 #include "compass/rig/station/unit_serial.hpp"
 #include "compass/rig/station.hpp"
+#include "compass/db/signing.hpp"
 
 namespace compass::rig::cli {
 
@@ -21,6 +22,7 @@ struct DemoArgs {
   std::string db = "compass-rig-demo.db";
   std::string unit = "SIM-0001";
   double time_scale = kDemoTimeScale;
+  std::string signing_key;
   OutputFlags output;
 };
 
@@ -35,15 +37,25 @@ void add_demo_command(CLI::App& app, int& exit_code) {
   sub->add_option("--time-scale", args->time_scale, "simulated seconds per wall second")
       ->check(CLI::Range(1.0, 200.0))
       ->capture_default_str();
+  sub->add_option("--signing-key", args->signing_key,
+                  "station private key (compass-rig keygen) to sign the certificate with (default: unsigned)");
   add_output_flags(*sub, args->output);
   sub->callback([args, &exit_code] {
     if (args->unit.empty()) throw UsageError("--unit: the serial number must not be empty");
     check_unit_serial(args->unit);  // before the simulated unit is made with it
+    if (!args->signing_key.empty()) {  // refused before the simulators start
+      try {
+        (void)db::SigningKey::load(args->signing_key);
+      } catch (const db::KeyError& e) {
+        throw UsageError(fmt::format("--signing-key: {}", e.what()));
+      }
+    }
     drivers::sim::SimRigConfig sim_config = demo_sim_config(args->unit, args->time_scale);
     drivers::sim::SimRig rig(sim_config);
     rig.start();
     StationConfig config = demo_station_config(rig.modbus_port(), rig.compass_pty_path(), args->time_scale);
     config.db_path = args->db;
+    config.signing_key = args->signing_key;
     RunOptions options;
     options.unit_serial = args->unit;
     options.output = output_mode(args->output);

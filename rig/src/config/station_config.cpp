@@ -221,6 +221,13 @@ StationConfig parse_station_config(std::string_view text, const std::string& sou
     if (c.station_id.empty()) s.fail("id", "expected a station name, got \"\"");
     c.station_description = s.get_string("description", c.station_description);
     c.operator_name = s.get_string("operator", c.operator_name);
+    if (s.has("signing_key")) {
+      const std::string key = s.get_string("signing_key", "");
+      if (key.empty()) s.fail("signing_key", "expected the path of the station's private key (compass-rig keygen), got \"\"");
+      // Relative to the file's directory, as every path of the file (docs/configuration.md, "Paths").
+      const std::filesystem::path p = key;
+      c.signing_key = p.is_relative() && !base_dir.empty() ? base_dir / p : p;
+    }
     s.check_unknown();
   }
   {
@@ -378,6 +385,7 @@ std::string to_toml(const StationConfig& c) {
   out << "[station]\nid = " << config::toml_quote(c.station_id) << "\n";
   out << "description = " << config::toml_quote(c.station_description) << "\n";
   out << "operator = " << config::toml_quote(c.operator_name) << "\n";
+  if (!c.signing_key.empty()) out << "signing_key = " << config::toml_quote(c.signing_key.string()) << "\n";
   out << "\n[turntable]\n";
   write_link(out, c.turntable.link);
   const TurntableConfig& t = c.turntable;

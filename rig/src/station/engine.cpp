@@ -2,6 +2,7 @@
 #include "compass/rig/station/engine.hpp"
 
 #include <filesystem>
+#include <stdexcept>
 
 #include <boost/asio/dispatch.hpp>
 #include <fmt/format.h>
@@ -48,8 +49,17 @@ struct StationEngine::UnitRun {
 };
 
 StationEngine::StationEngine(asio::any_io_executor executor, const StationConfig& config, db::RunStore& store,
-                             db::RecordWriter& writer, RunObserver& observer)
-    : executor_(executor), config_(config), store_(store), observer_(observer), recorder_(executor, store, writer) {}
+                             db::RecordWriter& writer, RunObserver& observer, StationKey key)
+    : executor_(executor),
+      config_(config),
+      store_(store),
+      observer_(observer),
+      key_(std::move(key)),
+      recorder_(executor, store, writer) {
+  if (!config_.signing_key.empty() && !key_)
+    throw std::invalid_argument(fmt::format("{}: [station] signing_key {} is configured but was not loaded",
+                                            config_.source_name, config_.signing_key.string()));
+}
 
 StationEngine::~StationEngine() = default;
 
@@ -78,6 +88,11 @@ asio::awaitable<RunResult> StationEngine::run_unit(const UnitRequest& request) {
     run.heartbeat.start();
     co_await run.ledger.begin(run.unit.identity(), request);
     run.result.run_id = run.ledger.run_id();
+    if (!key_) {
+      run.log.event(db::EventLevel::warning, "unsigned",
+                    "no [station] signing_key is configured: the certificate of this run will be unsigned "
+                    "(compass-rig keygen makes a station key)");
+    }
     co_await run.table.prepare();
     co_await run.unit.start_streaming();
     co_await run.runner.run_phase(db::Phase::calibration, config_.schedule.positions,
@@ -108,9 +123,7 @@ asio::awaitable<void> StationEngine::calibrate_and_write(UnitRun& run) {
   const StationConfig& config = config_;
   Fitted fitted = co_await recorder_.query([&](db::RunStore& store) {
     Fitted f;
-    for (const db::Calibration& c : store.calibrations(run_id)) {
-      if (c.source == db::Source::run) f.calibration = c;
-    }
+    f.calibration = store.run_calibration(run_id);  // a resumed run keeps the one it wrote
     if (f.calibration) return f;
     const auto positions = store.positions(run_id, db::Phase::calibration);
     const auto samples = to_calib_samples(positions, north_offset_deg);
@@ -156,19 +169,19 @@ asio::awaitable<void> StationEngine::certify_and_finish(UnitRun& run) {
   const double north_offset_deg = run.ledger.north_offset_deg();
   const double limit_deg = run.ledger.limit_deg();
   const db::Calibration& calibration = *run.calibration;
+  const drivers::UnitIdentity& identity = run.unit.identity();
+  const db::SigningKey* key = key_.get();
   const Certified c = co_await recorder_.query([&](db::RunStore& store) {
     Certified out;
     const auto positions = store.positions(run_id, db::Phase::verification);
     out.positions = positions.size();
     out.result = certify_positions(from_db(calibration), positions, north_offset_deg, limit_deg);
-    std::optional<db::Certificate> existing;
-    for (const db::Certificate& k : store.certificates(run_id)) {
-      if (k.source == db::Source::run) existing = k;
-    }
-    if (existing) {
+    if (auto existing = store.run_certificate(run_id)) {  // resumed after it was stored
       out.stored = *existing;
     } else {
-      out.stored = to_db(out.result, run_id, calibration.id, store.samples_sha256(run_id), db::Source::run);
+      const db::Run row = store.run(run_id).value();
+      out.stored = to_db(out.result, run_id, calibration.id, std::string(), db::Source::run);
+      sign_certificate(out.stored, row, calibration, identity.model, identity.firmware, store.samples_digests(run_id), key);
       out.stored.id = store.store_certificate(out.stored);
     }
     return out;
@@ -202,6 +215,7 @@ asio::awaitable<void> StationEngine::certify_and_finish(UnitRun& run) {
   s.verification_samples = c.result.certificate.errors.count;
   s.calibration_positions = config_.schedule.positions.size();
   s.samples_sha256 = d.samples_sha256;
+  s.key_fingerprint = d.signature ? d.key_fingerprint : std::nullopt;
   s.calibration = calibration;
   s.warnings = run.log.warnings();
   s.errors = run.log.errors();

@@ -34,6 +34,8 @@ std::string summary_text(const RunSummary& s) {
                       c.accel_offset_mps2[2]);
   text += fmt::format("  events          {} warnings, {} errors\n", s.warnings, s.errors);
   text += fmt::format("  data            {} (run {}, samples sha256 {}...)\n", s.db, s.run_id, s.samples_sha256.substr(0, 16));
+  text += s.key_fingerprint ? fmt::format("  signature       Ed25519, station key {}\n", *s.key_fingerprint)
+                            : std::string("  signature       UNSIGNED (no [station] signing_key)\n");
   text += fmt::format("  time            {:.1f} s\n", s.elapsed_s);
   return text;
 }
@@ -54,6 +56,8 @@ nlohmann::json summary_json(const RunSummary& s) {
                    {"limit_deg", s.limit_deg},
                    {"unit_heading_peak_error_deg", s.unit_heading_peak_error_deg},
                    {"samples_sha256", s.samples_sha256},
+                   {"signed", s.key_fingerprint.has_value()},
+                   {"key_fingerprint", s.key_fingerprint ? nlohmann::json(*s.key_fingerprint) : nlohmann::json(nullptr)},
                    {"db", s.db},
                    {"warnings", s.warnings},
                    {"errors", s.errors},

@@ -49,6 +49,8 @@ struct RunOptions {
 
 /// Runs one unit through the whole sequence against the devices the configuration names.
 /// Throws config::ConfigError / db::DbError for bad configuration or an unusable database,
+/// std::runtime_error when [station] signing_key names a key that cannot be used (before the
+/// store is opened),
 /// and ResourceBusy (station_lock.hpp) when another run holds the table, the compass port or
 /// the unit's record, all before anything is sent to the table; device failures come back in
 /// RunResult.

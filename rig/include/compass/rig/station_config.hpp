@@ -87,6 +87,9 @@ struct StationConfig {
   std::string station_id = "line1-st1";
   std::string station_description;
   std::string operator_name;
+  /// The station's Ed25519 private key (PEM, compass-rig keygen), resolved relative to the
+  /// configuration file; empty: certificates are stored unsigned.
+  std::filesystem::path signing_key;
 
   TurntableConfig turntable;
   EncoderConfig encoder;

@@ -4,7 +4,8 @@
 // run_unit() is the sequence: connect the table, the heartbeat's own connection, the encoder and
 // the unit (identified against the serial the operator gave); start the heartbeat; begin (or
 // resume) the run in the store; prepare the table; the calibration phase; fit, store and write
-// the calibration into the unit; the verification phase; certify. Whatever ends it early is
+// the calibration into the unit; the verification phase; certify, signed with the station's key
+// (certificate_signing.hpp). Whatever ends it early is
 // classified (run_errors.hpp) into the exit code, the run's state (interrupted = resumable, or
 // failed) and a one-line message. The pieces it is made of (TableLink, UnitLink, Heartbeat,
 // Recorder, RunLedger, PositionRunner, certification, RunObserver) are each in a header of
@@ -30,6 +31,7 @@
 #include "compass/db/record_writer.hpp"
 #include "compass/db/run_store.hpp"
 #include "compass/rig/station/backoff.hpp"
+#include "compass/rig/station/certificate_signing.hpp"
 #include "compass/rig/station/recorder.hpp"
 #include "compass/rig/station/run_errors.hpp"
 #include "compass/rig/station/run_ledger.hpp"
@@ -50,9 +52,12 @@ struct RunResult {
 
 class StationEngine {
  public:
-  /// `config`, `store`, `writer` (on `store`) and `observer` outlive the engine.
+  /// `config`, `store`, `writer` (on `store`) and `observer` outlive the engine. `key` is
+  /// config's [station] signing_key, loaded (load_station_key); null: certificates are stored
+  /// unsigned, and each run says so once. Throws std::invalid_argument when the configuration
+  /// names a key but none is given (it would silently sign nothing).
   StationEngine(boost::asio::any_io_executor executor, const StationConfig& config, db::RunStore& store,
-                db::RecordWriter& writer, RunObserver& observer);
+                db::RecordWriter& writer, RunObserver& observer, StationKey key = nullptr);
   ~StationEngine();
   StationEngine(const StationEngine&) = delete;
   StationEngine& operator=(const StationEngine&) = delete;
@@ -78,6 +83,7 @@ class StationEngine {
   const StationConfig& config_;
   db::RunStore& store_;
   RunObserver& observer_;
+  StationKey key_;
   StopSource stop_;
   Recorder recorder_;  ///< last: its thread ends before the rest goes
 };

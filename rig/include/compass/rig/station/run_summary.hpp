@@ -5,6 +5,7 @@
 #pragma once
 
 #include <cstddef>
+#include <optional>
 #include <string>
 
 #include <nlohmann/json.hpp>
@@ -31,6 +32,7 @@ struct RunSummary {
   std::size_t verification_samples = 0;
   std::size_t calibration_positions = 0;  ///< configured
   std::string samples_sha256;
+  std::optional<std::string> key_fingerprint;  ///< the key that signed the certificate; none: unsigned
   db::Calibration calibration;
   int warnings = 0;
   int errors = 0;
