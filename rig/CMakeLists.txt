@@ -70,6 +70,7 @@ add_library(compass_rig
   src/cli/export_command.cpp
   src/cli/verify_command.cpp
   src/cli/report_command.cpp
+  src/cli/keygen_command.cpp
 )
 add_library(compass::rig ALIAS compass_rig)
 target_include_directories(compass_rig
