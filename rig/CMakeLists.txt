@@ -44,6 +44,7 @@ add_library(compass_station
   src/calibration_io.cpp
   src/records.cpp
   src/report.cpp
+  src/certificate_check.cpp
   ${COMPASS_GIT_REVISION_CPP}
 )
 add_library(compass::station ALIAS compass_station)
