@@ -15,6 +15,7 @@
 
 #include "compass/calib/attitude.hpp"
 #include "compass/calib/heading.hpp"
+#include "compass/db/signing.hpp"
 #include "records.hpp"
 
 namespace compass::rig {
@@ -89,12 +90,16 @@ std::string matrix_html(const std::array<double, 9>& m) {
 
 std::string vector_html(const std::array<double, 3>& v) { return fmt::format("[{:.4f}, {:.4f}, {:.4f}]", v[0], v[1], v[2]); }
 
-/// The run's original certificate (source=run), else its latest one.
+/// The run's own certificate (source run): a replay never stands in for it.
 std::optional<db::Certificate> certificate_of(const db::RunStore& store, db::RunId run) {
-  if (auto own = store.run_certificate(run)) return own;
-  const auto certificates = store.certificates(run);
-  if (!certificates.empty()) return certificates.back();
-  return std::nullopt;
+  return store.run_certificate(run);
+}
+
+/// Who signed a certificate, for a table cell: the key's fingerprint, or "unsigned".
+std::string signer_html(const db::Certificate& c, bool full) {
+  if (!c.signature) return "<span class=\"bad\">unsigned</span>";
+  const std::string fp = c.key_fingerprint.value_or("?");
+  return "<code>" + escape(full ? fp : fp.substr(0, 16) + "...") + "</code>";
 }
 
 std::string verdict_class(const std::optional<db::Certificate>& c) {
@@ -203,8 +208,8 @@ std::string unit_report_html(const db::RunStore& store, const std::string& seria
   std::optional<db::Calibration> calibration;
   if (certificate) {
     calibration = store.calibration(certificate->calibration_id);
-  } else if (const auto cals = store.calibrations(run->id); !cals.empty()) {
-    calibration = cals.front();
+  } else {
+    calibration = store.run_calibration(run->id);
   }
   const auto verification = store.positions(run->id, db::Phase::verification);
   const std::size_t calibration_positions = store.positions(run->id, db::Phase::calibration).size();
@@ -212,7 +217,8 @@ std::string unit_report_html(const db::RunStore& store, const std::string& seria
 
   std::string b;
   b += fmt::format("<h1>Compass unit {}</h1>\n", escape(unit->serial));
-  b += fmt::format("<p><span class=\"verdict {}\">{}</span></p>\n", verdict_class(certificate), verdict_text(certificate));
+  b += fmt::format("<p><span class=\"verdict {}\">{}</span>{}</p>\n", verdict_class(certificate), verdict_text(certificate),
+                   certificate && !certificate->signature ? " <span class=\"bad\">UNSIGNED</span>" : "");
   std::string reason;
   if (certificate) {
     const auto detail = nlohmann::json::parse(certificate->detail_json, nullptr, false);
@@ -243,6 +249,16 @@ std::string unit_report_html(const db::RunStore& store, const std::string& seria
     b += row("samples SHA-256 now", "<code>" + escape(samples_now) + "</code>");
     b += row("check", ok ? "<span class=\"ok\">matches: the certificate rests on the recorded samples</span>"
                          : "<span class=\"bad\">DOES NOT MATCH: the samples changed after certification</span>");
+    if (certificate->signature) {
+      b += row("signature", "Ed25519 by the station key with fingerprint " + signer_html(*certificate, true));
+      b += row("signature (base64)", "<code>" + escape(db::base64_encode(*certificate->signature)) + "</code>");
+      b += row("signed payload", "<code>" + escape(certificate->payload.value_or("")) + "</code>");
+      b += row("checking it", "<code>compass-rig verify --db FILE --trust STATION.pub</code> (this page does not check "
+                              "signatures)");
+    } else {
+      b += row("signature", "<span class=\"bad\">unsigned</span>: no station key signed this certificate, so nothing "
+                            "proves where it came from");
+    }
   } else {
     b += row("samples SHA-256 now", "<code>" + escape(samples_now) + "</code>");
   }
@@ -314,12 +330,12 @@ std::string unit_report_html(const db::RunStore& store, const std::string& seria
     if (c.source == db::Source::replay) replays.push_back(c);
   if (!replays.empty()) {
     b += "<h2>Replays</h2>\n<table>\n<tr><th>when</th><th>verdict</th><th class=\"num\">peak (deg)</th>"
-         "<th class=\"num\">RMS (deg)</th><th>samples SHA-256</th></tr>\n";
+         "<th class=\"num\">RMS (deg)</th><th>samples SHA-256</th><th>signature</th></tr>\n";
     for (const auto& c : replays)
       b += fmt::format("<tr><td>{}</td><td class=\"{}\">{}</td><td class=\"num\">{:.4f}</td><td class=\"num\">{:.4f}</td>"
-                       "<td><code>{}</code></td></tr>\n",
+                       "<td><code>{}</code></td><td>{}</td></tr>\n",
                        escape(utc(c.created_utc_ms)), verdict_class(c), verdict_text(c), c.peak_error_deg,
-                       c.rms_error_deg, escape(c.samples_sha256.substr(0, 16)) + "...");
+                       c.rms_error_deg, escape(c.samples_sha256.substr(0, 16)) + "...", signer_html(c, false));
     b += "</table>\n";
   }
 
@@ -382,7 +398,7 @@ std::string line_view_html(const db::RunStore& store, const std::string& store_n
     latest_any[r.unit_serial] = r;
     if (r.state == db::RunState::completed) latest_completed[r.unit_serial] = r;
   }
-  int pass = 0, fail = 0, uncertified = 0, changed = 0;
+  int pass = 0, fail = 0, uncertified = 0, changed = 0, unsigned_count = 0;
   std::vector<double> peaks;
   double largest_limit = 0.0;
   std::string rows;
@@ -397,6 +413,7 @@ std::string line_view_html(const db::RunStore& store, const std::string& store_n
     std::optional<db::Certificate> cert;
     std::optional<db::Calibration> cal;
     std::string evidence = "-";
+    std::string signer = "-";
     if (run) {
       cert = certificate_of(store, run->id);
       if (cert) {
@@ -404,6 +421,8 @@ std::string line_view_html(const db::RunStore& store, const std::string& store_n
         const bool ok = cert->samples_sha256 == store.samples_sha256(run->id);
         if (!ok) ++changed;
         evidence = ok ? "<span class=\"ok\">matches</span>" : "<span class=\"bad\">CHANGED</span>";
+        signer = signer_html(*cert, false);
+        if (!cert->signature) ++unsigned_count;
       }
     }
     if (!cert) {
@@ -415,12 +434,13 @@ std::string line_view_html(const db::RunStore& store, const std::string& store_n
     }
     rows += fmt::format(
         "<tr class=\"unit\"><td>{}</td><td>{}</td><td>{}</td><td class=\"num\">{}</td><td>{}</td><td>{}</td><td>{}</td>"
-        "<td class=\"{}\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td>{}</td></tr>\n",
+        "<td class=\"{}\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td>{}</td>"
+        "<td>{}</td></tr>\n",
         escape(u.serial), escape(u.model), escape(u.firmware), run ? std::to_string(run->id) : "-",
         run ? db::to_string(run->state) : "no run", run ? escape(utc(run->ended_utc_ms ? run->ended_utc_ms : run->started_utc_ms)) : "-",
         cal ? escape(cal->method) : "-", verdict_class(cert), verdict_text(cert),
         cert ? fmt::format("{:.4f}", cert->peak_error_deg) : "-", cert ? fmt::format("{:.4f}", cert->rms_error_deg) : "-",
-        cert ? fmt::format("{:.3f}", cert->limit_deg) : "-", evidence);
+        cert ? fmt::format("{:.3f}", cert->limit_deg) : "-", evidence, signer);
   }
   const int certified = pass + fail;
   std::string b = "<h1>Line view</h1>\n";
@@ -432,11 +452,12 @@ std::string line_view_html(const db::RunStore& store, const std::string& store_n
   b += row("not certified", fmt::format("{}", uncertified));
   b += row("yield (pass / certified)", certified > 0 ? fmt::format("{:.1f} %", 100.0 * pass / certified) : "-");
   b += row("certificates whose samples changed", changed > 0 ? fmt::format("<span class=\"bad\">{}</span>", changed) : "0");
+  b += row("unsigned certificates", unsigned_count > 0 ? fmt::format("<span class=\"bad\">{}</span>", unsigned_count) : "0");
   b += "</table>\n";
   if (!peaks.empty()) b += "<h2>Peak heading errors</h2>\n" + histogram(peaks, largest_limit);
   b += "<h2>Units</h2>\n<table>\n<tr><th>serial</th><th>model</th><th>firmware</th><th class=\"num\">run</th><th>state</th>"
        "<th>ended</th><th>method</th><th>verdict</th><th class=\"num\">peak (deg)</th><th class=\"num\">RMS (deg)</th>"
-       "<th class=\"num\">limit (deg)</th><th>samples</th></tr>\n";
+       "<th class=\"num\">limit (deg)</th><th>samples</th><th>signed by</th></tr>\n";
   b += rows;
   b += "</table>\n<p class=\"meta\">Each unit's latest completed run (else its latest run) and that run's own "
        "certificate; <code>compass-rig report --unit SERIAL</code> gives a unit's full report.</p>\n";

@@ -3,8 +3,9 @@
 //   csv      the calibration-phase samples in the samples CSV contract (heading_deg relative to
 //            magnetic north: encoder heading + the run's north offset), lossless numbers, so
 //            anyone can re-fit the run with `compass-rig calibrate`;
-//   json     the run's certificate and the calibration it rests on (Calibration JSON contract
-//            inside "calibration"), with unit and run provenance;
+//   json     the run's own certificate and the calibration it rests on (Calibration JSON
+//            contract inside "calibration"), with unit and run provenance and, for a signed
+//            certificate, its payload verbatim, signature (base64) and key fingerprint;
 //   c-header the coefficients as static const double arrays for firmware.
 //
 // The store is opened read-only. Output goes to stdout or, atomically, to --output FILE.
@@ -22,6 +23,7 @@
 #include "cli/commands.hpp"
 #include "compass/calib/attitude.hpp"
 #include "compass/db/run_store.hpp"
+#include "compass/db/signing.hpp"
 #include "compass/rig/version.hpp"
 #include "records.hpp"
 
@@ -69,8 +71,8 @@ std::string csv_of(const db::RunStore& store, const db::Run& run) {
   return out;
 }
 
-/// The certificate to export (the run's original one if there is one, else the latest) and the
-/// calibration it rests on; without a certificate, the latest original calibration.
+/// The run's own certificate (a replay never stands in for it) and the calibration it rests on;
+/// without a certificate, the run's own calibration.
 struct Issued {
   std::optional<db::Certificate> certificate;
   db::Calibration calibration;
@@ -79,20 +81,13 @@ struct Issued {
 Issued issued_of(const db::RunStore& store, const db::Run& run) {
   Issued out;
   out.certificate = store.run_certificate(run.id);
-  if (const auto certs = out.certificate ? std::vector<db::Certificate>{} : store.certificates(run.id); !certs.empty())
-    out.certificate = certs.back();
   if (out.certificate) {
     out.calibration = store.calibration(out.certificate->calibration_id).value();
     return out;
   }
-  if (auto own = store.run_calibration(run.id)) {
-    out.calibration = *own;
-    return out;
-  }
-  const auto cals = store.calibrations(run.id);
-  if (cals.empty())
-    throw UsageError(fmt::format("run {} of unit '{}' has no calibration yet", run.id, run.unit_serial));
-  out.calibration = cals.back();
+  auto own = store.run_calibration(run.id);
+  if (!own) throw UsageError(fmt::format("run {} of unit '{}' has no calibration yet", run.id, run.unit_serial));
+  out.calibration = *own;
   return out;
 }
 
@@ -124,7 +119,14 @@ std::string json_of(const db::RunStore& store, const db::Run& run) {
             {"calibration_id", t->calibration_id},
             {"source", db::to_string(t->source)},
             {"created_utc_ms", t->created_utc_ms},
-            {"detail", parse_or_text(t->detail_json)}};
+            {"detail", parse_or_text(t->detail_json)},
+            // What a customer checks with any Ed25519 implementation (docs/certificates.md): the
+            // signed bytes verbatim, the signature in base64 and the key's fingerprint.
+            {"signing", t->signature ? "ed25519" : "unsigned"},
+            {"payload", t->signature && t->payload ? nlohmann::json(*t->payload) : nlohmann::json(nullptr)},
+            {"signature", t->signature ? nlohmann::json(db::base64_encode(*t->signature)) : nlohmann::json(nullptr)},
+            {"key_fingerprint", t->signature && t->key_fingerprint ? nlohmann::json(*t->key_fingerprint)
+                                                                   : nlohmann::json(nullptr)}};
   }
   nlohmann::json doc{
       {"unit", {{"serial", unit.serial}, {"model", unit.model}, {"firmware", unit.firmware}}},
@@ -184,6 +186,12 @@ std::string c_header_of(const db::RunStore& store, const db::Run& run) {
                      comment_safe(unit.model), comment_safe(unit.firmware));
   out += fmt::format(" * Run {} at station {}, method {}, calibration {} ({}); {}.\n", run.id,
                      comment_safe(run.station_id), comment_safe(c.method), c.id, db::to_string(c.source), verdict);
+  if (const auto& t = issued.certificate) {
+    out += t->signature ? fmt::format(" * Certificate signed (Ed25519) by station key {};\n"
+                                      " * its payload and signature: compass-rig export --format json.\n",
+                                      comment_safe(t->key_fingerprint.value_or("?")))
+                        : std::string(" * Certificate UNSIGNED: no station key signed it.\n");
+  }
   out += fmt::format(" * Exported by compass-rig {} ({}).\n", kVersion, git_revision());
   out += " *\n";
   out += " * m_cal = MAG_MATRIX * (m_raw - MAG_OFFSET_UT)       (uT, body frame FRD, row-major)\n";

@@ -3,7 +3,8 @@
 // For one unit (--unit) or every unit of the store, the latest completed run (or --run ID) is
 // read back, fitted with calib::calibrate() (the run's own method, or --method) and certified
 // with calib::certify() against the run's recorded north offset and limit. The results are
-// stored as new rows with source=replay (the originals are never touched), then compared with
+// stored as new rows with source=replay (the originals are never touched; with --signing-key the
+// replayed certificates are signed as a station signs its own), then compared with
 // the run's original certificate: a changed verdict, a peak/RMS error delta beyond
 // --tolerance-deg, a different method, or samples whose SHA-256 no longer matches the one the
 // certificate rests on are printed, one line per run; a summary line ends the output.
@@ -34,6 +35,8 @@
 #include "compass/calib/calibration.hpp"
 #include "compass/calib/certify.hpp"
 #include "compass/db/run_store.hpp"
+#include "compass/db/signing.hpp"
+#include "compass/rig/station/certificate_signing.hpp"
 #include "records.hpp"
 
 namespace compass::rig::cli {
@@ -48,6 +51,7 @@ struct ReplayOptions {
   std::int64_t run_id = 0;
   double tolerance_deg = 1e-6;
   int batch = 200;
+  std::string signing_key;  ///< signs the replayed certificates; empty: unsigned
 };
 
 /// Settings of the recorded run that the fit depends on, from its stored configuration text.
@@ -92,7 +96,7 @@ struct Job {
   std::string method_name;
   calib::CalibrationOutcome outcome;
   calib::Certificate cert;
-  std::string samples_sha256;
+  db::SamplesDigests samples;
   std::string error;  ///< why nothing could be computed
 };
 
@@ -118,7 +122,7 @@ void compute(Job& job, const ReplayOptions& o) {
   const auto ver_samples = to_calib_samples(job.positions, run.north_offset_deg, db::Phase::verification);
   // Truth headings already carry the north offset.
   job.cert = calib::certify(job.outcome.calibration, ver_samples, 0.0, run.max_heading_error_deg);
-  job.samples_sha256 = db::RunStore::sha256_hex(db::RunStore::canonical_samples_text(job.positions));
+  job.samples = db::RunStore::samples_digests(job.positions);
 }
 
 /// Runs compute() over the jobs on up to `threads` threads.
@@ -209,7 +213,8 @@ class BatchReader {
 };
 
 /// The writing part: stores the replayed rows and prints what differs from the original.
-void store_and_compare(db::RunStore& store, const Job& job, const ReplayOptions& o, Tally& tally) {
+void store_and_compare(db::RunStore& store, const Job& job, const ReplayOptions& o, const db::SigningKey* key,
+                       Tally& tally) {
   const db::Run& run = job.run;
   const std::string& method_name = job.method_name;
   ++tally.runs;
@@ -235,7 +240,6 @@ void store_and_compare(db::RunStore& store, const Job& job, const ReplayOptions&
   c.peak_error_deg = cert.errors.peak_abs_deg;
   c.rms_error_deg = cert.errors.rms_deg;
   c.mean_error_deg = cert.errors.mean_deg;
-  c.samples_sha256 = job.samples_sha256;
   c.detail_json = nlohmann::json{{"reason", cert.reason},
                                  {"method_requested", method_name},
                                  {"positions", cert.errors.per_position.size()},
@@ -247,6 +251,8 @@ void store_and_compare(db::RunStore& store, const Job& job, const ReplayOptions&
                                  {"replay_of_certificate", original ? nlohmann::json(original->id) : nlohmann::json(nullptr)}}
                       .dump(-1, ' ', false, nlohmann::json::error_handler_t::replace);
   c.source = db::Source::replay;
+  const db::Unit unit = store.unit(run.unit_serial).value_or(db::Unit{run.unit_serial, "", "", 0, 0});
+  sign_certificate(c, run, d, unit.model, unit.firmware, job.samples, key);
   store.store_certificate(c);
 
   auto upper = [](db::Verdict v) { return v == db::Verdict::pass ? "PASS" : "FAIL"; };
@@ -286,6 +292,16 @@ void run_replay(const ReplayOptions& o, int& exit_code) {
   if (!o.method.empty() && !calib::parse_method(o.method))
     throw UsageError(fmt::format("unknown calibration method '{}' (ellipsoid, cia-linear, cia, cia-joint, reference)", o.method));
   if (o.run && o.unit.empty()) throw UsageError("--run needs --unit");
+  db::SigningKey const* key = nullptr;
+  std::optional<db::SigningKey> loaded;
+  if (!o.signing_key.empty()) {
+    try {
+      loaded = db::SigningKey::load(o.signing_key);
+    } catch (const db::KeyError& e) {
+      throw UsageError(fmt::format("--signing-key: {}", e.what()));
+    }
+    key = &*loaded;
+  }
   // replay adds rows to a store that `run` recorded; it never creates one (a mistyped path
   // would otherwise become a new, empty store and "replay" nothing successfully).
   std::error_code ec;
@@ -329,7 +345,7 @@ void run_replay(const ReplayOptions& o, int& exit_code) {
   for (std::vector<Job> jobs = reader.next(); !jobs.empty(); jobs = reader.next()) {
     compute_all(jobs, o, threads);
     db::Transaction tx(store);
-    for (const auto& job : jobs) store_and_compare(store, job, o, tally);
+    for (const auto& job : jobs) store_and_compare(store, job, o, key, tally);
     tx.commit();
   }
   std::cout << fmt::format(
@@ -354,6 +370,8 @@ void add_replay_command(CLI::App& app, int& exit_code) {
   sub->add_option("--method", opts->method, "Calibration method (default: the run's own): ellipsoid, cia-linear, cia, cia-joint, reference");
   sub->add_option("--tolerance-deg", opts->tolerance_deg, "Report peak/rms error changes larger than this")
       ->check(at_least(0.0));
+  sub->add_option("--signing-key", opts->signing_key,
+                  "private key (compass-rig keygen) to sign the replayed certificates with (default: unsigned)");
   sub->add_option("--batch", opts->batch, "Runs fitted together and stored in one transaction (default 200)")
       ->check(at_least(1.0));
   sub->callback([opts, run_opt, &exit_code] {
