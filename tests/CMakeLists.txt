@@ -69,6 +69,7 @@ compass_add_test(test_rig_cli
     rig/verify_cli_test.cpp
     rig/output_target_test.cpp
     rig/stored_text_test.cpp
+    rig/signing_cli_test.cpp
   LIBS compass::rig nlohmann_json::nlohmann_json fmt::fmt SQLite::SQLite3)
 target_include_directories(test_rig_cli PRIVATE ${PROJECT_SOURCE_DIR}/rig/src ${PROJECT_SOURCE_DIR}/tests)
 add_dependencies(test_rig_cli compass-rig)
@@ -94,6 +95,7 @@ compass_add_test(test_rig
     rig/config_paths_test.cpp
     rig/example_config_test.cpp
     rig/station_engine_test.cpp
+    rig/signed_run_test.cpp
   LIBS compass::rig compass::drivers compass::db fmt::fmt nlohmann_json::nlohmann_json SQLite::SQLite3
        PkgConfig::libmodbus)
 target_include_directories(test_rig PRIVATE ${PROJECT_SOURCE_DIR}/rig/src ${PROJECT_SOURCE_DIR}/tests/rig
