@@ -10,6 +10,7 @@
 #include "compass/calib/calibration.hpp"
 #include "compass/calib/certify.hpp"
 #include "compass/calib/schedule.hpp"
+#include "compass/db/certificate_payload.hpp"
 
 namespace compass::db::bench {
 
@@ -43,7 +44,7 @@ Position make_position(Phase phase, int index, const calib::Attitude& truth, int
   return p;
 }
 
-void generate_store(const fs::path& file, int units, int samples_per_position) {
+void generate_store(const fs::path& file, int units, int samples_per_position, const SigningKey* key) {
   fs::remove(file);
   fs::remove(file.string() + "-wal");
   fs::remove(file.string() + "-shm");
@@ -119,7 +120,16 @@ void generate_store(const fs::path& file, int units, int samples_per_position) {
         c.peak_error_deg = cert.errors.peak_abs_deg;
         c.rms_error_deg = cert.errors.rms_deg;
         c.mean_error_deg = cert.errors.mean_deg;
-        c.samples_sha256 = RunStore::sha256_hex(RunStore::canonical_samples_text(positions));
+        const SamplesDigests digests = RunStore::samples_digests(positions);
+        c.samples_sha256 = digests.all;
+        c.created_utc_ms = now_utc_ms();
+        if (key != nullptr) {
+          const Run row = store.run(run).value();
+          const PayloadRecords records{serial, "sim", "1.0", &row, &d, &c, digests};
+          c.payload = certificate_payload(records);
+          c.signature = key->sign(*c.payload);
+          c.key_fingerprint = key->fingerprint();
+        }
         store.store_certificate(c);
       }
       store.set_run_state(run, RunState::completed);
@@ -131,8 +141,8 @@ void generate_store(const fs::path& file, int units, int samples_per_position) {
   const double s = std::chrono::duration<double>(Clock::now() - t0).count();
   const std::size_t samples = static_cast<std::size_t>(units) * (cal_schedule.size() + ver_schedule.size()) *
                               static_cast<std::size_t>(samples_per_position);
-  std::printf("generated %d units, %zu samples (%zu positions x %d samples per unit) in %.1f s; file %.0f MB\n",
-              units, samples, cal_schedule.size() + ver_schedule.size(), samples_per_position, s,
+  std::printf("generated %d units%s, %zu samples (%zu positions x %d samples per unit) in %.1f s; file %.0f MB\n",
+              units, key != nullptr ? " (certificates signed)" : "", samples, cal_schedule.size() + ver_schedule.size(), samples_per_position, s,
               static_cast<double>(fs::file_size(file)) / 1e6);
 }
 

@@ -10,6 +10,7 @@
 #include "compass/calib/attitude.hpp"
 #include "compass/calib/sensor_model.hpp"
 #include "compass/db/run_store.hpp"
+#include "compass/db/signing.hpp"
 
 namespace compass::db::bench {
 
@@ -21,8 +22,10 @@ Position make_position(Phase phase, int index, const calib::Attitude& truth, int
 
 /// A fresh store at `file` of `units` completed runs, one unit each: the paper46 calibration
 /// sweep and the level36+tilt30 verification sweep with `samples_per_position` readings per
-/// position, a random error model per unit, and the run's own calibration and certificate.
+/// position, a random error model per unit, and the run's own calibration and certificate,
+/// signed with `key` as a station signs it (certificate_payload.hpp) when one is given.
 /// Prints what it generated and how long it took.
-void generate_store(const std::filesystem::path& file, int units, int samples_per_position);
+void generate_store(const std::filesystem::path& file, int units, int samples_per_position,
+                    const SigningKey* key = nullptr);
 
 }  // namespace compass::db::bench
