@@ -15,8 +15,8 @@ build_packages=(
   # libraries
   libeigen3-dev libmodbus-dev libserialport-dev libboost-dev libsqlite3-dev libssl-dev
   libtomlplusplus-dev libcli11-dev nlohmann-json3-dev libfmt-dev libspdlog-dev
-  # tests
-  libgtest-dev libgmock-dev
+  # tests (openssl: the command line that checks an exported certificate as a customer would)
+  libgtest-dev libgmock-dev openssl
 )
 
 runtime_packages=(
