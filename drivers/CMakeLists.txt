@@ -5,6 +5,7 @@ add_library(compass_drivers
   src/error.cpp
   # --- modbus, turntable, encoder (keep this block together) ---
   src/modbus/register_codec.cpp
+  src/modbus/register_blocks.cpp
   src/modbus/modbus_link.cpp
   src/modbus/modbus_turntable.cpp
   # --- end modbus block ---

@@ -5,7 +5,6 @@
 #include <vector>
 #include <chrono>
 #include <cmath>
-#include <initializer_list>
 #include <stdexcept>
 #include <string>
 #include <utility>
@@ -40,31 +39,12 @@ void check_endpoint(const ModbusEndpoint& e, const char* what) {
   }
 }
 
-/// The smallest register block [first, first + count) covering every (address, width).
-struct Span {
-  std::uint16_t first = 0;
-  int count = 0;
-  std::uint16_t offset(std::uint16_t address) const { return static_cast<std::uint16_t>(address - first); }
-};
-
-Span span_of(std::initializer_list<std::pair<std::uint16_t, int>> fields) {
-  int lo = 65536;
-  int hi = 0;
-  for (const auto& [address, width] : fields) {
-    lo = std::min(lo, static_cast<int>(address));
-    hi = std::max(hi, static_cast<int>(address) + width);
-  }
-  return {static_cast<std::uint16_t>(lo), hi - lo};
-}
-
 class ModbusTurntable final : public Turntable {
  public:
   ModbusTurntable(asio::any_io_executor executor, TurntableConfig config)
       : config_(std::move(config)), link_(executor, config_.endpoint) {
-    const auto& r = config_.registers;
-    status_span_ = span_of({{r.status, 1}, {r.fault_code, 1}, {r.command_counter, 1}, {r.heading, 2},
-                            {r.pitch, 2}, {r.roll, 2}});
-    if (status_span_.count > 125) throw std::invalid_argument("turntable input registers span more than 125 registers");
+    status_block_ = status_block(config_.registers);
+    if (status_block_.count > 125) throw std::invalid_argument("turntable input registers span more than 125 registers");
   }
 
   asio::awaitable<std::error_code> async_move_to(AxisAngles setpoint) override {
@@ -109,26 +89,12 @@ class ModbusTurntable final : public Turntable {
 
   asio::awaitable<Result<TableStatus>> async_read_status() override {
     Result<TableStatus> out;
-    auto regs = co_await link_.async_read_input_registers(status_span_.first, status_span_.count);
+    auto regs = co_await link_.async_read_input_registers(status_block_.first, status_block_.count);
     if (!regs) {
       out.error = regs.error;
       co_return out;
     }
-    const auto& r = config_.registers;
-    const auto at = [&](std::uint16_t address) { return regs.value.data() + status_span_.offset(address); };
-    const std::uint16_t bits = *at(r.status);
-    TableStatus& s = out.value;
-    s.homed = (bits & table_status_bit::homed) != 0;
-    s.moving = (bits & table_status_bit::moving) != 0;
-    s.in_position = (bits & table_status_bit::in_position) != 0;
-    s.fault = (bits & table_status_bit::fault) != 0;
-    s.estop = (bits & table_status_bit::estop) != 0;
-    s.heartbeat_lost = (bits & table_status_bit::heartbeat_lost) != 0;
-    s.fault_code = static_cast<TableFault>(*at(r.fault_code));
-    s.command_counter = *at(r.command_counter);
-    s.motor.heading_deg = wrap_deg_360(raw_to_angle(decode_i32(at(r.heading), r.word_order), r.angle_units_per_deg));
-    s.motor.pitch_deg = raw_to_angle(decode_i32(at(r.pitch), r.word_order), r.angle_units_per_deg);
-    s.motor.roll_deg = raw_to_angle(decode_i32(at(r.roll), r.word_order), r.angle_units_per_deg);
+    out.value = decode_table_status(regs.value, config_.registers);
     co_return out;
   }
 
@@ -207,7 +173,7 @@ class ModbusTurntable final : public Turntable {
 
   TurntableConfig config_;
   detail::ModbusLink link_;
-  Span status_span_;
+  RegisterBlock status_block_;
   std::uint16_t heartbeat_ = 0;
   bool pending_ = false;
   std::uint16_t pending_counter_ = 0;
@@ -217,33 +183,20 @@ class ModbusEncoder final : public Encoder {
  public:
   ModbusEncoder(asio::any_io_executor executor, EncoderConfig config)
       : config_(std::move(config)), link_(executor, config_.endpoint) {
-    const auto& r = config_.registers;
-    span_ = span_of({{r.heading, 2}, {r.pitch, 2}, {r.roll, 2}, {r.status, 1}});
-    if (span_.count > 125) throw std::invalid_argument("encoder registers span more than 125 registers");
+    block_ = reading_block(config_.registers);
+    if (block_.count > 125) throw std::invalid_argument("encoder registers span more than 125 registers");
   }
 
   asio::awaitable<Result<EncoderReading>> async_read() override {
     Result<EncoderReading> out;
-    auto regs = co_await link_.async_read_input_registers(span_.first, span_.count);
+    auto regs = co_await link_.async_read_input_registers(block_.first, block_.count);
     if (!regs) {
       out.error = regs.error;
       co_return out;
     }
     EncoderReading& e = out.value;
+    e = decode_encoder_reading(regs.value, config_);
     e.host_time = Clock::now();
-    const auto& r = config_.registers;
-    const auto at = [&](std::uint16_t address) { return regs.value.data() + span_.offset(address); };
-    const std::uint32_t cpr = config_.counts_per_rev;
-    const std::uint32_t h = decode_u32(at(r.heading), r.word_order);
-    const std::uint32_t p = decode_u32(at(r.pitch), r.word_order);
-    const std::uint32_t q = decode_u32(at(r.roll), r.word_order);
-    const std::uint16_t bits = *at(r.status);
-    e.angles.heading_deg = counts_to_deg(h, cpr, config_.zero_offset_deg.heading_deg);
-    e.angles.pitch_deg = wrap_deg_pm180(counts_to_deg(p, cpr, config_.zero_offset_deg.pitch_deg));
-    e.angles.roll_deg = wrap_deg_pm180(counts_to_deg(q, cpr, config_.zero_offset_deg.roll_deg));
-    e.valid = (bits & encoder_status_bit::valid) != 0 && h < cpr && p < cpr && q < cpr;
-    e.overspeed = (bits & encoder_status_bit::overspeed) != 0;
-    e.battery_low = (bits & encoder_status_bit::battery_low) != 0;
     if (!e.valid) out.error = Errc::invalid_reading;
     co_return out;
   }
@@ -253,7 +206,7 @@ class ModbusEncoder final : public Encoder {
  private:
   EncoderConfig config_;
   detail::ModbusLink link_;
-  Span span_;
+  RegisterBlock block_;
 };
 
 }  // namespace

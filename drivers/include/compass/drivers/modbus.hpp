@@ -13,6 +13,7 @@
 #include <chrono>
 #include <cstdint>
 #include <memory>
+#include <span>
 #include <string>
 
 #include <boost/asio/any_io_executor.hpp>
@@ -117,6 +118,25 @@ struct EncoderConfig {
     return e;
   }
 };
+
+/// The smallest block of input registers [first, first + count) holding every field of a map,
+/// read with one request (count <= 125 for a usable map).
+struct RegisterBlock {
+  std::uint16_t first = 0;
+  int count = 0;
+};
+RegisterBlock status_block(const TurntableRegisterMap& map) noexcept;
+RegisterBlock reading_block(const EncoderRegisterMap& map) noexcept;
+
+/// The turntable's status from the registers of status_block(map), as read (regs.size() must
+/// be its count). Every register value decodes: unknown status bits are ignored, an unknown
+/// fault code is kept as it is, the motor heading is wrapped into [0, 360).
+TableStatus decode_table_status(std::span<const std::uint16_t> regs, const TurntableRegisterMap& map) noexcept;
+/// An encoder reading from the registers of reading_block(config.registers) (regs.size() must
+/// be its count): heading in [0, 360), pitch and roll in (-180, 180]. Valid only when the valid
+/// bit is set and every axis reads fewer counts than counts_per_rev (>= 2). host_time is left
+/// for the caller.
+EncoderReading decode_encoder_reading(std::span<const std::uint16_t> regs, const EncoderConfig& config) noexcept;
 
 /// Throws std::invalid_argument with a one-line reason for an unusable configuration
 /// (unit id out of 0..247, timeouts <= 0, counts_per_rev == 0, empty RTU device, ...).
