@@ -50,7 +50,8 @@ double raw_to_angle(std::int32_t raw, double units_per_deg) noexcept {
 }
 
 std::int32_t heading_to_raw(double heading_deg, double units_per_deg) noexcept {
-  const long long full_turn = std::llround(360.0 * units_per_deg);
+  // A scale below half a unit per turn has no turn to wrap in (and a % 0 would trap).
+  const long long full_turn = std::max(1LL, std::llround(360.0 * units_per_deg));
   long long raw = std::llround(wrap_deg_360(heading_deg) * units_per_deg) % full_turn;
   if (raw < 0) raw += full_turn;
   return static_cast<std::int32_t>(raw);
