@@ -48,12 +48,14 @@ std::vector<std::string_view> split(std::string_view line) {
 bool blank(std::string_view line) { return trim(line).empty(); }
 
 // A printable excerpt of a cell for an error message.
-std::string quoted(std::string_view cell) {
+std::string excerpt(std::string_view cell) {
   std::string out;
-  for (char c : cell.substr(0, 40)) out += (static_cast<unsigned char>(c) < 0x20 || c == '"') ? '?' : c;
+  for (char c : cell.substr(0, 40)) out += (static_cast<unsigned char>(c) < 0x20 || c == 0x7f || c == '"') ? '?' : c;
   if (cell.size() > 40) out += "...";
-  return "\"" + out + "\"";
+  return out;
 }
+
+std::string quoted(std::string_view cell) { return "\"" + excerpt(cell) + "\""; }
 
 std::string format_double(double v) {
   std::array<char, 32> buf{};
@@ -124,7 +126,7 @@ SamplesTable parse_samples_csv(std::istream& in, std::string_view name, const Cs
   for (std::size_t i = 0; i < header.size(); ++i) {
     if (header[i].empty()) continue;
     if (!column.emplace(header[i], i).second) {
-      throw InputError(fmt::format("{}:{}: column '{}' appears twice in the header", name, header_line, header[i]));
+      throw InputError(fmt::format("{}:{}: column '{}' appears twice in the header", name, header_line, excerpt(header[i])));
     }
   }
   static constexpr std::array<const char*, 6> kReadings{"mx", "my", "mz", "ax", "ay", "az"};
@@ -156,7 +158,9 @@ SamplesTable parse_samples_csv(std::istream& in, std::string_view name, const Cs
     if (!digits.empty() && digits.front() == '+') digits.remove_prefix(1);
     double v = 0.0;
     const auto r = std::from_chars(digits.data(), digits.data() + digits.size(), v);
-    if (cell.empty() || r.ec != std::errc() || r.ptr != digits.data() + digits.size()) {
+    // (from_chars takes a sign of its own: "+-5" is not a number)
+    const bool two_signs = digits.size() < cell.size() && !digits.empty() && (digits.front() == '-' || digits.front() == '+');
+    if (cell.empty() || two_signs || r.ec != std::errc() || r.ptr != digits.data() + digits.size()) {
       if (r.ec == std::errc::result_out_of_range) {
         throw InputError(fmt::format("{}:{}: column '{}' is out of range ({})", name, line_no, col, quoted(cell)));
       }
@@ -168,6 +172,16 @@ SamplesTable parse_samples_csv(std::istream& in, std::string_view name, const Cs
     return v;
   };
 
+  // The writer leaves the angle cells of samples without truth empty (format_samples_csv): when
+  // the angles are only read if present, a first row without them means a file without truth,
+  // and then no row may have them.
+  const bool truth_by_first_row = read_truth && options.truth == TruthColumns::if_present;
+  std::size_t first_row_line = 0;
+  const auto angles_empty = [&](const std::vector<std::string_view>& cells) {
+    return cells[column.at("heading_deg")].empty() && cells[column.at("pitch_deg")].empty() &&
+           (!read_roll || cells[column.at("roll_deg")].empty());
+  };
+
   int position = -1;
   std::optional<calib::Attitude> previous;
   while (std::getline(in, line)) {
@@ -177,6 +191,16 @@ SamplesTable parse_samples_csv(std::istream& in, std::string_view name, const Cs
     if (cells.size() != header.size()) {
       throw InputError(fmt::format("{}:{}: expected {} cells as in the header, found {}", name, line_no, header.size(),
                                    cells.size()));
+    }
+    if (truth_by_first_row) {
+      if (first_row_line == 0) {
+        first_row_line = line_no;
+        if (angles_empty(cells)) read_truth = false;
+      } else if (!read_truth && !angles_empty(cells)) {
+        throw InputError(fmt::format("{}:{}: angle cells given, but line {} has none: give the encoder truth on every "
+                                     "row or on none",
+                                     name, line_no, first_row_line));
+      }
     }
     calib::Sample s;
     s.mag_raw_uT = {value(cells, "mx"), value(cells, "my"), value(cells, "mz")};
