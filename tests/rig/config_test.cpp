@@ -209,6 +209,52 @@ TEST(StationConfig, BadPositionsFileNamesFileAndLine) {
   }
 }
 
+TEST(StationConfig, APositionsFileIsARegularFile) {
+  TempDir dir;
+  // A FIFO or /dev/zero would never end (reading forever or waiting for a writer).
+  for (const char* path : {"/dev/zero", "/dev/null"}) {
+    const std::string e = error_of(std::string("[verify]\nfile = \"") + path + "\"\n");
+    EXPECT_EQ(e, std::string(path) + ": not a regular file, not a positions file") << e;
+  }
+  std::filesystem::create_directories(dir.path / "d");
+  const auto cfg = dir.write("s.toml", "[verify]\nfile = \"d\"\n");
+  try {
+    (void)load_station_config(cfg);
+    FAIL() << "no error";
+  } catch (const ConfigError& e) {
+    EXPECT_EQ(std::string(e.what()), (dir.path / "d").string() + ": is a directory, not a positions file");
+  }
+}
+
+TEST(StationConfig, MessagesQuoteWhatTheFileHoldsOnOneLine) {
+  // A quoted key may hold a line break; a value, anything: the message stays one line.
+  const std::string key = error_of("[turntable]\n\"a\\nb\\u001b[31m\" = 1\n");
+  EXPECT_EQ(key, "station.toml: [turntable] \"a\\nb\\u001b[31m\": unknown key (line 2)");
+  const std::string section = error_of("[\"x\\ry\"]\nz = 1\n");
+  EXPECT_EQ(section, "station.toml: [\"x\\ry\"]: unknown section (line 1)");
+  const std::string value = error_of("[turntable]\ntransport = \"tcp\\n" + std::string(200, 'x') + "\"\n");
+  EXPECT_EQ(value.find('\n'), std::string::npos) << value;
+  EXPECT_NE(value.find("got \"tcp\\n" + std::string(76, 'x') + "...\""), std::string::npos) << value;
+}
+
+TEST(StationConfig, NonAsciiTextIsKeptInStringsAndRefusedElsewhere) {
+  // toml++ 3.3 classifies a non-ASCII character where whitespace may stand with a table that
+  // reaches __builtin_unreachable (found by fuzzing): such text never reaches it.
+  const StationConfig c = parse_station_config(
+      "[station]\nid = \"Pr\xc3\xbc" "fstand-\xd0\x99\"\n"
+      "description = \"\"\"\nZweiter\xe2\x80\x83Stand \\\n   \xc2\xa7 \"\"\"\n"
+      "operator = 'J\xc3\xb6rg' # Pr\xc3\xbc" "fer \xd0\x99\n",
+      "station.toml");
+  EXPECT_EQ(c.station_id, "Pr\xc3\xbc" "fstand-\xd0\x99");
+  EXPECT_EQ(c.station_description, "Zweiter\xe2\x80\x83Stand \xc2\xa7 ");
+  EXPECT_EQ(c.operator_name, "J\xc3\xb6rg");
+  EXPECT_EQ(error_of("[station]\nid = \"a\" \xd0\x99\n"),
+            "station.toml:2: TOML syntax error: a non-ASCII character outside a string or comment");
+  EXPECT_EQ(error_of("[station]\n\xd0\x99 = 1\n"),
+            "station.toml:2: TOML syntax error: a non-ASCII character outside a string or comment");
+  EXPECT_EQ(error_of("[station]\nid = \"a\xff\"\n"), "station.toml:2: TOML syntax error: invalid UTF-8 in a string");
+}
+
 TEST(StationConfig, EffectiveConfigurationReadsBackTheSame) {
   StationConfig c = parse_station_config("[turntable]\nport = 1600\nsettle_time_ms = 123\nin_position_window_deg = 0.02\n"
                                          "[site]\nnorth_offset_deg = 1.25\n[calibration]\nmethod = \"cia\"\n",

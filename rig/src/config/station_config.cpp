@@ -61,7 +61,7 @@ void read_schedule(TomlSection& s, ScheduleConfig& schedule, const std::string& 
         if (!names.empty()) names += ", ";
         names += config::toml_quote(n);
       }
-      s.fail("preset", fmt::format("expected one of {}, got {}", names, config::toml_quote(schedule.preset)));
+      s.fail("preset", fmt::format("expected one of {}, got \"{}\"", names, config::message_text(schedule.preset)));
     }
   }
   schedule.samples_per_position =
@@ -116,8 +116,16 @@ bool same_position(const drivers::AxisAngles& a, const drivers::AxisAngles& b) {
 }  // namespace
 
 std::vector<drivers::AxisAngles> read_positions_csv(const std::filesystem::path& path) {
+  const std::string where = config::message_text(path.string(), 300);  // a path may hold anything
+  // Only a regular file: a directory reads as empty, a FIFO or /dev/zero never ends.
+  std::error_code ec;
+  const auto status = std::filesystem::status(path, ec);
+  if (std::filesystem::is_directory(status))
+    throw ConfigError(fmt::format("{}: is a directory, not a positions file", where));
+  if (std::filesystem::exists(status) && !std::filesystem::is_regular_file(status))
+    throw ConfigError(fmt::format("{}: not a regular file, not a positions file", where));
   std::ifstream in(path);
-  if (!in) throw ConfigError(fmt::format("{}: cannot open the positions file", path.string()));
+  if (!in) throw ConfigError(fmt::format("{}: cannot open the positions file", where));
   std::string line;
   int line_no = 0;
   int col_h = -1, col_p = -1, col_r = -1;
@@ -137,14 +145,14 @@ std::vector<drivers::AxisAngles> read_positions_csv(const std::filesystem::path&
       }
       if (col_h < 0 || col_p < 0) {
         throw ConfigError(fmt::format("{}:{}: expected a header with heading_deg,pitch_deg[,roll_deg], got \"{}\"",
-                                      path.string(), line_no, t));
+                                      where, line_no, config::message_text(t)));
       }
       header = true;
       continue;
     }
     auto number = [&](int col, const char* name) {
       if (col >= static_cast<int>(fields.size()) || fields[col].empty()) {
-        throw ConfigError(fmt::format("{}:{}: missing {}", path.string(), line_no, name));
+        throw ConfigError(fmt::format("{}:{}: missing {}", where, line_no, name));
       }
       const std::string& f = fields[col];
       std::size_t used = 0;
@@ -155,7 +163,8 @@ std::vector<drivers::AxisAngles> read_positions_csv(const std::filesystem::path&
         used = 0;
       }
       if (used != f.size() || !std::isfinite(v)) {
-        throw ConfigError(fmt::format("{}:{}: {}: expected a number, got \"{}\"", path.string(), line_no, name, f));
+        throw ConfigError(fmt::format("{}:{}: {}: expected a number, got \"{}\"", where, line_no, name,
+                                      config::message_text(f)));
       }
       return v;
     };
@@ -165,8 +174,8 @@ std::vector<drivers::AxisAngles> read_positions_csv(const std::filesystem::path&
     p.roll_deg = col_r >= 0 ? number(col_r, "roll_deg") : 0.0;
     out.push_back(p);
   }
-  if (!header) throw ConfigError(fmt::format("{}: empty positions file (expected heading_deg,pitch_deg,roll_deg)", path.string()));
-  if (out.empty()) throw ConfigError(fmt::format("{}: no positions after the header", path.string()));
+  if (!header) throw ConfigError(fmt::format("{}: empty positions file (expected heading_deg,pitch_deg,roll_deg)", where));
+  if (out.empty()) throw ConfigError(fmt::format("{}: no positions after the header", where));
   return out;
 }
 

@@ -1,5 +1,6 @@
 #include "config/toml_reader.hpp"
 
+#include <algorithm>
 #include <cerrno>
 #include <cmath>
 #include <cstring>
@@ -15,7 +16,7 @@ namespace compass::rig::config {
 namespace {
 
 std::string describe(const toml::node& node) {
-  if (auto s = node.as_string()) return toml_quote(s->get());
+  if (auto s = node.as_string()) return "\"" + message_text(s->get()) + "\"";
   if (auto i = node.as_integer()) return std::to_string(i->get());
   if (auto f = node.as_floating_point()) return fmt::format("{}", f->get());
   if (auto b = node.as_boolean()) return b->get() ? "true" : "false";
@@ -26,6 +27,121 @@ std::string describe(const toml::node& node) {
 }
 
 std::string section_label(const std::string& name) { return name.empty() ? std::string{} : "[" + name + "] "; }
+
+/// Length of the UTF-8 sequence at text[i] and its code point; 0 when it is not valid UTF-8.
+std::size_t utf8_at(std::string_view text, std::size_t i, char32_t& cp) {
+  const auto b = [&](std::size_t k) { return static_cast<unsigned char>(text[k]); };
+  const unsigned char c = b(i);
+  const std::size_t n = c >= 0xF5 ? 0 : c >= 0xF0 ? 4 : c >= 0xE0 ? 3 : c >= 0xC2 ? 2 : 0;
+  if (n == 0 || i + n > text.size()) return 0;
+  cp = n == 2 ? c & 0x1Fu : n == 3 ? c & 0x0Fu : c & 0x07u;
+  for (std::size_t k = 1; k < n; ++k) {
+    if ((b(i + k) & 0xC0) != 0x80) return 0;
+    cp = (cp << 6) | (b(i + k) & 0x3Fu);
+  }
+  const bool overlong = (n == 3 && cp < 0x800) || (n == 4 && cp < 0x10000);
+  return overlong || cp > 0x10FFFF || (cp >= 0xD800 && cp <= 0xDFFF) ? 0 : n;
+}
+
+/// The text toml++ is given. toml++ 3.3 (Debian 12) classifies a non-ASCII character wherever
+/// whitespace may stand (between keys and values, after a line-ending backslash in a multi-line
+/// string) with a table that reaches __builtin_unreachable for most of U+00A1..U+FEFE
+/// (marzer/tomlplusplus#190, #295): undefined behaviour, found by fuzzing, on a file with, say,
+/// a Cyrillic letter after a value. TOML allows non-ASCII text only in strings and comments, so
+/// a non-ASCII character anywhere else is refused here, as the syntax error it is, and one in a
+/// basic string ("..." or """...""") is handed over as its \u escape, the same string.
+/// Comments and literal strings ('...') pass as they are (toml++ does not classify them); so
+/// does a leading byte order mark.
+std::string guard_non_ascii(std::string_view text, const std::string& source_name) {
+  enum class In { toml, comment, basic, multi_basic, literal, multi_literal };
+  In in = In::toml;
+  std::string out;
+  out.reserve(text.size());
+  std::size_t line = 1;
+  std::size_t i = 0;
+  if (text.substr(0, 3) == "\xEF\xBB\xBF") {
+    out.append(text.substr(0, 3));
+    i = 3;
+  }
+  const auto starts = [&](std::string_view what) { return text.substr(i, what.size()) == what; };
+  const auto refuse = [&](std::string_view what) {
+    throw ConfigError(fmt::format("{}:{}: TOML syntax error: {}", source_name, line, what));
+  };
+  // A closing """ or ''' takes up to two more quotes before it into the string.
+  const auto close_multi = [&](char quote) {
+    std::size_t quotes = 3;
+    while (quotes < 5 && i + quotes < text.size() && text[i + quotes] == quote) ++quotes;
+    out.append(quotes, quote);
+    i += quotes;
+    in = In::toml;
+  };
+  while (i < text.size()) {
+    const char c = text[i];
+    if (static_cast<unsigned char>(c) >= 0x80) {
+      char32_t cp = 0;
+      const std::size_t n = utf8_at(text, i, cp);
+      if (in == In::toml) refuse(n == 0 ? "invalid UTF-8" : "a non-ASCII character outside a string or comment");
+      if (in == In::basic || in == In::multi_basic) {
+        if (n == 0) refuse("invalid UTF-8 in a string");
+        out += cp <= 0xFFFF ? fmt::format("\\u{:04X}", static_cast<unsigned>(cp))
+                            : fmt::format("\\U{:08X}", static_cast<unsigned>(cp));
+      } else {
+        out.append(text.substr(i, n == 0 ? 1 : n));
+      }
+      i += n == 0 ? 1 : n;
+      continue;
+    }
+    if (c == '\n') ++line;
+    switch (in) {
+      case In::toml:
+        if (starts("\"\"\"")) {
+          out += "\"\"\"";
+          i += 3;
+          in = In::multi_basic;
+          continue;
+        }
+        if (starts("'''")) {
+          out += "'''";
+          i += 3;
+          in = In::multi_literal;
+          continue;
+        }
+        in = c == '#' ? In::comment : c == '"' ? In::basic : c == '\'' ? In::literal : In::toml;
+        break;
+      case In::comment:
+        if (c == '\n') in = In::toml;
+        break;
+      case In::basic:
+      case In::multi_basic:
+        if (c == '\\' && i + 1 < text.size()) {
+          // An escape: the next character is part of it (a non-ASCII one makes it invalid).
+          if (static_cast<unsigned char>(text[i + 1]) >= 0x80) refuse("an escape of a non-ASCII character");
+          if (text[i + 1] == '\n') ++line;
+          out.append(text.substr(i, 2));
+          i += 2;
+          continue;
+        }
+        if (in == In::multi_basic && starts("\"\"\"")) {
+          close_multi('"');
+          continue;
+        }
+        if (in == In::basic && (c == '"' || c == '\n')) in = In::toml;
+        break;
+      case In::literal:
+        if (c == '\'' || c == '\n') in = In::toml;
+        break;
+      case In::multi_literal:
+        if (starts("'''")) {
+          close_multi('\'');
+          continue;
+        }
+        break;
+    }
+    out += c;
+    ++i;
+  }
+  return out;
+}
 
 }  // namespace
 
@@ -48,6 +164,37 @@ std::string toml_quote(std::string_view text) {
   }
   out += '"';
   return out;
+}
+
+std::string message_text(std::string_view text, std::size_t max_bytes) {
+  std::size_t cut = text.size();
+  if (cut > max_bytes) {
+    cut = max_bytes;
+    while (cut > 0 && (static_cast<unsigned char>(text[cut]) & 0xC0) == 0x80) --cut;  // not inside a character
+  }
+  std::string out;
+  for (char c : text.substr(0, cut)) {
+    switch (c) {
+      case '\n': out += "\\n"; break;
+      case '\r': out += "\\r"; break;
+      case '\t': out += "\\t"; break;
+      default:
+        if (static_cast<unsigned char>(c) < 0x20 || c == 0x7f) {
+          out += fmt::format("\\u{:04x}", static_cast<unsigned>(static_cast<unsigned char>(c)));
+        } else {
+          out += c;
+        }
+    }
+  }
+  if (cut < text.size()) out += "...";
+  return out;
+}
+
+std::string key_text(std::string_view key) {
+  const bool bare = !key.empty() && std::all_of(key.begin(), key.end(), [](char c) {
+    return (c >= 'A' && c <= 'Z') || (c >= 'a' && c <= 'z') || (c >= '0' && c <= '9') || c == '_' || c == '-';
+  });
+  return bare ? std::string(key) : "\"" + message_text(key) + "\"";
 }
 
 // ---- TomlSection ----
@@ -95,7 +242,7 @@ std::string TomlSection::get_choice(std::string_view key, std::string_view defau
     if (!list.empty()) list += ", ";
     list += toml_quote(a);
   }
-  fail(key, fmt::format("expected one of {}, got {}", list, toml_quote(value)));
+  fail(key, fmt::format("expected one of {}, got {}", list, "\"" + message_text(value) + "\""));
 }
 
 std::int64_t TomlSection::get_int(std::string_view key, std::int64_t default_value, std::int64_t min_value,
@@ -177,7 +324,7 @@ void TomlSection::check_unknown() const {
       std::string where;
       if (node.source().begin.line > 0) where = fmt::format(" (line {})", node.source().begin.line);
       throw ConfigError(fmt::format("{}: {}{}: unknown key{}", document_->source_name(), section_label(name_),
-                                    key.str(), where));
+                                    key_text(key.str()), where));
     }
   }
 }
@@ -217,13 +364,14 @@ TomlDocument TomlDocument::parse_file(const std::filesystem::path& path) {
 TomlDocument TomlDocument::parse_string(std::string_view text, std::string source_name) {
   TomlDocument doc(std::move(source_name), std::string(text));
   try {
-    doc.root_ = std::make_unique<toml::table>(toml::parse(doc.text_, doc.source_name_));
+    doc.root_ = std::make_unique<toml::table>(toml::parse(guard_non_ascii(doc.text_, doc.source_name_), doc.source_name_));
   } catch (const toml::parse_error& e) {
     std::string description(e.description());
     for (char& c : description) {
       if (c == '\n' || c == '\r') c = ' ';
     }
-    throw ConfigError(fmt::format("{}:{}: TOML syntax error: {}", doc.source_name_, e.source().begin.line, description));
+    throw ConfigError(fmt::format("{}:{}: TOML syntax error: {}", doc.source_name_, e.source().begin.line,
+                                  message_text(description, 300)));
   }
   return doc;
 }
@@ -242,8 +390,8 @@ void TomlDocument::check_unknown() const {
       std::string where;
       if (node.source().begin.line > 0) where = fmt::format(" (line {})", node.source().begin.line);
       const char* what = node.is_table() ? "unknown section" : "unknown key";
-      throw ConfigError(fmt::format("{}: {}{}{}", source_name_, node.is_table() ? "[" + std::string(key.str()) + "]" : std::string(key.str()),
-                                    std::string(": ") + what, where));
+      const std::string name = key_text(key.str());
+      throw ConfigError(fmt::format("{}: {}: {}{}", source_name_, node.is_table() ? "[" + name + "]" : name, what, where));
     }
   }
 }

@@ -120,6 +120,14 @@ class TomlDocument {
 /// Quotes and escapes a string for a TOML document (basic string).
 std::string toml_quote(std::string_view text);
 
+/// Text from a file (a key, a value, a path) for a one-line message: control characters
+/// escaped as in a TOML string, at most `max_bytes` of it (cut at a character boundary, "..."
+/// after the cut). Nothing is quoted.
+std::string message_text(std::string_view text, std::size_t max_bytes = 80);
+/// A key as a message names it: as written when it is a bare key, else quoted (a quoted key
+/// may hold anything, line breaks included).
+std::string key_text(std::string_view key);
+
 /// The whole text of a configuration file. Throws ConfigError (one line) for a path that is
 /// missing, a directory or anything else that is not a regular file, or cannot be read.
 std::string read_config_file(const std::filesystem::path& path);
