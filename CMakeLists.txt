@@ -13,6 +13,22 @@ endif()
 option(COMPASS_BUILD_TESTS "Build the GoogleTest suites" ON)
 option(COMPASS_BUILD_BENCHMARKS "Build the benchmark programs" ON)
 option(COMPASS_SANITIZE "Build everything with AddressSanitizer and UndefinedBehaviorSanitizer" OFF)
+# The libFuzzer targets of tests/fuzz, in a build of their own (clang; scripts/fuzz.sh): only
+# the fuzz targets (with the fuzzer's instrumentation, ASan and UBSan) and calib (plain, -O0,
+# for the few names and presets the parsers use) are built.
+option(COMPASS_FUZZ "Build the libFuzzer targets only (needs clang; a build directory of its own)" OFF)
+
+if(COMPASS_FUZZ)
+  if(NOT CMAKE_CXX_COMPILER_ID STREQUAL "Clang")
+    message(FATAL_ERROR "COMPASS_FUZZ needs clang (libFuzzer): configure a build directory of its own with "
+                        "-DCMAKE_CXX_COMPILER=clang++, as scripts/fuzz.sh does")
+  endif()
+  set(COMPASS_BUILD_TESTS OFF)
+  set(COMPASS_BUILD_BENCHMARKS OFF)
+  # Boost 1.74's Asio finds coroutines in clang only through <experimental/coroutine>, which
+  # libstdc++ does not have; the standard ones are there (the driver headers declare awaitables).
+  add_compile_definitions(BOOST_ASIO_HAS_CO_AWAIT=1 BOOST_ASIO_HAS_STD_COROUTINE=1)
+endif()
 
 if(COMPASS_SANITIZE)
   add_compile_options(-fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=undefined)
@@ -20,8 +36,13 @@ if(COMPASS_SANITIZE)
 endif()
 
 # Warnings as errors on the project's own code only; third-party headers come in as SYSTEM.
+# (The fuzz build is clang's, whose warnings differ: there they are warnings.)
 add_library(compass_warnings INTERFACE)
-target_compile_options(compass_warnings INTERFACE -Wall -Wextra -Wpedantic -Werror)
+if(COMPASS_FUZZ)
+  target_compile_options(compass_warnings INTERFACE -Wall -Wextra)
+else()
+  target_compile_options(compass_warnings INTERFACE -Wall -Wextra -Wpedantic -Werror)
+endif()
 if(COMPASS_SANITIZE)
   # g++ 12 under ASan flags Boost.Asio's awaitable frame allocator as -Wmismatched-new-delete:
   # a false positive (the frame's operator new/delete pair is Asio's own).
@@ -89,6 +110,10 @@ endif()
 
 # Dependencies point one way: rig -> {drivers, db, calib}; drivers (simulators) -> calib.
 add_subdirectory(calib)
+if(COMPASS_FUZZ)
+  add_subdirectory(tests/fuzz)
+  return()
+endif()
 add_subdirectory(drivers)
 add_subdirectory(db)
 add_subdirectory(rig)

@@ -109,3 +109,7 @@ if(COMPASS_STATIC_DEPS AND NOT COMPASS_SANITIZE)
            COMMAND bash ${PROJECT_SOURCE_DIR}/scripts/check-runtime-deps.sh $<TARGET_FILE:compass-rig>)
   set_tests_properties(runtime_packages_provide_every_shared_library PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 60)
 endif()
+
+# The fuzz targets over their seed corpus (tests/fuzz; the libFuzzer build is scripts/fuzz.sh).
+add_subdirectory(fuzz)
+
