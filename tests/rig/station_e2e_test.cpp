@@ -171,6 +171,31 @@ TEST(StationRun, ACleanEndDisarmsTheHeartbeat) {
   EXPECT_FALSE(t.rig->world().table_status().moving);
 }
 
+TEST(StationRun, ATableThatFaultsOnEveryMoveStopsResumableAndTheRunResumes) {
+  TestRig t;
+  std::ostringstream log;
+  auto future = std::async(std::launch::async, [&] { return run_quietly(t.config, "SIM-0001", log); });
+  ASSERT_TRUE(wait_until([&] { return t.rig->world().commands_taken() >= 10; }, 60s));
+  // A stalled axis: every fault clears, and the next move faults again (following error).
+  t.rig->world().set_stall(true);
+  const bool ended = future.wait_for(120s) == std::future_status::ready;
+  t.rig->world().set_stall(false);  // lets a run that did not give up finish
+  ASSERT_TRUE(ended) << "the run kept clearing a table that faults on every move";
+  const RunResult r = future.get();
+  EXPECT_EQ(r.exit_code, kExitAborted) << r.message;
+  EXPECT_NE(r.message.find("table fault 2 (following error) at each of 3 attempts"), std::string::npos) << r.message;
+  EXPECT_NE(r.message.find("--resume"), std::string::npos) << r.message;
+  {
+    db::RunStore store = db::RunStore::open(t.config.db_path, db::RunStore::Mode::read_only);
+    EXPECT_EQ(store.run(r.run_id)->state, db::RunState::interrupted);
+  }
+  std::ostringstream again;
+  const RunResult resumed = run_quietly(t.config, "SIM-0001", again, true);
+  ASSERT_EQ(resumed.exit_code, kExitPass) << resumed.message << "\n" << again.str();
+  EXPECT_EQ(resumed.run_id, r.run_id);
+  expect_complete_run(t.config.db_path, r.run_id, t.config);
+}
+
 TEST(StationRun, ATableThatStopsAnsweringAbortsResumableWithinTheReconnectTimeout) {
   TestRig t;
   t.config.turntable.reconnect_timeout_s = 2;

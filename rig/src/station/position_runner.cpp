@@ -52,6 +52,7 @@ asio::awaitable<void> PositionRunner::take_position(db::Phase phase, int index, 
   const double window_deg = config_.turntable.in_position_window_deg;
   int settle_failures = 0;
   int restarts = 0;
+  int faults = 0;
   for (;;) {
     std::optional<drivers::TableStatus> fault;
     try {
@@ -107,6 +108,10 @@ asio::awaitable<void> PositionRunner::take_position(db::Phase phase, int index, 
       co_return;
     } catch (const TableFaulted& f) {
       fault = f.status;
+      if (!f.status.estop && ++faults >= rules_.fault_attempts) {
+        throw Aborted(fmt::format("{} position {}: table {} at each of {} attempts", db::to_string(phase), index + 1,
+                                  describe_fault(f.status), faults));
+      }
     } catch (const SettleTimeout& t) {
       ++settle_failures;
       log_.event(db::EventLevel::error, "settle_timeout",

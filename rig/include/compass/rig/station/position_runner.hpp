@@ -6,9 +6,10 @@
 // or a link re-established meanwhile takes the position again. The truth is the mean of the
 // encoder readings before and after sampling. The position and its samples are committed as
 // one record (Recorder); only then does it count as done. A table fault stops the table and
-// waits for it to be cleared, then repeats the position; a settle timeout stops the table and
-// repeats it, up to PositionRules::settle_attempts; RestartPosition (moved table, reconnect,
-// reopened port) repeats it up to PositionRules::restarts times.
+// waits for it to be cleared, then repeats the position, up to PositionRules::fault_attempts
+// faults of the table's own (an e-stop is the operator's and is not counted); a settle timeout
+// stops the table and repeats it, up to PositionRules::settle_attempts; RestartPosition (moved
+// table, reconnect, reopened port) repeats it up to PositionRules::restarts times.
 //
 // Thread safety: none; used by one run on the engine's executor.
 #pragma once
@@ -34,6 +35,9 @@ namespace compass::rig {
 
 struct PositionRules {
   int settle_attempts = 3;  ///< settle timeouts of one position before the run aborts
+  /// Table faults at one position (e-stops aside) before the run aborts: a table that is
+  /// cleared but faults again on every move (a stalled axis) must not be retried for ever.
+  int fault_attempts = 3;
   int restarts = 20;        ///< restarts of one position before the run aborts
 };
 
