@@ -171,6 +171,33 @@ TEST(StationRun, ACleanEndDisarmsTheHeartbeat) {
   EXPECT_FALSE(t.rig->world().table_status().moving);
 }
 
+TEST(StationRun, WhatTheSerialLineDropsIsRecordedAsCountsPerPhase) {
+  TestRig t("SIM-0001", [](drivers::sim::SimRigConfig& sc) {
+    sc.compass.faults.bad_checksum_rate = 0.05;
+    sc.compass.faults.garbage_rate = 0.05;
+    sc.compass.faults.absurd_rate = 0.05;
+  });
+  std::ostringstream log;
+  const RunResult r = run_quietly(t.config, "SIM-0001", log);
+  ASSERT_EQ(r.exit_code, kExitPass) << r.message << "\n" << log.str();
+  expect_complete_run(t.config.db_path, r.run_id, t.config);
+  db::RunStore store = db::RunStore::open(t.config.db_path, db::RunStore::Mode::read_only);
+  std::vector<std::string> details;
+  for (const db::Event& e : store.events(r.run_id)) {
+    if (e.kind == "dropped_sentences") details.push_back(e.detail);
+  }
+  ASSERT_EQ(details.size(), 2u) << "one event per phase";
+  EXPECT_EQ(details[0].rfind("calibration: ", 0), 0u) << details[0];
+  EXPECT_EQ(details[1].rfind("verification: ", 0), 0u) << details[1];
+  for (const std::string& d : details) {
+    EXPECT_NE(d.find("bad_checksum "), std::string::npos) << d;
+    EXPECT_NE(d.find("implausible "), std::string::npos) << d;
+  }
+  for (const db::Position& p : store.positions(r.run_id)) {
+    for (const db::Sample& x : p.samples) EXPECT_LT(std::abs(x.mag_raw_uT[0]), 1e4);
+  }
+}
+
 TEST(StationRun, ATableThatFaultsOnEveryMoveStopsResumableAndTheRunResumes) {
   TestRig t;
   std::ostringstream log;

@@ -42,10 +42,38 @@ asio::awaitable<void> PositionRunner::run_phase(db::Phase phase, const std::vect
   if (done > 0 && done < count) {
     log_.event(db::EventLevel::info, "resume", fmt::format("{}: {} of {} positions already recorded; continuing", name, done, count));
   }
-  for (int k = 0; k < count; ++k) {
-    if (ledger_.is_committed(phase, k)) continue;
-    co_await take_position(phase, k, positions[static_cast<std::size_t>(k)], samples_per_position);
+  const drivers::DropCounters before = unit_.dropped();
+  try {
+    for (int k = 0; k < count; ++k) {
+      if (ledger_.is_committed(phase, k)) continue;
+      co_await take_position(phase, k, positions[static_cast<std::size_t>(k)], samples_per_position);
+    }
+  } catch (...) {
+    record_dropped(name, before);  // a phase that ends early says what it dropped too
+    throw;
   }
+  record_dropped(name, before);
+}
+
+void PositionRunner::record_dropped(const std::string& phase, const drivers::DropCounters& before) {
+  const drivers::DropCounters now = unit_.dropped();
+  const std::pair<const char*, std::uint64_t> reasons[] = {
+      {"bad_checksum", now.bad_checksum - before.bad_checksum},
+      {"bad_field_count", now.bad_field_count - before.bad_field_count},
+      {"non_numeric", now.non_numeric - before.non_numeric},
+      {"malformed", now.malformed - before.malformed},
+      {"unexpected", now.unexpected - before.unexpected},
+      {"overflow", now.overflow - before.overflow},
+      {"implausible", now.implausible - before.implausible}};
+  const std::uint64_t total = now.total() - before.total();
+  if (total == 0) return;
+  std::string detail;
+  for (const auto& [reason, n] : reasons) {
+    if (n > 0) detail += fmt::format("{}{} {}", detail.empty() ? "" : ", ", reason, n);
+  }
+  log_.event(db::EventLevel::warning, "dropped_sentences",
+             fmt::format("{}: {} sentence{} from the unit dropped, never recorded ({})", phase, total,
+                         total == 1 ? "" : "s", detail));
 }
 
 asio::awaitable<void> PositionRunner::take_position(db::Phase phase, int index, const AxisAngles& setpoint, int count) {

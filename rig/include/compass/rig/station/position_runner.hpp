@@ -9,12 +9,15 @@
 // waits for it to be cleared, then repeats the position, up to PositionRules::fault_attempts
 // faults of the table's own (an e-stop is the operator's and is not counted); a settle timeout
 // stops the table and repeats it, up to PositionRules::settle_attempts; RestartPosition (moved
-// table, reconnect, reopened port) repeats it up to PositionRules::restarts times.
+// table, reconnect, reopened port) repeats it up to PositionRules::restarts times. What the
+// unit's link dropped during a phase (garbage, bad checksums, implausible values) is recorded
+// as one `dropped_sentences` event at its end.
 //
 // Thread safety: none; used by one run on the engine's executor.
 #pragma once
 
 #include <optional>
+#include <string>
 #include <vector>
 
 #include <utility>  // before asio awaitable (Boost 1.74, g++ 12)
@@ -56,6 +59,8 @@ class PositionRunner {
 
  private:
   boost::asio::awaitable<void> take_position(db::Phase phase, int index, const drivers::AxisAngles& setpoint, int count);
+  /// One `dropped_sentences` event for what the unit's link dropped since `before`, if anything.
+  void record_dropped(const std::string& phase, const drivers::DropCounters& before);
 
   const StationConfig& config_;
   TableLink& table_;

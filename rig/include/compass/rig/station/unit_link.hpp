@@ -50,6 +50,8 @@ class UnitLink {
   boost::asio::awaitable<void> write_calibration(const drivers::UnitCalibration& calibration);
 
   const drivers::UnitIdentity& identity() const { return identity_; }
+  /// Sentences the unit's link dropped so far (bad checksums, garbage, implausible values ...).
+  drivers::DropCounters dropped() const { return unit_ ? unit_->drop_counters() : drivers::DropCounters{}; }
   /// Closes the port (while the executor still runs its completions).
   void close() { unit_.reset(); }
 
