@@ -113,3 +113,14 @@ endif()
 # The fuzz targets over their seed corpus (tests/fuzz; the libFuzzer build is scripts/fuzz.sh).
 add_subdirectory(fuzz)
 
+# The fault matrix (tests/rig/fault_matrix_test.cpp, docs/fault-matrix.md): every fault of the
+# simulators at several moments of a run, the compass-rig binary against an in-process rig.
+# One test of a few minutes, labelled so that it can be run alone: ctest -L fault-matrix.
+add_executable(test_fault_matrix rig/fault_matrix_test.cpp)
+target_link_libraries(test_fault_matrix PRIVATE compass::rig compass::drivers compass::db fmt::fmt PkgConfig::libmodbus
+                      GTest::gtest GTest::gtest_main compass_warnings)
+target_include_directories(test_fault_matrix PRIVATE ${PROJECT_SOURCE_DIR}/tests/rig)
+add_dependencies(test_fault_matrix compass-rig)
+target_compile_definitions(test_fault_matrix PRIVATE COMPASS_RIG_BINARY="$<TARGET_FILE:compass-rig>")
+add_test(NAME fault_matrix COMMAND test_fault_matrix)
+set_tests_properties(fault_matrix PROPERTIES LABELS fault-matrix TIMEOUT 900)
