@@ -17,6 +17,8 @@ build_packages=(
   libtomlplusplus-dev libcli11-dev nlohmann-json3-dev libfmt-dev libspdlog-dev
   # tests
   libgtest-dev libgmock-dev
+  # fuzzing (scripts/fuzz.sh): clang, and its libFuzzer and sanitizer runtimes
+  clang libclang-rt-14-dev
 )
 
 runtime_packages=(
