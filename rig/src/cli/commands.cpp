@@ -45,13 +45,13 @@ CLI::Validator at_least(double min, bool inclusive) {
       fmt::format("NUMBER {} {:g}", inclusive ? ">=" : ">", min));
 }
 
-std::string terminal_safe(std::string_view text) {
+std::string terminal_safe(std::string_view text, bool escape_backslash) {
   std::string out;
   out.reserve(text.size());
   const auto hex = [&out](unsigned char b) { out += fmt::format("\\x{:02x}", b); };
   for (std::size_t i = 0; i < text.size();) {
     const auto c = static_cast<unsigned char>(text[i]);
-    if (c == '\\') {
+    if (c == '\\' && escape_backslash) {
       out += "\\\\";
       ++i;
       continue;
@@ -214,14 +214,20 @@ int run_cli(int argc, char** argv) {
   } catch (const CLI::ParseError& e) {
     if (e.get_exit_code() == 0) return app.exit(e);  // --help, --version
     // A usage error is one line, like every other error (CLI11 would add a second line and
-    // exit with its own codes): exit 1, "bad input".
+    // exit with its own codes): exit 1, "bad input". CLI11 quotes the arguments as given.
     std::string where = "compass-rig";
     for (const CLI::App* sub : app.get_subcommands()) where += " " + sub->get_name();
-    std::cerr << where << ": " << e.what() << " (see " << where << " --help)\n";
+    if (app.get_subcommands().empty() && argc > 1 && argv[1][0] != '-') {
+      std::cerr << where << ": unknown subcommand '" << cli::terminal_safe(argv[1], false) << "' (see " << where
+                << " --help)\n";
+      return 1;
+    }
+    std::cerr << where << ": " << cli::terminal_safe(e.what(), false) << " (see " << where << " --help)\n";
     return 1;
   } catch (const std::exception& e) {
-    // Messages may quote stored or device text: one line, no terminal controls.
-    std::cerr << "compass-rig: " << cli::terminal_safe(e.what()) << '\n';
+    // Messages may quote stored or device text: one line, no terminal controls. What they
+    // quote is escaped already ("a\nb"): a backslash stays one.
+    std::cerr << "compass-rig: " << cli::terminal_safe(e.what(), false) << '\n';
     return 1;
   }
   return exit_code;

@@ -33,8 +33,9 @@ CLI::Validator at_least(double min, bool inclusive = true);
 
 /// Text from the store or a device made safe for a terminal, on one line: control characters
 /// (C0, DEL, C1), bytes that are not UTF-8 and the backslash are written as \xHH (backslash as
-/// \\); printable UTF-8 is kept.
-std::string terminal_safe(std::string_view text);
+/// \\); printable UTF-8 is kept. Without `escape_backslash` a backslash stays as it is: for a
+/// message, whose quoted text is escaped already ("a\nb"), as the last guard of its one line.
+std::string terminal_safe(std::string_view text, bool escape_backslash = true);
 
 /// Flushes stdout and throws UsageError ("cannot write to standard output (reason)") if any
 /// write to it failed: a command whose output is its result ends with this, so that a full disk

@@ -55,7 +55,7 @@ void add_demo_command(CLI::App& app, int& exit_code) {
     }
     const RunResult result = run_station(config, options);
     rig.stop();
-    if (!result.message.empty()) std::cerr << "compass-rig: " << result.message << '\n';
+    if (!result.message.empty()) std::cerr << "compass-rig: " << terminal_safe(result.message, false) << '\n';
     exit_code = result.exit_code;
   });
 }

@@ -40,7 +40,7 @@ void add_run_command(CLI::App& app, int& exit_code) {
     options.resume = args->resume;
     options.output = output_mode(args->output);
     const RunResult result = run_station(config, options);
-    if (!result.message.empty()) std::cerr << "compass-rig: " << result.message << '\n';
+    if (!result.message.empty()) std::cerr << "compass-rig: " << terminal_safe(result.message, false) << '\n';
     exit_code = result.exit_code;
   });
 }
