@@ -124,3 +124,9 @@ add_dependencies(test_fault_matrix compass-rig)
 target_compile_definitions(test_fault_matrix PRIVATE COMPASS_RIG_BINARY="$<TARGET_FILE:compass-rig>")
 add_test(NAME fault_matrix COMMAND test_fault_matrix)
 set_tests_properties(fault_matrix PROPERTIES LABELS fault-matrix TIMEOUT 900)
+
+# The bad-input catalogue (docs/bad-input.md): every bad input run against the built binary,
+# each message compared with the page and required to be one line (skipped without sqlite3).
+add_test(NAME bad_input_catalogue
+         COMMAND bash ${PROJECT_SOURCE_DIR}/scripts/bad-input-catalogue.sh --check --binary $<TARGET_FILE:compass-rig>)
+set_tests_properties(bad_input_catalogue PROPERTIES LABELS bad-input SKIP_RETURN_CODE 77 TIMEOUT 300)
