@@ -31,6 +31,7 @@ export COMPASS_RIG_LOCK_DIR="$DIR/locks"
 sims=()
 cleanup() {
   for p in "${sims[@]}"; do kill "$p" 2>/dev/null || true; wait "$p" 2>/dev/null || true; done
+  chmod -R u+w "$DIR" 2>/dev/null || true
   rm -rf "$DIR"
 }
 trap cleanup EXIT
@@ -108,6 +109,21 @@ sqlite3 foreign.db 'CREATE TABLE t(x); INSERT INTO t VALUES (1);'
 cp good.db newer.db && sqlite3 newer.db 'PRAGMA user_version = 999;'
 cp good.db truncated.db && truncate -s 8192 truncated.db
 cp good.db linked.db && ln linked.db linked-too.db
+# Read-only stores: a file without write permission, and a directory without it (where SQLite
+# cannot make the store's -wal and -shm). Root ignores permissions, so as root these cases run
+# as nobody, which owns them (with a copy of the binary nobody can reach).
+mkdir ro-file ro-dir
+cp good.db ro-file/good.db
+cp good.db ro-dir/good.db
+as_user=()
+if [ "$(id -u)" -eq 0 ]; then
+  chmod 755 "$DIR"
+  cp "$bin" "$DIR/compass-rig-copy"
+  chown -R nobody:nogroup ro-file ro-dir
+  as_user=(setpriv --reuid=nobody --regid=nogroup --clear-groups)
+fi
+chmod 444 ro-file/good.db
+chmod 555 ro-dir
 
 # ---- the cases ----
 cases=()   # "category<TAB>what<TAB>command<TAB>exit<TAB>message"
@@ -121,7 +137,10 @@ case_() {  # case_ CATEGORY WHAT ARGS... (run in DIR)
   local category=$1 what=$2
   shift 2
   local code=0
-  "$bin" "$@" > "${CASE_STDOUT:-out.txt}" 2> err.txt < /dev/null || code=$?
+  local run=("$bin")
+  [ -z "${CASE_AS_USER:-}" ] || [ ${#as_user[@]} -eq 0 ] || run=("${as_user[@]}" "$DIR/compass-rig-copy")
+  rm -f out.txt err.txt
+  "${run[@]}" "$@" > "${CASE_STDOUT:-out.txt}" 2> err.txt < /dev/null || code=$?
   local lines
   lines=$(awk 'END { print NR }' err.txt)
   local message
@@ -212,6 +231,8 @@ case_ "$C" "another application's SQLite file" export --db foreign.db --unit SIM
 case_ "$C" "a newer schema" report --db newer.db --output report.html
 case_ "$C" "truncated" verify --db truncated.db
 case_ "$C" "two hard links" run --config ok.toml --unit SIM-0001 --db linked.db
+CASE_AS_USER=1 case_ "$C" "a read-only file (run)" run --config ok.toml --unit SIM-0001 --db ro-file/good.db
+CASE_AS_USER=1 case_ "$C" "in a read-only directory (run)" run --config ok.toml --unit SIM-0001 --db ro-dir/good.db
 case_ "$C" "unknown unit" export --db good.db --unit SIM-9999 --format csv
 case_ "$C" "unknown run" export --db good.db --unit SIM-0001 --run 99 --format csv
 case_ "$C" "unknown format" export --db good.db --unit SIM-0001 --format xml
@@ -276,9 +297,10 @@ run against `compass-rig sim` with the fault in its configuration ([simulator.md
 and a station with short bounds (`reconnect_timeout_s = 2`, `fault_abort_after_s = 2`,
 `reopen_timeout_s = 1`).
 
-Not here, because they cannot be made the same on every machine: a store in a read-only
-directory (root ignores permissions; `tests/db/read_only_test.cpp`), a disk that fills up during
-a run, and signals (`tests/rig/cli_process_test.cpp`). Faults during a run are in
+The read-only stores are run as `nobody` when the catalogue runs as root (root ignores
+permissions); `verify`, `export` and `report` read such stores (`tests/db/read_only_test.cpp`).
+Not here, because they cannot be made the same on every machine: a disk that fills up during a
+run, and signals (`tests/rig/cli_process_test.cpp`). Faults during a run are in
 [fault-matrix.md](fault-matrix.md).
 EOF
   local current=""
