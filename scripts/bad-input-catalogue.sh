@@ -276,6 +276,15 @@ station silent-port.toml 's|^port = "/tmp/compass-rig-example-compass"|port = "/
 sed -i "s/^port = 1502$/port = $port/" silent-port.toml
 case_ "$C" "a serial port where nothing answers" run --config silent-port.toml --unit SIM-0001 --db "$DIR/silent.db"
 
+C="Simulator configuration (sim --config)"
+printf '[table]\nmax_rate = 10\n' > sim-unknown-key.toml
+case_ "$C" "unknown key" sim --config sim-unknown-key.toml --port 0
+printf '[sim]\ntime_scale = -1\n' > sim-out-of-range.toml
+case_ "$C" "value out of range" sim --config sim-out-of-range.toml --port 0
+printf '[compass.faults]\ngarbage_rate = 2\n' > sim-bad-rate.toml
+case_ "$C" "a probability above 1" sim --config sim-bad-rate.toml --port 0
+case_ "$C" "a port in use" sim --port "$port"
+
 # ---- the page ----
 render() {
   cat <<'EOF'
