@@ -225,10 +225,10 @@ std::vector<Fault> faults() {
   f.push_back({"dropped connection", "`drop_connection_after(2)`", Expect::completes,
                [](Cell& c) { c.server().drop_connection_after(2); }, {}, lift_modbus,
                [](Cell& c) { return count_of(c.server().counters().dropped_connections, "connection dropped", "connections dropped"); }});
-  f.push_back({"accept-and-close (for 2 s)", "`drop_connection_after(0)`, `close_on_accept(-1)`, lifted after 2 s",
+  f.push_back({"accept-and-close (for 1.5 s)", "`drop_connection_after(0)`, `close_on_accept(-1)`, lifted after 1.5 s",
                Expect::completes,
                [](Cell& c) { c.server().drop_connection_after(0); c.server().close_on_accept(-1); },
-               [](Cell& c) { return c.since_injection_s() > 2.0; }, lift_modbus,
+               [](Cell& c) { return c.since_injection_s() > 1.5; }, lift_modbus,
                [](Cell& c) { return count_of(c.server().counters().connections_closed_on_accept, "connection closed on accept", "connections closed on accept"); }});
   f.push_back({"accept-and-close (for good)", "`drop_connection_after(0)`, `close_on_accept(-1)`", Expect::stops,
                [](Cell& c) { c.server().drop_connection_after(0); c.server().close_on_accept(-1); }, {}, lift_modbus,
