@@ -17,6 +17,8 @@ build_packages=(
   libtomlplusplus-dev libcli11-dev nlohmann-json3-dev libfmt-dev libspdlog-dev
   # tests (openssl: the command line that checks an exported certificate as a customer would)
   libgtest-dev libgmock-dev openssl
+  # fuzzing (scripts/fuzz.sh): clang, and its libFuzzer and sanitizer runtimes
+  clang libclang-rt-14-dev
 )
 
 runtime_packages=(
