@@ -275,9 +275,13 @@ std::vector<Fault> faults() {
   f.push_back({"unplug and replug", "`disconnect_now()` (back after 100 ms)", Expect::completes,
                [](Cell& c) { c.compass().disconnect_now(); }, {}, [](Cell&) {},
                [](Cell& c) { return count_of(c.compass().counters().disconnects, "disconnect", "disconnects"); }});
-  f.push_back({"stall (until the fault shows)", "`set_stall(true)`, lifted once the fault event is stored",
+  // Lifted as soon as the table latches its fault, seen in the world itself: waiting for the
+  // stored event instead lets a loaded machine fault the table three times (a stall for good).
+  f.push_back({"stall (until the fault shows)", "`set_stall(true)`, lifted once the table latches the fault",
                Expect::completes, [](Cell& c) { c.world().set_stall(true); },
-               [](Cell& c) { return c.has_event("fault") || c.has_event("settle_timeout"); },
+               [](Cell& c) {
+                 return c.world().table_status().fault || c.has_event("fault") || c.has_event("settle_timeout");
+               },
                [](Cell& c) { c.world().set_stall(false); },
                [](Cell& c) { return event_evidence(c, {"fault", "settle_timeout"}); }});
   f.push_back({"stall (for good)", "`set_stall(true)`", Expect::stops, [](Cell& c) { c.world().set_stall(true); }, {},
@@ -410,7 +414,7 @@ std::string unit_holds_stored_calibration(Cell& c) {
 
 /// The fault's trace in the store: each event kind a clean run does not have, with its count.
 std::string fault_events(const StationConfig& config) {
-  static const std::set<std::string> kRoutine = {"run", "calibration", "calibration_write", "certificate", "resume"};
+  static const std::set<std::string> kRoutine = {"run", "calibration", "calibration_write", "certificate", "resume", "unsigned"};
   std::map<std::string, int> kinds;
   db::RunStore store = db::RunStore::open(config.db_path, db::RunStore::Mode::read_only);
   for (const db::Event& e : store.events()) {
