@@ -1,28 +1,36 @@
 #!/usr/bin/env bash
 # The test suite on a loaded machine: two CPU hogs run (and are killed on exit, however the
-# script ends) while the whole suite runs once, then the timing-sensitive tests of every test
-# binary are repeated until one fails, up to 20 times each. A test that holds only on an idle
-# machine fails here. Exit 0 when both phases pass.
+# script ends) while the whole suite runs once, then the timing-sensitive tests are repeated
+# until one fails, up to 20 times each. A test that holds only on an idle machine fails here.
+# Exit 0 when both phases pass.
 #
-# Usage: scripts/stress-test.sh [--build-dir DIR] [--repeat N] [--tests REGEX]
+# Usage: scripts/stress-test.sh [--build-dir DIR] [--repeat N] [--all | --tests REGEX]
 #   --build-dir DIR  an existing build tree (default: build/, configured and built if needed)
 #   --repeat N       repetitions of each timing-sensitive test (default 20)
-#   --tests REGEX    which tests to repeat (ctest -R; default: the suites below)
+#   --all            repeat every suite that runs real time (whole station runs too: an hour
+#                    and more on a loaded 2-core machine)
+#   --tests REGEX    which tests to repeat (ctest -R)
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 build_dir="$root/build"
 repeat=20
-# Suites that run real time, real sockets, ptys, threads or child processes: the simulator and
-# the drivers, the record writer, whole station runs, the command line as a process, the
-# station claims, the crash tests, the station engine and its recorder, concurrent store creation.
-tests='^(SimWorld|SimRig|SimModbusServer|ModbusTurntable|ModbusFaults|ModbusEncoder|ModbusRtu|Mbpoll|CompassSerial|CompassRoundTrip|RecordWriter|RunStoreCrash|StationRun|CompassRigProcess|SimCommand|LockDir|Recorder|StationEngine|StopToken|RunStoreCreation)\.'
+# The timing-sensitive tests (repeated by default, a quarter of an hour under load): the
+# simulator, the drivers, the record writer and recorder, the serial round trip and the
+# station engine, which run on real time, sockets, ptys and threads; and the whole-run tests
+# that a loaded machine once broke (each fixed with a deterministic synchronisation point).
+timing='^((SimWorld|SimRig|SimModbusServer|ModbusTurntable|ModbusFaults|ModbusEncoder|ModbusRtu|Mbpoll|CompassSerial|CompassRoundTrip|RecordWriter|Recorder|StationEngine|StopToken|SimCommand)\.|StationRun\.(ModbusDropTimeoutAndBusyAreRecoveredFrom|AStalledStoreDoesNotStarveTheHeartbeat|ATableThatFaultsOnEveryMoveStopsResumableAndTheRunResumes)$|CompassRigProcess\.SigintStopsTheTableThenDisarmsItsHeartbeat$)'
+# --all: also every whole station run, the command line as a process, the station claims, the
+# crash tests and concurrent store creation.
+all='^(SimWorld|SimRig|SimModbusServer|ModbusTurntable|ModbusFaults|ModbusEncoder|ModbusRtu|Mbpoll|CompassSerial|CompassRoundTrip|RecordWriter|RunStoreCrash|StationRun|CompassRigProcess|SimCommand|LockDir|Recorder|StationEngine|StopToken|RunStoreCreation)\.'
+tests=$timing
 
 while [ $# -gt 0 ]; do
   case "$1" in
     --build-dir) build_dir=$(cd "$2" && pwd); shift 2 ;;
     --repeat) repeat=$2; shift 2 ;;
     --tests) tests=$2; shift 2 ;;
-    -h|--help) sed -n '2,11p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    --all) tests=$all; shift ;;
+    -h|--help) sed -n '2,12p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     *) echo "stress-test.sh: unknown argument '$1' (see --help)" >&2; exit 2 ;;
   esac
 done

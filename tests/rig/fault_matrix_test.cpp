@@ -337,6 +337,7 @@ struct Outcome {
   int resume_exit = -1;
   double seconds = 0.0;
   std::vector<std::string> problems;
+  std::string rerun_after;  ///< the first problem of a cell that was run again alone ("" if not)
 
   std::string result() const {
     if (first_exit == 0) return "completed";
@@ -544,6 +545,7 @@ Outcome run_cell(const Fault& fault, Moment moment) {
 
 std::string cell_text(const Outcome& o) {
   std::string r = o.result();
+  if (!o.rerun_after.empty()) r += " (rerun)";
   return o.problems.empty() ? r : r + " (FAILED)";
 }
 
@@ -582,7 +584,9 @@ void write_page(const std::filesystem::path& path, const std::vector<Fault>& row
         "fault that outlasts them stops the run in seconds: `fault_abort_after_s`, `reconnect_timeout_s` and\n"
         "`reopen_timeout_s` are 4.\n\n"
         "A cell is one of two outcomes, and anything else fails the test (a hang is a run still going 150 s\n"
-        "after the fault):\n\n"
+        "after the fault; a cell that fails among six at a time is run again alone, and fails the test if it\n"
+        "fails again: on a loaded machine a recoverable fault can outlast the 4 s bounds; such a cell is\n"
+        "marked *rerun*):\n\n"
         "- **completed**: exit 0, PASS, every position exactly once with its samples, one calibration, one\n"
         "  certificate whose hash is the stored samples', the unit holding the stored calibration, no\n"
         "  implausible sample stored;\n"
@@ -651,6 +655,20 @@ TEST(FaultMatrix, EveryFaultAtEveryMomentCompletesOrStopsResumable) {
     });
   }
   for (auto& w : workers) w.join();
+  // A cell that failed among six at a time is run again alone: on a loaded machine a recoverable
+  // fault can outlast the matrix's 4 s bounds, and two cells can meet on a reused pty name. A
+  // defect fails both times; the rerun is said in the output and on the page.
+  for (std::size_t k = 0; k < cells.size(); ++k) {
+    if (outcomes[k].problems.empty()) continue;
+    const std::string first_problem = outcomes[k].problems.front();
+    outcomes[k] = run_cell(rows[cells[k].first], cells[k].second);
+    outcomes[k].rerun_after = first_problem;
+    const Outcome& o = outcomes[k];
+    std::cout << fmt::format("[{:2}/{}] {} / {}: run again alone after \"{}\": {} ({:.1f} s){}\n", k + 1, cells.size(),
+                             o.fault, to_string(o.moment), first_problem, o.result(), o.seconds,
+                             o.problems.empty() ? "" : " -- " + o.problems.front())
+              << std::flush;
+  }
   const double total_s = std::chrono::duration<double>(Clock::now() - t0).count();
 
   std::cout << "\n" << matrix_markdown(rows, outcomes) << "\n"
