@@ -1,13 +1,20 @@
 // `compass-rig verify --db FILE [--trust KEY.pub ...] [--unit SERIAL]`: checks every stored
 // certificate against the raw samples it rests on, the rows it states and, given trusted station
-// keys, its Ed25519 signature (docs/certificates.md). SQLite's integrity check runs first; then
-// each run's samples are hashed once (the three digests of docs/database.md) and each of its
-// certificates is judged by check_certificate() (certificate_check.hpp), one line each, then a
-// count. The store is opened read-only and never modified.
+// keys, its Ed25519 signature (docs/certificates.md). SQLite's integrity check and the hashing of
+// each run's samples (the three digests of docs/database.md, once per run) run in parallel, each
+// on a read-only connection of its own; a failed integrity check is reported alone. Then each
+// certificate is judged by check_certificate() (certificate_check.hpp), one line each in run
+// order, then a count. The store is opened read-only and never modified.
+#include <algorithm>
+#include <atomic>
+#include <exception>
 #include <iostream>
 #include <map>
 #include <memory>
+#include <mutex>
+#include <optional>
 #include <string>
+#include <thread>
 #include <vector>
 
 #include <fmt/format.h>
@@ -42,11 +49,62 @@ TrustedKeys load_trusted(const std::vector<std::string>& files) {
   return trusted;
 }
 
+/// What verify reads for one run with certificates.
+struct RunWork {
+  db::Run run;
+  std::vector<db::Certificate> certificates;
+  std::optional<db::CertificateId> own;
+  db::SamplesDigests now;
+};
+
+/// SQLite's integrity check and the samples digests of every run, in parallel: each on a
+/// read-only connection of its own (reading is the whole cost, and the cores are otherwise
+/// idle). Rethrows the first error.
+std::string check_and_hash(const db::RunStore& store, std::vector<RunWork>& work) {
+  std::string integrity;
+  std::atomic<std::size_t> next{0};
+  std::atomic<bool> stop{false};
+  std::mutex mutex;
+  std::exception_ptr error;
+  const auto guarded = [&](auto&& f) {
+    try {
+      f();
+    } catch (...) {
+      std::lock_guard lock(mutex);
+      if (!error) error = std::current_exception();
+      stop = true;
+    }
+  };
+  const auto hash = [&](const db::RunStore& reader) {
+    for (std::size_t k = next++; k < work.size() && !stop; k = next++) work[k].now = reader.samples_digests(work[k].run.id);
+  };
+  const bool has_file = store.path() != ":memory:";
+  const unsigned threads = has_file ? std::clamp(std::thread::hardware_concurrency(), 1u, 4u) : 1u;
+  std::vector<std::thread> pool;
+  if (has_file) pool.emplace_back([&] { guarded([&] { integrity = store.open_reader().integrity_check(); }); });
+  for (unsigned t = 1; t < threads; ++t) pool.emplace_back([&] { guarded([&] { hash(store.open_reader()); }); });
+  guarded([&] {
+    if (!has_file) integrity = store.integrity_check();
+    hash(store);
+  });
+  for (auto& t : pool) t.join();
+  if (error) std::rethrow_exception(error);
+  return integrity;
+}
+
 int verify_store(const VerifyOptions& options) {
   const TrustedKeys trusted = load_trusted(options.trust);
   const db::RunStore store = db::RunStore::open_read_only(options.db_path);
 
-  const std::string integrity = store.integrity_check();
+  std::vector<RunWork> work;
+  for (db::Run& run : store.runs(options.unit_serial)) {
+    auto certificates = store.certificates(run.id);
+    if (certificates.empty()) continue;
+    std::optional<db::CertificateId> own;
+    if (const auto c = store.run_certificate(run.id)) own = c->id;
+    work.push_back({std::move(run), std::move(certificates), own, {}});
+  }
+  const std::string integrity = check_and_hash(store, work);
   if (integrity != "ok") {
     std::cout << fmt::format("{}: integrity check failed: {}\n", options.db_path, integrity);
     return kExitMismatch;
@@ -55,15 +113,11 @@ int verify_store(const VerifyOptions& options) {
   std::size_t checked = 0;
   std::size_t failed = 0;
   std::map<CertificateStatus, std::size_t> counts;
-  for (const db::Run& run : store.runs(options.unit_serial)) {
-    const auto certificates = store.certificates(run.id);
-    if (certificates.empty()) continue;
-    const db::SamplesDigests now = store.samples_digests(run.id);
-    std::optional<db::CertificateId> own;
-    if (const auto c = store.run_certificate(run.id)) own = c->id;
-    for (const db::Certificate& certificate : certificates) {
+  for (const RunWork& w : work) {
+    const db::Run& run = w.run;
+    for (const db::Certificate& certificate : w.certificates) {
       ++checked;
-      const CertificateCheck check = check_certificate(store, run, certificate, own, now, trusted);
+      const CertificateCheck check = check_certificate(store, run, certificate, w.own, w.now, trusted);
       ++counts[check.status];
       // Unsigned certificates fail only where signatures are asked for.
       if (check.status != CertificateStatus::ok && (check.status != CertificateStatus::unsigned_ || trusted.given()))
