@@ -13,6 +13,7 @@
 // checks that every certificate came out OK. For scale it also times the parts alone: the
 // samples digests of every run, and 10,000 Ed25519 verifications of a payload.
 #include <fcntl.h>
+#include <sys/resource.h>
 #include <unistd.h>
 
 #include <chrono>
@@ -36,6 +37,15 @@ namespace fs = std::filesystem;
 using Clock = std::chrono::steady_clock;
 
 double seconds_since(Clock::time_point t0) { return std::chrono::duration<double>(Clock::now() - t0).count(); }
+
+/// CPU time of this process so far (every thread, user + system): on a shared machine the wall
+/// time says as much about the others as about this program.
+double cpu_seconds() {
+  rusage u {};
+  ::getrusage(RUSAGE_SELF, &u);
+  const auto s = [](const timeval& t) { return static_cast<double>(t.tv_sec) + 1e-6 * static_cast<double>(t.tv_usec); };
+  return s(u.ru_utime) + s(u.ru_stime);
+}
 
 std::string slurp(const fs::path& p) {
   std::ifstream in(p, std::ios::binary);
@@ -105,8 +115,9 @@ int main(int argc, char** argv) {
     const auto store = db::RunStore::open_read_only(file);
     const auto runs = store.runs();
     auto t0 = Clock::now();
+    double c0 = cpu_seconds();
     for (const auto& r : runs) (void)store.samples_digests(r.id);
-    const double hashing = seconds_since(t0);
+    const double hashing = seconds_since(t0), hashing_cpu = cpu_seconds() - c0;
     std::string payload;
     std::string signature;
     for (const auto& r : runs)
@@ -117,22 +128,26 @@ int main(int argc, char** argv) {
       }
     constexpr int kSignatures = 10000;
     t0 = Clock::now();
+    c0 = cpu_seconds();
     int good = 0;
     for (int k = 0; k < kSignatures; ++k) good += key.public_key().verify(payload, signature);
-    const double ed25519 = seconds_since(t0);
-    std::printf("parts: samples digests of %zu runs %.2f s; %d Ed25519 verifications of a %zu-byte payload %.3f s "
-                "(%.0f us each, %d valid)\n",
-                runs.size(), hashing, kSignatures, payload.size(), ed25519, 1e6 * ed25519 / kSignatures, good);
+    const double ed25519 = seconds_since(t0), ed25519_cpu = cpu_seconds() - c0;
+    std::printf("parts, one thread: samples digests of %zu runs %.2f s (CPU %.2f s); %d Ed25519 verifications of a "
+                "%zu-byte payload %.3f s (CPU %.3f s: %.0f us each; %d valid)\n",
+                runs.size(), hashing, hashing_cpu, kSignatures, payload.size(), ed25519, ed25519_cpu,
+                1e6 * ed25519_cpu / kSignatures, good);
 
     const fs::path out = dir / "verify.out";
     t0 = Clock::now();
+    c0 = cpu_seconds();
     const int rc = run_cli_to({"compass-rig", "verify", "--db", file.string(), "--trust", pub_file.string()}, out);
-    const double s = seconds_since(t0);
+    const double s = seconds_since(t0), s_cpu = cpu_seconds() - c0;
     const std::string text = slurp(out);
     const auto last = text.rfind('\n', text.size() >= 2 ? text.size() - 2 : 0);
     const std::string summary = text.substr(last == std::string::npos ? 0 : last + 1);
-    std::printf("compass-rig verify --trust of %zu signed certificates: %.2f s, %.0f certificates/s (exit %d)\n  %s",
-                runs.size(), s, static_cast<double>(runs.size()) / s, rc, summary.c_str());
+    std::printf("compass-rig verify --trust of %zu signed certificates: %.2f s elapsed, %.0f certificates/s; CPU %.2f s "
+                "(all threads); exit %d\n  %s",
+                runs.size(), s, static_cast<double>(runs.size()) / s, s_cpu, rc, summary.c_str());
     if (rc != 0) std::fprintf(stderr, "verify_benchmark: verify did not find every certificate OK (see %s)\n", out.c_str());
     if (!keep && !reuse) fs::remove_all(dir);
     return rc == 0 ? 0 : 1;
