@@ -12,6 +12,7 @@ add_library(compass_db
   src/readers.cpp
   src/canonical_samples.cpp
   src/record_writer.cpp
+  src/run_record.cpp
 )
 add_library(compass::db ALIAS compass_db)
 target_include_directories(compass_db PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)

@@ -27,6 +27,7 @@ compass_add_test(test_db
     db/crash_test.cpp
     db/record_writer_test.cpp
     db/read_only_test.cpp
+    db/store_identity_test.cpp
   LIBS compass::db SQLite::SQLite3)
 # The migration tests make stores of earlier versions with the store's own (private) migrations.
 target_include_directories(test_db PRIVATE ${PROJECT_SOURCE_DIR}/db/src)

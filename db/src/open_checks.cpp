@@ -204,7 +204,7 @@ Inspection inspect_through(const std::string& file, std::uintmax_t size, ReadAcc
     }
     if (result.user_version > kSchemaVersion) throw_too_new(file, result.user_version);
     if (result.user_version >= 1) {
-      for (const auto& table : detail::required_tables()) {
+      for (const auto& table : detail::required_tables(result.user_version)) {
         Statement s(ro, "SELECT count(*) FROM sqlite_master WHERE type = 'table' AND name = ?1", false);
         s.bind(1, table);
         if (!s.step() || s.column_int(0) != 1)

@@ -333,10 +333,12 @@ std::optional<Certificate> RunStore::run_certificate(RunId run) const {
 
 std::vector<Event> RunStore::events(std::optional<RunId> run) const {
   return impl_->read([&]() -> std::vector<Event> {
-    StatementUse s(impl_->stmt(
-        "SELECT id, run_id, time_utc_ms, level, kind, detail FROM events "
-        "WHERE ?1 IS NULL OR run_id = ?1 ORDER BY id"));
-    s->bind(1, run);
+    // Two statements: "?1 IS NULL OR run_id = ?1" kept SQLite from using events_by_run, so
+    // reading one run's events scanned every event of the store.
+    StatementUse s(impl_->stmt(run ? "SELECT id, run_id, time_utc_ms, level, kind, detail FROM events "
+                                     "WHERE run_id = ?1 ORDER BY id"
+                                   : "SELECT id, run_id, time_utc_ms, level, kind, detail FROM events ORDER BY id"));
+    if (run) s->bind(1, *run);
     std::vector<Event> out;
     while (s->step()) {
       Event e;
@@ -349,6 +351,31 @@ std::vector<Event> RunStore::events(std::optional<RunId> run) const {
       out.push_back(std::move(e));
     }
     return out;
+  });
+}
+
+RecordIds RunStore::record_ids() const {
+  return impl_->read([&]() -> RecordIds {
+    RecordIds ids;
+    {
+      StatementUse s(impl_->stmt("SELECT id, run_id FROM calibrations ORDER BY id"));
+      while (s->step()) ids.calibrations.emplace_back(s->column_int(0), s->column_int(1));
+    }
+    {
+      StatementUse s(impl_->stmt("SELECT id, run_id FROM certificates ORDER BY id"));
+      while (s->step()) ids.certificates.emplace_back(s->column_int(0), s->column_int(1));
+    }
+    StatementUse s(impl_->stmt("SELECT id, run_id FROM events ORDER BY id"));
+    while (s->step()) ids.events.emplace_back(s->column_int(0), s->column_optional_int(1));
+    return ids;
+  });
+}
+
+std::string RunStore::store_id() const {
+  return impl_->read([&]() -> std::string {
+    if (impl_->schema_version < 3) return {};
+    StatementUse s(impl_->stmt("SELECT store_uuid FROM store_identity WHERE id = 1"));
+    return s->step() ? s->column_text(0) : std::string();
   });
 }
 

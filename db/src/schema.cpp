@@ -2,6 +2,8 @@
 // runs inside the opener's transaction, so a store is never left half-migrated.
 #include "schema.hpp"
 
+#include <openssl/rand.h>
+
 #include <functional>
 #include <string>
 
@@ -23,11 +25,27 @@ const std::vector<std::string>& calibration_coefficient_columns() {
   return columns;
 }
 
-const std::vector<std::string>& required_tables() {
-  static const std::vector<std::string> tables = {"stations",     "units",        "runs",  "positions",
-                                                  "samples",      "calibrations", "certificates",
-                                                  "events"};
+std::vector<std::string> required_tables(int version) {
+  std::vector<std::string> tables = {"stations", "units",        "runs",         "positions",
+                                     "samples",  "calibrations", "certificates", "events"};
+  if (version >= 3) tables.push_back("store_identity");
   return tables;
+}
+
+std::string new_store_uuid() {
+  unsigned char b[16];
+  if (RAND_bytes(b, sizeof b) != 1)
+    throw DbError(DbErrorKind::invalid_argument, "cannot draw a random store identity (OpenSSL RAND_bytes)");
+  b[6] = static_cast<unsigned char>((b[6] & 0x0F) | 0x40);  // version 4
+  b[8] = static_cast<unsigned char>((b[8] & 0x3F) | 0x80);  // RFC 4122 variant
+  static constexpr char kHex[] = "0123456789abcdef";
+  std::string out;
+  for (int i = 0; i < 16; ++i) {
+    if (i == 4 || i == 6 || i == 8 || i == 10) out.push_back('-');
+    out.push_back(kHex[b[i] >> 4]);
+    out.push_back(kHex[b[i] & 0xF]);
+  }
+  return out;
 }
 
 namespace {
@@ -187,6 +205,30 @@ CREATE TRIGGER certificates_signed_whole BEFORE INSERT ON certificates
   BEGIN SELECT RAISE(ABORT, 'a signature goes with its payload and its key fingerprint'); END;
 )sql";
 
+// Version 3: the store's identity, a random UUID drawn once when the store is created (or
+// migrated to version 3) and never changed: with the store's run ids it is the natural key of
+// every run copied to the line-wide PostgreSQL store (docs/line-store.md). A copy of the file
+// is the same store.
+constexpr const char* kSchemaV3 = R"sql(
+CREATE TABLE store_identity (
+  id INTEGER PRIMARY KEY CHECK (id = 1),
+  store_uuid TEXT NOT NULL CHECK (length(store_uuid) = 36),
+  created_utc_ms INTEGER NOT NULL
+);
+CREATE TRIGGER store_identity_no_update BEFORE UPDATE ON store_identity
+  BEGIN SELECT RAISE(ABORT, 'a run store keeps its identity'); END;
+CREATE TRIGGER store_identity_no_delete BEFORE DELETE ON store_identity
+  BEGIN SELECT RAISE(ABORT, 'a run store keeps its identity'); END;
+)sql";
+
+void migrate_to_v3(const Connection& c) {
+  c.exec(kSchemaV3);
+  Statement s(c, "INSERT INTO store_identity (id, store_uuid, created_utc_ms) VALUES (1, ?1, ?2)", false);
+  s.bind(1, new_store_uuid());
+  s.bind(2, now_utc_ms());
+  s.run();
+}
+
 }  // namespace
 
 void migrate(const Connection& connection, int from_version, int to_version) {
@@ -194,8 +236,9 @@ void migrate(const Connection& connection, int from_version, int to_version) {
   const std::vector<std::function<void(const Connection&)>> migrations = {
       [](const Connection& c) { c.exec(schema_v1().c_str()); },
       [](const Connection& c) { c.exec(kSchemaV2); },
+      [](const Connection& c) { migrate_to_v3(c); },
   };
-  static_assert(kSchemaVersion == 2, "add the migration for the new schema version");
+  static_assert(kSchemaVersion == 3, "add the migration for the new schema version");
   for (int v = from_version; v < to_version; ++v) {
     migrations.at(static_cast<std::size_t>(v))(connection);
     connection.exec(("PRAGMA user_version = " + std::to_string(v + 1)).c_str());

@@ -13,8 +13,11 @@ namespace compass::db::detail {
 /// mag_m00..mag_m22, mag_offset_{x,y,z}_uT, accel_m00..accel_m22, accel_offset_{x,y,z}_mps2.
 const std::vector<std::string>& calibration_coefficient_columns();
 
-/// Tables a store of the current version must hold (checked on open).
-const std::vector<std::string>& required_tables();
+/// Tables a store of schema `version` must hold (checked on open).
+std::vector<std::string> required_tables(int version);
+
+/// A random (version 4) UUID in its 36-character text form: a new store's identity.
+std::string new_store_uuid();
 
 /// Brings the schema from `from_version` to `to_version` (kSchemaVersion; an older one only in
 /// tests that make stores of an earlier version), each step in the caller's transaction; sets

@@ -53,7 +53,7 @@ using CertificateId = std::int64_t;
 using EventId = std::int64_t;
 
 /// Current schema version (PRAGMA user_version) this build writes; older stores are migrated.
-inline constexpr int kSchemaVersion = 2;
+inline constexpr int kSchemaVersion = 3;
 /// PRAGMA application_id of a compass-rig run store ("CMPS").
 inline constexpr std::int32_t kApplicationId = 0x434D5053;
 
@@ -224,6 +224,15 @@ struct Event {
 };
 
 class RunStore;
+struct RunRecord;  // compass/db/run_record.hpp
+
+/// Every calibration, certificate and event of a store by id, with the run it belongs to: what
+/// sync compares with the line-wide store to find rows added after their run was copied.
+struct RecordIds {
+  std::vector<std::pair<CalibrationId, RunId>> calibrations;
+  std::vector<std::pair<CertificateId, RunId>> certificates;
+  std::vector<std::pair<EventId, std::optional<RunId>>> events;  ///< none: a station-level event
+};
 
 /// RAII transaction over a store: rolls back on destruction unless commit() was called.
 /// Nested use (a Transaction while another is open, or a write call inside one) becomes a
@@ -272,6 +281,10 @@ class RunStore {
 
   const std::filesystem::path& path() const noexcept;  ///< ":memory:" for open_memory()
   int schema_version() const;
+  /// The store's identity: a random UUID (36 characters, lower-case) drawn when the store was
+  /// created or migrated to schema version 3, never changed; a copy of the file shares it.
+  /// Empty for an older store read without migrating it.
+  std::string store_id() const;
 
   // ---- writers (each one durable transaction, or part of an open Transaction) ----
   void upsert_station(const Station& station);
@@ -297,6 +310,11 @@ class RunStore {
   /// Marks every `running` run of the unit (all units if serial empty) `interrupted`: call at
   /// start-up, when no other process is recording for it. Returns how many were marked.
   int mark_running_interrupted(std::string_view unit_serial = {});
+  /// Inserts a run recorded elsewhere (the line-wide store) as it is: its run, calibration,
+  /// certificate and event ids, times and final state, with its station and unit, so that the
+  /// unit's pages and exports read it through the same code as a station's run. In-memory stores
+  /// only (DbError invalid_argument otherwise): a station's own evidence is only ever recorded.
+  void import_run(const RunRecord& record);
 
   // ---- readers ----
   std::optional<Station> station(std::string_view station_id) const;
@@ -324,6 +342,7 @@ class RunStore {
   std::optional<Calibration> run_calibration(RunId run) const;
   std::optional<Certificate> run_certificate(RunId run) const;
   std::vector<Event> events(std::optional<RunId> run = std::nullopt) const;  ///< oldest first
+  RecordIds record_ids() const;
 
   /// SHA-256 (lower-case hex) of the run's raw samples in the canonical serialization of
   /// docs/database.md: every position of both phases (or of `phase` alone) in (phase, index)
