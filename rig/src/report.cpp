@@ -2,6 +2,7 @@
 #include "report.hpp"
 
 #include <algorithm>
+#include <cctype>
 #include <chrono>
 #include <cmath>
 #include <ctime>
@@ -15,6 +16,7 @@
 
 #include "compass/calib/attitude.hpp"
 #include "compass/calib/heading.hpp"
+#include "line_figures.hpp"
 #include "records.hpp"
 
 namespace compass::rig {
@@ -375,72 +377,221 @@ std::string histogram(const std::vector<double>& peaks, double limit_deg) {
 
 }  // namespace
 
-std::string line_view_html(const db::RunStore& store, const std::string& store_name) {
-  // Latest completed run of each unit (runs() is oldest first), else its latest run.
-  std::map<std::string, db::Run> latest_completed, latest_any;
-  for (auto& r : store.runs()) {
-    latest_any[r.unit_serial] = r;
-    if (r.state == db::RunState::completed) latest_completed[r.unit_serial] = r;
+namespace {
+
+/// Any non-negative quantity: 20 bins from 0 to its largest value.
+std::string value_histogram(const std::vector<double>& values, const std::string& label, const std::string& id) {
+  if (values.empty()) return "<p class=\"meta\">no values</p>\n";
+  constexpr int kBins = 20;
+  double top = 0.0;
+  for (double v : values) top = std::max(top, v);
+  if (!(top > 0.0)) top = 1.0;
+  std::vector<int> counts(kBins, 0);
+  for (double v : values)
+    ++counts[static_cast<std::size_t>(std::clamp(static_cast<int>(v / top * kBins), 0, kBins - 1))];
+  const int most = *std::max_element(counts.begin(), counts.end());
+  constexpr double kW = 360, kH = 160, kLeft = 30, kBottom = 30, kTop = 10;
+  const double pw = kW - kLeft - 10, ph = kH - kTop - kBottom, bw = pw / kBins;
+  std::string svg = fmt::format("<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{0}\" height=\"{1}\" viewBox=\"0 0 {0} {1}\" "
+                                "role=\"img\" aria-label=\"histogram of {2}\" id=\"{3}\">\n",
+                                kW, kH, escape(label), id);
+  for (int k = 0; k < kBins; ++k) {
+    const double h = ph * counts[static_cast<std::size_t>(k)] / std::max(1, most);
+    svg += fmt::format("<rect x=\"{:.1f}\" y=\"{:.1f}\" width=\"{:.1f}\" height=\"{:.1f}\" fill=\"#0969da\"><title>{:.4g}-{:.4g}: "
+                       "{} run(s)</title></rect>\n",
+                       kLeft + k * bw + 1, kTop + ph - h, bw - 2, h, k * top / kBins, (k + 1) * top / kBins,
+                       counts[static_cast<std::size_t>(k)]);
   }
-  int pass = 0, fail = 0, uncertified = 0, changed = 0;
-  std::vector<double> peaks;
-  double largest_limit = 0.0;
+  for (int t = 0; t <= 2; ++t)
+    svg += fmt::format("<text x=\"{:.1f}\" y=\"{:.1f}\" font-size=\"10\" text-anchor=\"middle\">{:.3g}</text>\n",
+                       kLeft + pw * t / 2.0, kH - kBottom + 12, top * t / 2.0);
+  svg += fmt::format("<text x=\"{:.1f}\" y=\"{:.1f}\" font-size=\"11\" text-anchor=\"middle\">{}</text>\n</svg>\n",
+                     kLeft + pw / 2, kH - 4, escape(label));
+  return svg;
+}
+
+/// A station's peak errors over time, the baseline mean and its -+3 sigma limits; points beyond a
+/// limit in red.
+std::string run_chart_svg(const RunChart& c) {
+  constexpr double kW = 720, kH = 170, kLeft = 50, kRight = 10, kTop = 10, kBottom = 25;
+  const double pw = kW - kLeft - kRight, ph = kH - kTop - kBottom;
+  double lo = 0.0, hi = 0.0;
+  for (const auto& p : c.points) hi = std::max(hi, p.peak_error_deg);
+  if (c.upper_limit_deg) hi = std::max(hi, *c.upper_limit_deg);
+  if (c.lower_limit_deg) lo = std::min(lo, *c.lower_limit_deg);
+  if (!(hi > lo)) hi = lo + 1.0;
+  hi += 0.05 * (hi - lo);
+  const std::size_t n = c.points.size();
+  auto x = [&](std::size_t i) { return kLeft + (n > 1 ? pw * static_cast<double>(i) / static_cast<double>(n - 1) : pw / 2); };
+  auto y = [&](double v) { return kTop + ph * (hi - v) / (hi - lo); };
+  std::string svg = fmt::format("<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{0}\" height=\"{1}\" viewBox=\"0 0 {0} {1}\" "
+                                "role=\"img\" aria-label=\"run chart of station {2}\">\n"
+                                "<rect x=\"{3}\" y=\"{4}\" width=\"{5}\" height=\"{6}\" fill=\"#fafafa\" stroke=\"#999\"/>\n",
+                                kW, kH, escape(c.station_id), kLeft, kTop, pw, ph);
+  if (c.mean_deg) {
+    svg += fmt::format("<line x1=\"{0}\" x2=\"{1}\" y1=\"{2:.1f}\" y2=\"{2:.1f}\" stroke=\"#555\"/>\n", kLeft, kLeft + pw, y(*c.mean_deg));
+    for (double lim : {*c.lower_limit_deg, *c.upper_limit_deg})
+      svg += fmt::format("<line x1=\"{0}\" x2=\"{1}\" y1=\"{2:.1f}\" y2=\"{2:.1f}\" stroke=\"#cf222e\" stroke-dasharray=\"6 4\"/>\n",
+                         kLeft, kLeft + pw, y(lim));
+    if (c.baseline > 0 && n > 1)
+      svg += fmt::format("<line x1=\"{0:.1f}\" x2=\"{0:.1f}\" y1=\"{1}\" y2=\"{2}\" stroke=\"#bbb\"/>\n",
+                         (x(static_cast<std::size_t>(c.baseline - 1)) + x(std::min<std::size_t>(n - 1, static_cast<std::size_t>(c.baseline)))) / 2,
+                         kTop, kTop + ph);
+  }
+  for (double v : {lo, hi})
+    svg += fmt::format("<text x=\"{:.1f}\" y=\"{:.1f}\" font-size=\"10\" text-anchor=\"end\">{:.3f}</text>\n", kLeft - 4, y(v) + 4, v);
+  for (std::size_t i = 0; i < n; ++i) {
+    const auto& p = c.points[i];
+    svg += fmt::format("<circle cx=\"{:.1f}\" cy=\"{:.1f}\" r=\"2.5\" fill=\"{}\"{}><title>{} {}: {:.4f} deg</title></circle>\n", x(i),
+                       y(p.peak_error_deg), p.out_of_limits ? "#cf222e" : "#0969da", p.out_of_limits ? " class=\"out\"" : "",
+                       escape(utc(p.time_utc_ms)), escape(p.unit_serial), p.peak_error_deg);
+  }
+  if (n > 0)
+    svg += fmt::format("<text x=\"{:.1f}\" y=\"{:.1f}\" font-size=\"10\">{}</text><text x=\"{:.1f}\" y=\"{:.1f}\" font-size=\"10\" "
+                       "text-anchor=\"end\">{}</text>\n",
+                       kLeft, kH - 8, escape(utc(c.points.front().time_utc_ms)), kLeft + pw, kH - 8,
+                       escape(utc(c.points.back().time_utc_ms)));
+  return svg + "</svg>\n";
+}
+
+std::string percent(const std::optional<double>& v) { return v ? fmt::format("{:.1f} %", 100.0 * *v) : "-"; }
+
+std::string yield_table(const std::vector<YieldFigures>& groups, const std::string& what, const std::string& css,
+                        const std::vector<RunChart>* charts) {
+  std::string b = fmt::format("<table>\n<tr><th>{}</th><th class=\"num\">runs ended</th><th class=\"num\">certified</th>"
+                              "<th class=\"num\">pass</th><th class=\"num\">fail</th><th class=\"num\">yield</th>"
+                              "<th class=\"num\">first-pass yield</th><th class=\"num\">retests</th>{}</tr>\n",
+                              escape(what), charts ? "<th class=\"num\">beyond control limits</th>" : "");
+  for (const auto& g : groups) {
+    std::string extra;
+    if (charts) {
+      for (const auto& c : *charts)
+        if (c.station_id == g.key) extra = c.mean_deg ? fmt::format("{}", c.out_of_limits) : "- (baseline too short)";
+      extra = "<td class=\"num\">" + (extra.empty() ? std::string("-") : extra) + "</td>";
+    }
+    b += fmt::format("<tr class=\"{}\" data-key=\"{}\"><td>{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td>"
+                     "<td class=\"num\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td>{}</tr>\n",
+                     css, escape(g.key), escape(g.key), g.runs_ended, g.certified, g.passed, g.certified - g.passed,
+                     percent(g.yield()), percent(g.first_pass_yield()), g.retests, extra);
+  }
+  return b + "</table>\n";
+}
+
+std::string unit_link(const std::string& serial) {
+  static constexpr char kHex[] = "0123456789ABCDEF";
+  std::string out;
+  for (unsigned char c : serial) {
+    if (std::isalnum(c) || c == '-' || c == '_' || c == '.') {
+      out.push_back(static_cast<char>(c));
+    } else {
+      out += '%';
+      out.push_back(kHex[c >> 4]);
+      out.push_back(kHex[c & 0xF]);
+    }
+  }
+  return out + ".html";
+}
+
+}  // namespace
+
+std::string line_view_html(const db::LineData& data) {
+  // Each unit's latest completed run (data.runs is in time order), else its latest run.
+  std::map<std::string, const db::LineRun*> latest_completed, latest_any;
+  for (const auto& r : data.runs) {
+    latest_any[r.unit_serial] = &r;
+    if (r.state == db::RunState::completed) latest_completed[r.unit_serial] = &r;
+  }
+  int pass = 0, fail = 0, uncertified = 0, changed = 0, unchecked = 0;
   std::string rows;
-  const auto units = store.units();
-  for (const auto& u : units) {
-    std::optional<db::Run> run;
+  for (const auto& u : data.units) {
+    const db::LineRun* run = nullptr;
     if (auto it = latest_completed.find(u.serial); it != latest_completed.end()) {
       run = it->second;
     } else if (auto jt = latest_any.find(u.serial); jt != latest_any.end()) {
       run = jt->second;
     }
-    std::optional<db::Certificate> cert;
-    std::optional<db::Calibration> cal;
+    const std::optional<db::Certificate> cert = run ? run->certificate : std::nullopt;
+    const std::optional<db::Calibration> cal = run ? run->calibration : std::nullopt;
     std::string evidence = "-";
-    if (run) {
-      cert = certificate_of(store, run->id);
-      if (cert) {
-        cal = store.calibration(cert->calibration_id);
-        const bool ok = cert->samples_sha256 == store.samples_sha256(run->id);
-        if (!ok) ++changed;
-        evidence = ok ? "<span class=\"ok\">matches</span>" : "<span class=\"bad\">CHANGED</span>";
+    if (cert) {
+      if (!run->samples_match) {
+        ++unchecked;
+        evidence = "not checked";
+      } else {
+        if (!*run->samples_match) ++changed;
+        evidence = *run->samples_match ? "<span class=\"ok\">matches</span>" : "<span class=\"bad\">CHANGED</span>";
       }
     }
     if (!cert) {
       ++uncertified;
     } else {
       ++(cert->verdict == db::Verdict::pass ? pass : fail);
-      peaks.push_back(cert->peak_error_deg);
-      largest_limit = std::max(largest_limit, cert->limit_deg);
     }
     rows += fmt::format(
-        "<tr class=\"unit\"><td>{}</td><td>{}</td><td>{}</td><td class=\"num\">{}</td><td>{}</td><td>{}</td><td>{}</td>"
+        "<tr class=\"unit\"><td><a href=\"{}\">{}</a></td><td>{}</td><td>{}</td><td>{}</td><td class=\"num\">{}</td><td>{}</td><td>{}</td><td>{}</td>"
         "<td class=\"{}\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td>{}</td></tr>\n",
-        escape(u.serial), escape(u.model), escape(u.firmware), run ? std::to_string(run->id) : "-",
-        run ? db::to_string(run->state) : "no run", run ? escape(utc(run->ended_utc_ms ? run->ended_utc_ms : run->started_utc_ms)) : "-",
-        cal ? escape(cal->method) : "-", verdict_class(cert), verdict_text(cert),
-        cert ? fmt::format("{:.4f}", cert->peak_error_deg) : "-", cert ? fmt::format("{:.4f}", cert->rms_error_deg) : "-",
-        cert ? fmt::format("{:.3f}", cert->limit_deg) : "-", evidence);
+        escape(unit_link(u.serial)), escape(u.serial), escape(u.model), escape(u.firmware), run ? escape(run->station_id) : "-",
+        run ? std::to_string(run->line_run_id ? run->line_run_id : run->run_id) : "-", run ? db::to_string(run->state) : "no run",
+        run ? escape(utc(run->ended_utc_ms ? run->ended_utc_ms : run->started_utc_ms)) : "-", cal ? escape(cal->method) : "-",
+        verdict_class(cert), verdict_text(cert), cert ? fmt::format("{:.4f}", cert->peak_error_deg) : "-",
+        cert ? fmt::format("{:.4f}", cert->rms_error_deg) : "-", cert ? fmt::format("{:.3f}", cert->limit_deg) : "-", evidence);
   }
+  const LineFigures f = line_figures(data);
   const int certified = pass + fail;
   std::string b = "<h1>Line view</h1>\n";
   b += "<table>\n";
-  b += row("run store", escape(store_name));
-  b += row("units", fmt::format("{}", units.size()));
+  b += row("run store", escape(data.source));
+  b += row("stations", fmt::format("{}", f.stations.size()));
+  b += row("units", fmt::format("{}", data.units.size()));
   b += row("pass", fmt::format("{}", pass));
   b += row("fail", fmt::format("{}", fail));
   b += row("not certified", fmt::format("{}", uncertified));
   b += row("yield (pass / certified)", certified > 0 ? fmt::format("{:.1f} %", 100.0 * pass / certified) : "-");
+  b += row("runs ended", fmt::format("{}", f.line.runs_ended));
+  b += row("certified runs", fmt::format("{}", f.line.certified));
+  b += row("run yield (passed / certified runs)", percent(f.line.yield()));
+  b += row("first-pass yield", percent(f.line.first_pass_yield()));
+  b += row("retests", fmt::format("{}", f.line.retests));
   b += row("certificates whose samples changed", changed > 0 ? fmt::format("<span class=\"bad\">{}</span>", changed) : "0");
+  if (unchecked > 0)
+    b += row("certificates not checked against their samples here", fmt::format("{} (compass-rig verify checks them)", unchecked));
   b += "</table>\n";
-  if (!peaks.empty()) b += "<h2>Peak heading errors</h2>\n" + histogram(peaks, largest_limit);
-  b += "<h2>Units</h2>\n<table>\n<tr><th>serial</th><th>model</th><th>firmware</th><th class=\"num\">run</th><th>state</th>"
+  b += "<h2>Stations</h2>\n" + yield_table(f.stations, "station", "station", &f.charts);
+  b += "<h2>Days (UTC, by the run's end)</h2>\n" + yield_table(f.days, "day", "day", nullptr);
+  const auto& d = f.distributions;
+  if (!d.peak_error_deg.empty()) b += "<h2>Peak heading errors</h2>\n" + histogram(d.peak_error_deg, d.largest_limit_deg);
+  b += "<h2>Distributions (certified runs)</h2>\n<div>\n";
+  b += value_histogram(d.hard_iron_uT, "hard-iron offset |b| (uT)", "hard-iron");
+  b += value_histogram(d.misalignment_deg, "misalignment angle (deg)", "misalignment");
+  b += value_histogram(d.mag_residual_rms, "magnetometer fit residual RMS", "residuals");
+  b += "</div>\n";
+  b += fmt::format("<h2>Run charts</h2>\n<p class=\"meta\">Peak heading error of each certified run of a station in time order. "
+                   "Solid: the mean of the station's first {} certified runs (the baseline, left of the grey line); dashed: "
+                   "mean -+ 3 standard deviations of the baseline; red points lie beyond them.</p>\n",
+                   kBaselineRuns);
+  for (const auto& c : f.charts) {
+    b += fmt::format("<h3>{}</h3>\n", escape(c.station_id));
+    if (c.mean_deg)
+      b += fmt::format("<p class=\"meta\">baseline {} runs: mean {:.4f} deg, sigma {:.4f} deg, limits {:.4f} .. {:.4f} deg; "
+                       "{} of {} runs beyond the limits</p>\n",
+                       c.baseline, *c.mean_deg, *c.sigma_deg, *c.lower_limit_deg, *c.upper_limit_deg, c.out_of_limits,
+                       c.points.size());
+    else
+      b += fmt::format("<p class=\"meta\">{} certified run(s): control limits need {}</p>\n", c.points.size(), kMinBaselineRuns);
+    b += run_chart_svg(c);
+  }
+  b += "<h2>Units</h2>\n<table>\n<tr><th>serial</th><th>model</th><th>firmware</th><th>station</th><th class=\"num\">run</th><th>state</th>"
        "<th>ended</th><th>method</th><th>verdict</th><th class=\"num\">peak (deg)</th><th class=\"num\">RMS (deg)</th>"
        "<th class=\"num\">limit (deg)</th><th>samples</th></tr>\n";
   b += rows;
   b += "</table>\n<p class=\"meta\">Each unit's latest completed run (else its latest run) and that run's own "
-       "certificate; <code>compass-rig report --unit SERIAL</code> gives a unit's full report.</p>\n";
+       "certificate. A serial links to <code>SERIAL.html</code> beside this page: <code>compass-rig report --unit SERIAL "
+       "--output SERIAL.html</code> (with the same <code>--db</code> or <code>--pg</code>) writes it.</p>\n";
   return page("compass-rig line view", b);
+}
+
+std::string line_view_html(const db::RunStore& store, const std::string& store_name) {
+  return line_view_html(db::read_line_data(store, store_name, true));
 }
 
 }  // namespace compass::rig

@@ -6,6 +6,7 @@
 #include <optional>
 #include <string>
 
+#include "compass/db/run_record.hpp"
 #include "compass/db/run_store.hpp"
 
 namespace compass::rig {
@@ -18,8 +19,12 @@ namespace compass::rig {
 std::string unit_report_html(const db::RunStore& store, const std::string& serial, std::optional<db::RunId> run_id,
                              const std::string& store_name);
 
-/// One row per unit (its latest completed run, else its latest run) with counts, yield and a
-/// histogram of peak errors against the limit.
+/// The line view: yield and first-pass yield per station and per day, retests, distributions,
+/// a run chart with control limits per station, and one row per unit (its latest completed run,
+/// else its latest run) linking to its report. From the runs of one station store or of the
+/// line-wide store (db::LineData); the figures are line_figures.hpp's.
+std::string line_view_html(const db::LineData& data);
+/// The line view of one station store, every certificate checked against its samples.
 std::string line_view_html(const db::RunStore& store, const std::string& store_name);
 
 }  // namespace compass::rig
