@@ -22,6 +22,7 @@ add_library(compass_rig
   src/calibration_io.cpp
   src/records.cpp
   src/report.cpp
+  src/line_figures.cpp
   ${COMPASS_GIT_REVISION_CPP}
   src/cli/commands.cpp
   src/cli/calibrate_command.cpp
@@ -34,6 +35,7 @@ add_library(compass_rig
   src/cli/export_command.cpp
   src/cli/verify_command.cpp
   src/cli/report_command.cpp
+  src/cli/sync_command.cpp
 )
 add_library(compass::rig ALIAS compass_rig)
 add_dependencies(compass_rig compass_git_revision)
@@ -42,7 +44,7 @@ target_include_directories(compass_rig
   PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
 target_link_libraries(compass_rig
   PUBLIC compass::calib compass::drivers compass::db CLI11::CLI11
-  PRIVATE tomlplusplus::tomlplusplus nlohmann_json::nlohmann_json fmt::fmt compass_warnings)
+  PRIVATE compass::db_pg tomlplusplus::tomlplusplus nlohmann_json::nlohmann_json fmt::fmt compass_warnings)
 
 add_executable(compass-rig app/main.cpp)
 target_link_libraries(compass-rig PRIVATE compass::rig compass_warnings)

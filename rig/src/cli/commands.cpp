@@ -208,6 +208,7 @@ int run_cli(int argc, char** argv) {
   cli::add_export_command(app, exit_code);
   cli::add_verify_command(app, exit_code);
   cli::add_report_command(app, exit_code);
+  cli::add_sync_command(app, exit_code);
 
   try {
     app.parse(argc, argv);

@@ -51,5 +51,6 @@ void add_replay_command(CLI::App& app, int& exit_code);
 void add_export_command(CLI::App& app, int& exit_code);
 void add_verify_command(CLI::App& app, int& exit_code);
 void add_report_command(CLI::App& app, int& exit_code);
+void add_sync_command(CLI::App& app, int& exit_code);
 
 }  // namespace compass::rig::cli

@@ -7,9 +7,19 @@
 //            inside "calibration"), with unit and run provenance;
 //   c-header the coefficients as static const double arrays for firmware.
 //
+// With --units all (or --from/--to) instead of --unit: the certified units table for a MES, one
+// row per unit (its latest certified run) with the certificate, coefficients and signature, in
+// a versioned CSV (docs/line-store.md, "Export for a MES"), from a station store or the whole
+// line (--pg). A unit of the line store (--pg --unit) is read into an in-memory store and
+// exported by the same code as a station's.
+//
 // The store is opened read-only. Output goes to stdout or, atomically, to --output FILE.
 #include <array>
 #include <cctype>
+#include <ctime>
+#include <limits>
+#include <map>
+#include <tuple>
 #include <cstdio>
 #include <iostream>
 #include <optional>
@@ -21,8 +31,11 @@
 #include "calibration_io.hpp"
 #include "cli/commands.hpp"
 #include "compass/calib/attitude.hpp"
+#include "compass/db/pg/line_store.hpp"
+#include "compass/db/run_record.hpp"
 #include "compass/db/run_store.hpp"
 #include "compass/rig/version.hpp"
+#include "line_figures.hpp"
 #include "records.hpp"
 
 namespace compass::rig::cli {
@@ -31,6 +44,9 @@ namespace {
 
 struct ExportOptions {
   std::string db;
+  std::string pg;
+  std::string units;     ///< "all": the certified units table
+  std::string from, to;  ///< YYYY-MM-DD (UTC), inclusive
   std::string unit;
   std::optional<std::int64_t> run;
   std::int64_t run_id = 0;
@@ -198,13 +214,157 @@ std::string c_header_of(const db::RunStore& store, const db::Run& run) {
   return out;
 }
 
+// ---- the certified units table (MES) ----
+
+/// Version of the certified units CSV: its first column, in every row. A new version may add
+/// columns at the end; existing ones keep their name, place and meaning.
+constexpr int kUnitsCsvVersion = 1;
+
+std::string csv_field(std::string_view text) {
+  if (text.find_first_of(",\"\r\n") == std::string_view::npos) return std::string(text);
+  std::string out = "\"";
+  for (char c : text) {
+    if (c == '"') out += '"';
+    out += c;
+  }
+  return out + "\"";
+}
+
+std::string iso_utc(std::optional<std::int64_t> ms) {
+  if (!ms) return "";
+  const std::time_t t = static_cast<std::time_t>(*ms / 1000);
+  std::tm tm{};
+  gmtime_r(&t, &tm);
+  char buf[32];
+  std::strftime(buf, sizeof buf, "%Y-%m-%dT%H:%M:%S", &tm);
+  return fmt::format("{}.{:03d}Z", buf, static_cast<int>(((*ms % 1000) + 1000) % 1000));
+}
+
+std::string hex_of(std::string_view bytes) {
+  static constexpr char kHex[] = "0123456789abcdef";
+  std::string out;
+  for (unsigned char c : bytes) {
+    out.push_back(kHex[c >> 4]);
+    out.push_back(kHex[c & 0xF]);
+  }
+  return out;
+}
+
+std::string base64_of(std::string_view bytes) {
+  static constexpr char kAlphabet[] = "ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+  std::string out;
+  std::size_t i = 0;
+  for (; i + 2 < bytes.size(); i += 3) {
+    const unsigned v = (static_cast<unsigned char>(bytes[i]) << 16) | (static_cast<unsigned char>(bytes[i + 1]) << 8) |
+                       static_cast<unsigned char>(bytes[i + 2]);
+    for (int k = 18; k >= 0; k -= 6) out.push_back(kAlphabet[(v >> k) & 63]);
+  }
+  if (i < bytes.size()) {
+    unsigned v = static_cast<unsigned char>(bytes[i]) << 16;
+    if (i + 1 < bytes.size()) v |= static_cast<unsigned char>(bytes[i + 1]) << 8;
+    out.push_back(kAlphabet[(v >> 18) & 63]);
+    out.push_back(kAlphabet[(v >> 12) & 63]);
+    out.push_back(i + 1 < bytes.size() ? kAlphabet[(v >> 6) & 63] : '=');
+    out.push_back('=');
+  }
+  return out;
+}
+
+/// Midnight UTC of YYYY-MM-DD, in ms; UsageError otherwise.
+std::int64_t day_start_utc_ms(const std::string& day, const char* option) {
+  std::tm tm{};
+  const char* end = ::strptime(day.c_str(), "%Y-%m-%d", &tm);
+  if (end == nullptr || *end != '\0' || day.size() != 10)
+    throw UsageError(fmt::format("{} {}: not a date (YYYY-MM-DD, UTC)", option, day));
+  return static_cast<std::int64_t>(::timegm(&tm)) * 1000;
+}
+
+std::string units_csv(const db::LineData& data, const ExportOptions& o) {
+  // [from, to): the whole of both days; plain bounds (g++ 12 warns about optionals here).
+  const std::int64_t from = o.from.empty() ? std::numeric_limits<std::int64_t>::min() : day_start_utc_ms(o.from, "--from");
+  const std::int64_t to =
+      o.to.empty() ? std::numeric_limits<std::int64_t>::max() : day_start_utc_ms(o.to, "--to") + 86'400'000;
+  if (from >= to) throw UsageError(fmt::format("--from {} is after --to {}", o.from, o.to));
+  // Each unit's latest certified run (by its end) within the range.
+  std::map<std::string, const db::LineRun*> chosen;
+  for (const auto& r : data.runs) {
+    if (!is_certified(r)) continue;
+    const std::int64_t t = run_time_utc_ms(r);
+    if (t < from || t >= to) continue;
+    auto& c = chosen[r.unit_serial];
+    if (c == nullptr || std::tuple(run_time_utc_ms(*c), c->store_id, c->run_id) < std::tuple(t, r.store_id, r.run_id)) c = &r;
+  }
+  std::map<std::string, const db::Unit*> units;
+  for (const auto& u : data.units) units[u.serial] = &u;
+  std::string out = "format_version,serial,model,firmware,station_id,store_id,run_id,line_run_id,run_started_utc,run_ended_utc,"
+                    "certificate_id,verdict,limit_deg,peak_error_deg,rms_error_deg,mean_error_deg,samples_sha256,certified_utc,"
+                    "calibration_id,method,fit_status";
+  for (const char* sensor : {"mag", "accel"}) {
+    for (int r = 0; r < 3; ++r)
+      for (int k = 0; k < 3; ++k) out += fmt::format(",{}_m{}{}", sensor, r, k);
+    for (const char* axis : {"x", "y", "z"}) out += fmt::format(",{}_offset_{}_{}", sensor, axis, sensor[0] == 'm' ? "uT" : "mps2");
+  }
+  out += ",key_fingerprint,signature_hex,payload_base64\n";
+  for (const auto& [serial, r] : chosen) {
+    const db::Certificate& c = *r->certificate;
+    const db::Unit* u = units.count(serial) ? units[serial] : nullptr;
+    out += fmt::format("{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}", kUnitsCsvVersion, csv_field(serial),
+                       csv_field(u ? u->model : ""), csv_field(u ? u->firmware : ""), csv_field(r->station_id), r->store_id,
+                       r->run_id, r->line_run_id ? std::to_string(r->line_run_id) : "", iso_utc(r->started_utc_ms),
+                       iso_utc(r->ended_utc_ms), c.id, db::to_string(c.verdict), c.limit_deg, c.peak_error_deg,
+                       c.rms_error_deg, c.mean_error_deg, c.samples_sha256, iso_utc(c.created_utc_ms));
+    if (r->calibration) {
+      const auto& k = *r->calibration;
+      out += fmt::format(",{},{},{}", k.id, csv_field(k.method), csv_field(k.fit_status));
+      for (double v : k.mag_matrix) out += fmt::format(",{}", v);
+      for (double v : k.mag_offset_uT) out += fmt::format(",{}", v);
+      for (double v : k.accel_matrix) out += fmt::format(",{}", v);
+      for (double v : k.accel_offset_mps2) out += fmt::format(",{}", v);
+    } else {
+      out += std::string(3 + 24, ',');
+    }
+    out += fmt::format(",{},{},{}\n", csv_field(c.key_fingerprint.value_or("")), c.signature ? hex_of(*c.signature) : "",
+                       c.payload ? base64_of(*c.payload) : "");
+  }
+  return out;
+}
+
 void run_export(const ExportOptions& o) {
   if (o.format != "csv" && o.format != "json" && o.format != "c-header")
     throw UsageError(fmt::format("unknown export format '{}' (csv, json, c-header)", o.format));
-  const auto store = db::RunStore::open_read_only(o.db);
-  const db::Run run = select_run(store, o);
-  const std::string text =
-      o.format == "csv" ? csv_of(store, run) : o.format == "json" ? json_of(store, run) : c_header_of(store, run);
+  if (o.db.empty() == o.pg.empty()) throw UsageError("give the store: --db FILE or --pg CONNINFO");
+  const bool table = !o.units.empty() || !o.from.empty() || !o.to.empty();
+  if (table == !o.unit.empty()) throw UsageError("give --unit SERIAL, or --units all (or --from/--to) for every certified unit");
+  if (!o.units.empty() && o.units != "all") throw UsageError(fmt::format("--units {}: only 'all' is known", o.units));
+  if (table && o.format != "csv") throw UsageError("the certified units table is exported as csv only");
+  if (table && o.run) throw UsageError("--run goes with --unit");
+  std::string text;
+  if (table) {
+    if (!o.pg.empty()) {
+      text = units_csv(db::pg::LineStore::connect(o.pg, db::pg::LineStore::Mode::read_only).line_data(), o);
+    } else {
+      const auto store = db::RunStore::open_read_only(o.db);
+      text = units_csv(db::read_line_data(store, o.db, false), o);
+    }
+  } else {
+    std::optional<db::RunStore> line_copy;
+    ExportOptions which = o;
+    if (!o.pg.empty()) {
+      // The unit's run of the line store (--run: its line run number) read into memory.
+      const auto line = db::pg::LineStore::connect(o.pg, db::pg::LineStore::Mode::read_only);
+      const auto record = line.unit_run(o.unit, o.run);
+      if (!record)
+        throw UsageError(o.run ? fmt::format("line run {} of unit '{}' is not in {}", *o.run, o.unit, line.name())
+                               : fmt::format("unit '{}' has no run in {}", o.unit, line.name()));
+      line_copy = db::RunStore::open_memory();
+      line_copy->import_run(*record);
+      which.run = record->run.id;
+      which.db = line.name();
+    }
+    const db::RunStore store = line_copy ? std::move(*line_copy) : db::RunStore::open_read_only(o.db);
+    const db::Run run = select_run(store, which);
+    text = o.format == "csv" ? csv_of(store, run) : o.format == "json" ? json_of(store, run) : c_header_of(store, run);
+  }
   if (o.output.empty() || o.output == "-") {
     std::cout << text;
     finish_stdout();
@@ -219,8 +379,12 @@ void add_export_command(CLI::App& app, int& exit_code) {
   auto opts = std::make_shared<ExportOptions>();
   auto* sub = app.add_subcommand(
       "export", "Export a recorded run: calibration samples (csv), certificate and coefficients (json), or a C header");
-  sub->add_option("--db", opts->db, "Run store (SQLite file)")->required();
-  sub->add_option("--unit", opts->unit, "Serial number of the unit")->required();
+  auto* db = sub->add_option("--db", opts->db, "Run store (SQLite file)");
+  sub->add_option("--pg", opts->pg, "The line-wide PostgreSQL store (connection string or URI) instead of --db")->excludes(db);
+  sub->add_option("--unit", opts->unit, "Serial number of the unit");
+  sub->add_option("--units", opts->units, "all: one CSV row per certified unit (its latest certified run) for a MES");
+  sub->add_option("--from", opts->from, "with the certified units table: runs that ended on or after this UTC day (YYYY-MM-DD)");
+  sub->add_option("--to", opts->to, "with the certified units table: runs that ended on or before this UTC day (YYYY-MM-DD)");
   auto* run_opt = sub->add_option("--run", opts->run_id, "Run id (default: the unit's latest completed run)");
   sub->add_option("--format", opts->format, "csv | json | c-header")
       ->required()
