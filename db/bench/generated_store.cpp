@@ -44,29 +44,35 @@ Position make_position(Phase phase, int index, const calib::Attitude& truth, int
 }
 
 void generate_store(const fs::path& file, int units, int samples_per_position) {
+  generate_store(file, units, samples_per_position, "bench", "GEN", 20261213);
+}
+
+void generate_store(const fs::path& file, int units, int samples_per_position, const std::string& station_id,
+                    const std::string& serial_prefix, std::uint64_t seed, bool quiet) {
   fs::remove(file);
   fs::remove(file.string() + "-wal");
   fs::remove(file.string() + "-shm");
   auto store = RunStore::open(file);
-  store.upsert_station({"bench", "generated"});
+  store.upsert_station({station_id, "generated"});
   const auto cal_schedule = calib::paper46_schedule();
   const auto ver_schedule = calib::level36_tilt30_schedule();
   calib::SiteField site;
   calib::ErrorModelBounds bounds;
   bounds.mag_noise_sigma_rel = 0.001;
   bounds.accel_noise_sigma_mps2 = 0.005;
-  std::mt19937_64 rng(20261213);
+  std::mt19937_64 rng(seed);
   const auto t0 = Clock::now();
   constexpr int kUnitsPerTransaction = 100;
   for (int u0 = 0; u0 < units; u0 += kUnitsPerTransaction) {
     Transaction tx(store);
     for (int u = u0; u < std::min(units, u0 + kUnitsPerTransaction); ++u) {
-      char serial[32];
-      std::snprintf(serial, sizeof serial, "GEN-%05d", u);
+      char number[16];
+      std::snprintf(number, sizeof number, "-%05d", u);
+      const std::string serial = serial_prefix + number;
       store.upsert_unit({serial, "sim", "1.0"});
       NewRun nr;
       nr.unit_serial = serial;
-      nr.station_id = "bench";
+      nr.station_id = station_id;
       nr.software_version = "bench";
       nr.config_text = "[calibration]\nmethod = \"automatic\"\n";
       nr.method = "automatic";
@@ -125,12 +131,13 @@ void generate_store(const fs::path& file, int units, int samples_per_position) {
       store.set_run_state(run, RunState::completed);
     }
     tx.commit();
-    if ((u0 / kUnitsPerTransaction) % 10 == 9)
+    if (!quiet && (u0 / kUnitsPerTransaction) % 10 == 9)
       std::fprintf(stderr, "  generated %d units (%.0f s)\n", u0 + kUnitsPerTransaction, std::chrono::duration<double>(Clock::now() - t0).count());
   }
   const double s = std::chrono::duration<double>(Clock::now() - t0).count();
   const std::size_t samples = static_cast<std::size_t>(units) * (cal_schedule.size() + ver_schedule.size()) *
                               static_cast<std::size_t>(samples_per_position);
+  if (quiet) return;
   std::printf("generated %d units, %zu samples (%zu positions x %d samples per unit) in %.1f s; file %.0f MB\n",
               units, samples, cal_schedule.size() + ver_schedule.size(), samples_per_position, s,
               static_cast<double>(fs::file_size(file)) / 1e6);

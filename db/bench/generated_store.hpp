@@ -6,6 +6,7 @@
 #include <cstdint>
 #include <filesystem>
 #include <random>
+#include <string>
 
 #include "compass/calib/attitude.hpp"
 #include "compass/calib/sensor_model.hpp"
@@ -24,5 +25,10 @@ Position make_position(Phase phase, int index, const calib::Attitude& truth, int
 /// position, a random error model per unit, and the run's own calibration and certificate.
 /// Prints what it generated and how long it took.
 void generate_store(const std::filesystem::path& file, int units, int samples_per_position);
+
+/// The same for a named station: units "SERIAL_PREFIX-00000", ..., error models drawn from `seed`.
+/// With `quiet`, prints nothing.
+void generate_store(const std::filesystem::path& file, int units, int samples_per_position, const std::string& station_id,
+                    const std::string& serial_prefix, std::uint64_t seed, bool quiet = false);
 
 }  // namespace compass::db::bench
