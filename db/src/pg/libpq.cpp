@@ -264,7 +264,9 @@ void throw_result(PGconn* c, PGresult* r, const std::string& name, const char* s
     pq.PQclear(r);
   }
   if (message.empty()) message = one_line(pq.PQerrorMessage(c));
-  const bool lost = pq.PQstatus(c) != CONNECTION_OK || (state.size() == 5 && state.compare(0, 2, "08") == 0);
+  // The server gives every error it reports an SQLSTATE; one without is libpq's own: the
+  // connection failed under it (a write to a closed socket may leave PQstatus() OK).
+  const bool lost = pq.PQstatus(c) != CONNECTION_OK || state.empty() || state.compare(0, 2, "08") == 0;
   throw PgError(lost ? PgErrorKind::connection : PgErrorKind::server,
                 fmt::format("{}: {}{}: {}", name, lost ? "connection lost while executing " : "executing ",
                             sql_summary(sql), one_line(message)),

@@ -258,18 +258,25 @@ int ensure_schema(Connection& c, bool writable) {
                                        "compass-rig sync migrates it",
                                        c.name(), f.version, kLineSchemaVersion)
                          : c.name() + ": the database holds no line store yet (compass-rig sync creates it)");
-  c.exec("BEGIN");
+  // One creator at a time: a session lock taken before the transaction begins, so that the
+  // transaction's start sees (through fresh catalog caches) what a writer that held the lock
+  // before committed; then look again.
+  c.exec("SELECT pg_advisory_lock(1129140307)");  // 0x434D5053, "CMPS"
   try {
-    // One creator at a time; then look again: another writer may have done it meanwhile.
-    c.exec("SELECT pg_advisory_xact_lock(1129140307)");  // 0x434D5053, "CMPS"
+    c.exec("BEGIN");
     f = look(c);
     refuse(c, f);
     if (!f.ours || f.version < kLineSchemaVersion) migrate(c, f.ours ? f.version : 0);
     c.exec("COMMIT");
   } catch (...) {
     c.rollback_quietly();
+    try {
+      c.exec("SELECT pg_advisory_unlock(1129140307)");
+    } catch (...) {
+    }
     throw;
   }
+  c.exec("SELECT pg_advisory_unlock(1129140307)");
   return kLineSchemaVersion;
 }
 
