@@ -773,8 +773,8 @@ TEST(RunStoreMigration, AVersion1StoreMigratesKeepingEveryRowAndTheEarliestRunCe
   EXPECT_EQ(raw_int(file, "PRAGMA user_version"), 1);
 
   auto store = RunStore::open(file);
-  EXPECT_EQ(store.schema_version(), 2);
-  EXPECT_EQ(raw_int(file, "PRAGMA user_version"), 2);
+  EXPECT_EQ(store.schema_version(), kSchemaVersion);  // through version 2 to the current one
+  EXPECT_EQ(raw_int(file, "PRAGMA user_version"), kSchemaVersion);
   EXPECT_EQ(store.integrity_check(), "ok");
   EXPECT_EQ(raw_int(file, "SELECT count(*) FROM certificates"), 4);
   EXPECT_EQ(raw_int(file, "SELECT count(*) FROM calibrations"), 3);
