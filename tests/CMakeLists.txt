@@ -105,3 +105,16 @@ if(COMPASS_STATIC_DEPS AND NOT COMPASS_SANITIZE)
            COMMAND bash ${PROJECT_SOURCE_DIR}/scripts/check-runtime-deps.sh $<TARGET_FILE:compass-rig>)
   set_tests_properties(runtime_packages_provide_every_shared_library PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 60)
 endif()
+
+# The line-wide PostgreSQL store: sync, the line view, verify and export against a real
+# throwaway PostgreSQL server that the tests start themselves (tests/db/pg/pg_server.hpp), and
+# the compass-rig binary killed during a sync. The tests talk to the server with libpq directly.
+pkg_check_modules(libpq_tests REQUIRED IMPORTED_TARGET libpq)
+add_executable(test_db_pg db/pg/sync_test.cpp db/pg/kill_test.cpp db/pg/line_view_test.cpp)
+target_link_libraries(test_db_pg PRIVATE compass::db_pg compass::rig compass::db compass::calib PkgConfig::libpq_tests
+                      SQLite::SQLite3 fmt::fmt nlohmann_json::nlohmann_json GTest::gtest GTest::gtest_main compass_warnings)
+# Each test starts a PostgreSQL server; the kill test runs 8 trials: generous on a busy machine.
+gtest_discover_tests(test_db_pg DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 900)
+target_include_directories(test_db_pg PRIVATE ${PROJECT_SOURCE_DIR}/tests/db ${PROJECT_SOURCE_DIR}/rig/src)
+add_dependencies(test_db_pg compass-rig)
+target_compile_definitions(test_db_pg PRIVATE COMPASS_RIG_EXE="$<TARGET_FILE:compass-rig>")

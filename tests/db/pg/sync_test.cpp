@@ -1,0 +1,333 @@
+// compass-rig sync and db::pg::Replicator against a real PostgreSQL server: several station
+// stores copied with every row, idempotence, runs that end later, replays after the copy,
+// concurrent syncs, an older store, a copied store that went its own way, and the refusals
+// (a foreign database, a newer schema, no line store for a reader, an unreachable server).
+#include <algorithm>
+#include <atomic>
+#include <map>
+#include <set>
+#include <thread>
+
+#include "line_store_support.hpp"
+#include "recorded_unit.hpp"
+
+namespace compass::db {
+namespace {
+
+using test::UnitRun;
+
+std::size_t lines_starting(const std::string& text, const std::string& prefix) {
+  std::size_t n = 0, at = 0;
+  while (at < text.size()) {
+    const auto end = text.find('\n', at);
+    if (text.compare(at, prefix.size(), prefix) == 0) ++n;
+    if (end == std::string::npos) break;
+    at = end + 1;
+  }
+  return n;
+}
+
+std::size_t newlines(const std::string& s) { return static_cast<std::size_t>(std::count(s.begin(), s.end(), '\n')); }
+
+class LineSync : public ::testing::Test {
+ protected:
+  void SetUp() override { conninfo_ = test::shared_server().create_database(); }
+
+  /// A station store with `units` certified runs (serials PREFIX-k), the first one signed.
+  std::filesystem::path station(const std::string& name, int units, std::uint64_t seed) {
+    const auto file = dir_ / (name + ".db");
+    auto store = RunStore::open(file);
+    for (int k = 0; k < units; ++k) {
+      UnitRun u;
+      u.serial = name + "-U" + std::to_string(k);
+      u.seed = seed + static_cast<std::uint64_t>(k);
+      u.signed_certificate = k == 0;
+      u.verdict = k % 3 == 2 ? Verdict::fail : Verdict::pass;
+      u.peak_error_deg = k % 3 == 2 ? 0.7 : 0.1 + 0.01 * k;
+      test::record_station_run(store, name, u);
+    }
+    return file;
+  }
+  std::string sql(const std::string& q) { return test::shared_server().exec(conninfo_, q); }
+
+  test::TempDir dir_;
+  std::string conninfo_;
+};
+
+TEST_F(LineSync, SeveralStationStoresArrivedWithEveryRowAndNoUnfinishedRun) {
+  const auto a = station("st-a", 3, 10);
+  const auto b = station("st-b", 2, 20);
+  RunId running = 0, interrupted = 0;
+  {
+    auto store = RunStore::open(a);
+    running = test::record_unfinished_run(store, "st-a", "RUNNING-1", RunState::running);
+    interrupted = test::record_unfinished_run(store, "st-a", "INTERRUPTED-1", RunState::interrupted);
+    // A unit retested at another station.
+    UnitRun u;
+    u.serial = "st-b-U0";
+    u.seed = 99;
+    test::record_station_run(store, "st-a", u);
+  }
+  pg::Replicator replicator(conninfo_);
+  const auto ra = replicator.sync_once(a);
+  const auto rb = replicator.sync_once(b);
+  EXPECT_EQ(ra.copied.size(), 4u);
+  EXPECT_EQ(rb.copied.size(), 2u);
+  EXPECT_EQ(ra.waiting, (std::vector<RunId>{running, interrupted}));
+  EXPECT_EQ(ra.already_there, 0u);
+
+  const auto line = pg::LineStore::connect(conninfo_);
+  const auto counts = line.counts();
+  EXPECT_EQ(counts.stores, 2);
+  EXPECT_EQ(counts.stations, 2);
+  EXPECT_EQ(counts.runs, 6);
+  for (const auto& [file, report] : {std::pair{a, ra}, std::pair{b, rb}}) {
+    const auto store = RunStore::open_read_only(file);
+    EXPECT_EQ(report.store_id, store.store_id());
+    std::size_t samples = 0;
+    for (const auto& copied : report.copied) {
+      const RunRecord there = read_run_record(store, copied.run_id);
+      const auto here = line.unit_run(copied.unit_serial, copied.line_run_id);
+      ASSERT_TRUE(here) << copied.unit_serial;
+      test::expect_same_record(there, *here);
+      EXPECT_EQ(line.samples_sha256(copied.line_run_id), store.samples_sha256(copied.run_id));
+      EXPECT_EQ(copied.samples, store.sample_count(copied.run_id));
+      samples += copied.samples;
+    }
+    EXPECT_EQ(report.samples, samples);
+    test::expect_line_store_holds(conninfo_, file);
+  }
+  // The signed certificate kept its payload, signature and key fingerprint.
+  const auto signed_run = line.unit_run("st-a-U0");
+  ASSERT_TRUE(signed_run);
+  ASSERT_EQ(signed_run->certificates.size(), 1u);
+  EXPECT_EQ(signed_run->certificates[0].signature->size(), 64u);
+  EXPECT_NE(signed_run->certificates[0].payload->find("\"quoted\""), std::string::npos);
+  EXPECT_EQ(sql("SELECT count(*) FROM events WHERE run_id IS NOT NULL"), "12");
+}
+
+TEST_F(LineSync, ARerunCopiesNothingTwiceAndARunThatEndedSinceFollows) {
+  const auto a = station("st-a", 3, 30);
+  RunId running = 0, interrupted = 0;
+  {
+    auto store = RunStore::open(a);
+    running = test::record_unfinished_run(store, "st-a", "R-1", RunState::running);
+    interrupted = test::record_unfinished_run(store, "st-a", "I-1", RunState::interrupted);
+  }
+  const auto first = cli({"sync", "--db", a.string(), "--pg", conninfo_});
+  ASSERT_EQ(first.exit_code, 0) << first.err;
+  EXPECT_EQ(lines_starting(first.out, "copied "), 3u) << first.out;
+  EXPECT_NE(first.out.find("3 runs copied"), std::string::npos) << first.out;
+  EXPECT_NE(first.out.find("2 waiting to end"), std::string::npos) << first.out;
+  const std::string runs_before = sql("SELECT string_agg(id || ':' || local_run_id, ',' ORDER BY id) FROM runs");
+  const std::string samples_before = sql("SELECT count(*) FROM samples");
+
+  const auto again = cli({"sync", "--db", a.string(), "--pg", conninfo_});
+  ASSERT_EQ(again.exit_code, 0) << again.err;
+  EXPECT_EQ(lines_starting(again.out, "copied "), 0u) << again.out;
+  EXPECT_NE(again.out.find("0 runs copied"), std::string::npos) << again.out;
+  EXPECT_NE(again.out.find("3 already in the line store"), std::string::npos) << again.out;
+  EXPECT_EQ(sql("SELECT string_agg(id || ':' || local_run_id, ',' ORDER BY id) FROM runs"), runs_before);
+  EXPECT_EQ(sql("SELECT count(*) FROM samples"), samples_before);
+
+  {
+    auto store = RunStore::open(a);
+    store.set_run_state(running, RunState::aborted, "operator stop");
+    store.set_run_state(interrupted, RunState::running);  // resumed
+    Position p;
+    p.index = 1;
+    p.samples.resize(3);
+    store.record_position(interrupted, p);
+    store.set_run_state(interrupted, RunState::completed);
+  }
+  pg::Replicator replicator(conninfo_);
+  const auto third = replicator.sync_once(a);
+  ASSERT_EQ(third.copied.size(), 2u);
+  EXPECT_EQ(third.copied[0].run_id, running);
+  EXPECT_EQ(third.copied[0].state, RunState::aborted);
+  EXPECT_EQ(third.copied[1].run_id, interrupted);
+  EXPECT_EQ(third.copied[1].positions, 2u);  // both, the one before the interruption and after
+  EXPECT_TRUE(third.waiting.empty());
+  EXPECT_EQ(sql("SELECT count(*) FROM runs"), "5");
+  test::expect_line_store_holds(conninfo_, a);
+}
+
+TEST_F(LineSync, AReplayAndStationEventsAddedAfterTheCopyFollowByTheirOwnKey) {
+  const auto a = dir_ / "replayed.db";
+  {
+    auto store = RunStore::open(a);
+    record_unit(store, "SIM-42", 99);  // a real calibration can be replayed from these samples
+  }
+  pg::Replicator replicator(conninfo_);
+  ASSERT_EQ(replicator.sync_once(a).copied.size(), 1u);
+  ASSERT_EQ(cli({"replay", "--db", a.string()}).exit_code, 0);
+  {
+    auto store = RunStore::open(a);
+    store.record_event({0, std::nullopt, 0, EventLevel::info, "operator", "shift change"});
+  }
+  const auto later = replicator.sync_once(a);
+  EXPECT_TRUE(later.copied.empty());
+  EXPECT_EQ(later.late_calibrations, 1u);
+  EXPECT_EQ(later.late_certificates, 1u);
+  EXPECT_GE(later.late_events, 1u);
+  EXPECT_EQ(sql("SELECT string_agg(source::text, ',' ORDER BY local_id) FROM certificates"), "run,replay");
+  EXPECT_EQ(sql("SELECT count(*) FROM events WHERE run_id IS NULL AND kind = 'operator'"), "1");
+  // The line store's copy of the run now equals the station's, replay included.
+  const auto store = RunStore::open_read_only(a);
+  const auto line = pg::LineStore::connect(conninfo_);
+  test::expect_same_record(read_run_record(store, 1), *line.unit_run("SIM-42"));
+  const auto nothing = replicator.sync_once(a);
+  EXPECT_EQ(nothing.late_calibrations + nothing.late_certificates + nothing.late_events, 0u);
+}
+
+TEST_F(LineSync, TwoSyncsOfOneStoreAtOnceCopyEachRunOnce) {
+  const auto a = station("st-a", 8, 40);
+  std::atomic<std::size_t> copied{0};
+  std::vector<std::thread> threads;
+  std::vector<std::string> errors(3);
+  for (int t = 0; t < 3; ++t)
+    threads.emplace_back([&, t] {
+      try {
+        pg::Replicator r(conninfo_);
+        copied += r.sync_once(a).copied.size();
+      } catch (const std::exception& e) {
+        errors[static_cast<std::size_t>(t)] = e.what();
+      }
+    });
+  for (auto& t : threads) t.join();
+  for (const auto& e : errors) EXPECT_EQ(e, "");
+  EXPECT_EQ(copied.load(), 8u);
+  EXPECT_EQ(sql("SELECT count(*) FROM runs"), "8");
+  EXPECT_EQ(sql("SELECT count(*) FROM (SELECT DISTINCT store_id, local_run_id FROM runs) k"), "8");
+  test::expect_line_store_holds(conninfo_, a);
+}
+
+TEST_F(LineSync, AnOlderStoreWithoutAnIdentityIsMigratedAndCopied) {
+  const auto a = station("old", 2, 50);
+  test::raw_exec(a, "DROP TRIGGER store_identity_no_delete; DROP TRIGGER store_identity_no_update; "
+                    "DROP TABLE store_identity; PRAGMA user_version = 2;");
+  EXPECT_EQ(RunStore::open_read_only(a).store_id(), "");
+  pg::Replicator replicator(conninfo_);
+  const auto report = replicator.sync_once(a);
+  EXPECT_EQ(report.copied.size(), 2u);
+  EXPECT_EQ(report.store_id.size(), 36u);
+  EXPECT_EQ(RunStore::open_read_only(a).schema_version(), kSchemaVersion);
+  EXPECT_EQ(RunStore::open_read_only(a).store_id(), report.store_id);
+  EXPECT_EQ(replicator.sync_once(a).copied.size(), 0u);  // the identity stays: nothing twice
+}
+
+TEST_F(LineSync, ACopiedStoreThatWentItsOwnWayIsRefusedAsAConflict) {
+  const auto a = station("st-a", 1, 60);
+  const auto b = dir_ / "copy.db";
+  std::filesystem::copy_file(a, b);
+  {
+    auto store = RunStore::open(a);
+    test::record_station_run(store, "st-a", UnitRun{"ORIGINAL", Verdict::pass, 0.1, false, 2, {1, 2, 3}, 61});
+  }
+  {
+    auto store = RunStore::open(b);
+    test::record_station_run(store, "st-a", UnitRun{"IMPOSTOR", Verdict::pass, 0.1, false, 2, {1, 2, 3}, 62});
+  }
+  pg::Replicator replicator(conninfo_);
+  EXPECT_EQ(replicator.sync_once(a).copied.size(), 2u);
+  try {
+    replicator.sync_once(b);
+    FAIL() << "a conflicting copy was accepted";
+  } catch (const pg::PgError& e) {
+    EXPECT_EQ(e.kind(), pg::PgErrorKind::conflict) << e.what();
+    EXPECT_FALSE(e.retryable());
+    EXPECT_NE(std::string(e.what()).find("share one identity"), std::string::npos) << e.what();
+  }
+  EXPECT_EQ(sql("SELECT string_agg(unit_serial, ',' ORDER BY local_run_id) FROM runs"), "st-a-U0,ORIGINAL");
+}
+
+TEST_F(LineSync, AForeignDatabaseIsRefusedInOneLineAndLeftAsItWas) {
+  sql("CREATE TABLE mes_orders (id integer PRIMARY KEY, item text)");
+  const auto a = station("st-a", 1, 70);
+  const auto r = cli({"sync", "--db", a.string(), "--pg", conninfo_});
+  EXPECT_EQ(r.exit_code, 1);
+  EXPECT_EQ(newlines(r.err), 1u) << r.err;
+  EXPECT_NE(r.err.find("1 table(s) of another application"), std::string::npos) << r.err;
+  EXPECT_EQ(sql("SELECT string_agg(relname, ',') FROM pg_class WHERE relnamespace = 'public'::regnamespace AND relkind = 'r'"),
+            "mes_orders");
+  EXPECT_EQ(sql("SELECT count(*) FROM pg_type WHERE typname = 'run_state'"), "0");
+  for (const char* cmd : {"report", "verify"}) {
+    std::vector<std::string> args = {cmd, "--pg", conninfo_};
+    if (std::string(cmd) == "report") args.insert(args.end(), {"--output", (dir_ / "x.html").string()});
+    const auto refused = cli(args);
+    EXPECT_EQ(refused.exit_code, 1) << cmd;
+    EXPECT_NE(refused.err.find("another application"), std::string::npos) << refused.err;
+  }
+}
+
+TEST_F(LineSync, ANewerLineSchemaIsRefusedByWritersAndReaders) {
+  const auto a = station("st-a", 1, 80);
+  ASSERT_EQ(cli({"sync", "--db", a.string(), "--pg", conninfo_}).exit_code, 0);
+  sql("UPDATE compass_line_store SET version = version + 1");
+  {
+    auto store = RunStore::open(a);
+    test::record_station_run(store, "st-a", UnitRun{"LATER", Verdict::pass, 0.1, false, 2, {1, 2, 3}, 81});
+  }
+  const auto r = cli({"sync", "--db", a.string(), "--pg", conninfo_});
+  EXPECT_EQ(r.exit_code, 1);
+  EXPECT_EQ(newlines(r.err), 1u) << r.err;
+  EXPECT_NE(r.err.find("is newer than this compass-rig supports"), std::string::npos) << r.err;
+  EXPECT_EQ(sql("SELECT count(*) FROM runs"), "1");
+  const auto v = cli({"verify", "--pg", conninfo_});
+  EXPECT_EQ(v.exit_code, 1);
+  EXPECT_NE(v.err.find("newer"), std::string::npos) << v.err;
+}
+
+TEST_F(LineSync, AReaderOnAnEmptyDatabaseSaysSoAndCreatesNothing) {
+  const auto r = cli({"report", "--pg", conninfo_, "--output", (dir_ / "line.html").string()});
+  EXPECT_EQ(r.exit_code, 1);
+  EXPECT_NE(r.err.find("holds no line store yet"), std::string::npos) << r.err;
+  EXPECT_FALSE(std::filesystem::exists(dir_ / "line.html"));
+  EXPECT_EQ(sql("SELECT count(*) FROM pg_class WHERE relnamespace = 'public'::regnamespace"), "0");
+}
+
+TEST_F(LineSync, RecordedRowsCannotBeChangedInTheLineStore) {
+  const auto a = station("st-a", 1, 90);
+  ASSERT_EQ(pg::Replicator(conninfo_).sync_once(a).copied.size(), 1u);
+  for (const char* change : {"UPDATE samples SET mag_x_ut = 0", "DELETE FROM positions", "UPDATE runs SET state = 'failed'",
+                             "DELETE FROM certificates", "UPDATE calibrations SET mag_m00 = 2", "DELETE FROM events",
+                             "TRUNCATE samples", "TRUNCATE runs CASCADE"}) {
+    try {
+      sql(change);
+      ADD_FAILURE() << change << " was allowed";
+    } catch (const std::runtime_error& e) {
+      EXPECT_NE(std::string(e.what()).find("immutable"), std::string::npos) << change << ": " << e.what();
+    }
+  }
+  test::expect_line_store_holds(conninfo_, a);
+}
+
+TEST_F(LineSync, AnUnreachableServerIsRetryableAndAnUnknownDatabaseIsNot) {
+  const auto a = station("st-a", 1, 100);
+  const std::string nowhere = "host=" + (dir_ / "no-server").string() + " port=5432 dbname=x user=postgres";
+  try {
+    pg::Replicator(nowhere).sync_once(a);
+    FAIL() << "connected to nothing";
+  } catch (const pg::PgError& e) {
+    EXPECT_EQ(e.kind(), pg::PgErrorKind::connection) << e.what();
+    EXPECT_TRUE(e.retryable());
+    EXPECT_EQ(std::string(e.what()).find('\n'), std::string::npos);
+  }
+  const auto r = cli({"sync", "--db", a.string(), "--pg", nowhere});
+  EXPECT_EQ(r.exit_code, 75);
+  EXPECT_EQ(newlines(r.err), 1u) << r.err;
+  const std::string unknown = test::shared_server().conninfo("no_such_database");
+  try {
+    pg::Replicator(unknown).sync_once(a);
+    FAIL() << "connected to a database that does not exist";
+  } catch (const pg::PgError& e) {
+    EXPECT_EQ(e.kind(), pg::PgErrorKind::authentication) << e.what();
+    EXPECT_FALSE(e.retryable());
+  }
+  const auto bad = cli({"sync", "--db", a.string(), "--pg", "host='unterminated"});
+  EXPECT_EQ(bad.exit_code, 1);
+  EXPECT_NE(bad.err.find("invalid PostgreSQL connection string"), std::string::npos) << bad.err;
+}
+
+}  // namespace
+}  // namespace compass::db
