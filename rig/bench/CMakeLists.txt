@@ -1,3 +1,7 @@
 # Benchmark program (prints figures; not a test): `compass-rig replay` over a generated store.
 add_executable(replay_benchmark replay_benchmark.cpp)
 target_link_libraries(replay_benchmark PRIVATE compass::rig compass_db_generated_store compass_warnings)
+
+# Benchmark program: station stores synced into the line-wide PostgreSQL store, and the line view.
+add_executable(line_store_benchmark line_store_benchmark.cpp)
+target_link_libraries(line_store_benchmark PRIVATE compass::rig compass::db_pg compass_db_generated_store compass_warnings)
