@@ -19,8 +19,9 @@ RUN rm -rf build && bash scripts/build.sh && ctest --test-dir build --output-on-
  && bash scripts/check-runtime-deps.sh build/rig/compass-rig
 
 FROM debian:12
-# Runtime packages only, from the same list (setup.sh --runtime): libmodbus5 and the station
-# tools; SQLite, OpenSSL, libserialport, fmt, toml++ and the C++ runtime are linked in.
+# Runtime packages only, from the same list (setup.sh --runtime): libmodbus5, libpq5 (loaded when
+# a command uses the line-wide PostgreSQL store) and the station tools; SQLite, OpenSSL,
+# libserialport, fmt, toml++ and the C++ runtime are linked in.
 COPY scripts/setup.sh /tmp/setup.sh
 RUN bash /tmp/setup.sh --runtime && rm -rf /var/lib/apt/lists/* /tmp/setup.sh
 COPY --from=build /src/build/rig/compass-rig /usr/local/bin/compass-rig

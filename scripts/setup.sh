@@ -6,7 +6,8 @@
 #   scripts/setup.sh --list-runtime  print the runtime list, one package a line, install nothing
 # The runtime list is what build/rig/compass-rig links dynamically in the default build (SQLite,
 # OpenSSL, libserialport, fmt, toml++ and the C++ runtime are linked in; docs/cli-packaging.md,
-# "Start-up") plus the station tools; scripts/check-runtime-deps.sh compares it with `ldd`.
+# "Start-up") plus the station tools; scripts/check-runtime-deps.sh compares it with `ldd`. libpq5
+# is loaded at first use by the line store's commands (sync, --pg), so ldd does not list it.
 set -euo pipefail
 
 build_packages=(
@@ -14,14 +15,14 @@ build_packages=(
   build-essential cmake ninja-build pkg-config git
   # libraries
   libeigen3-dev libmodbus-dev libserialport-dev libboost-dev libsqlite3-dev libssl-dev
-  libtomlplusplus-dev libcli11-dev nlohmann-json3-dev libfmt-dev libspdlog-dev
-  # tests
-  libgtest-dev libgmock-dev
+  libtomlplusplus-dev libcli11-dev nlohmann-json3-dev libfmt-dev libspdlog-dev libpq-dev
+  # tests (the line store tests start a throwaway PostgreSQL server)
+  libgtest-dev libgmock-dev postgresql
 )
 
 runtime_packages=(
-  # shared libraries of compass-rig (besides libc6)
-  libmodbus5
+  # shared libraries of compass-rig (besides libc6); libpq5 loaded by sync and --pg when used
+  libmodbus5 libpq5
   # station tools: a Modbus client the project did not write, the sqlite shell
   mbpoll sqlite3
 )
