@@ -17,6 +17,8 @@ compass_add_test(test_calib
     calib/heading_test.cpp
     calib/sensor_model_test.cpp
     calib/cia_test.cpp
+    calib/cia_joint_test.cpp
+    calib/heading_bound_test.cpp
     calib/reference_fit_test.cpp
   LIBS compass::calib)
 
@@ -55,6 +57,7 @@ compass_add_test(test_drivers_modbus
     drivers/register_codec_test.cpp
     drivers/modbus_turntable_test.cpp
     drivers/sim_rig_test.cpp
+    drivers/sim_modbus_server_test.cpp
     drivers/modbus_rtu_test.cpp
   LIBS compass::drivers PkgConfig::libmodbus util)
 
@@ -90,7 +93,9 @@ compass_add_test(test_rig
     rig/station_lock_test.cpp
     rig/config_paths_test.cpp
     rig/example_config_test.cpp
-  LIBS compass::rig compass::drivers compass::db fmt::fmt nlohmann_json::nlohmann_json)
+    rig/station_engine_test.cpp
+  LIBS compass::rig compass::drivers compass::db fmt::fmt nlohmann_json::nlohmann_json SQLite::SQLite3
+       PkgConfig::libmodbus)
 target_include_directories(test_rig PRIVATE ${PROJECT_SOURCE_DIR}/rig/src ${PROJECT_SOURCE_DIR}/tests/rig
                            ${PROJECT_SOURCE_DIR}/tests)
 add_dependencies(test_rig compass-rig)

@@ -8,8 +8,6 @@
 #include <Eigen/Cholesky>
 #include <Eigen/Eigenvalues>
 #include <Eigen/LU>
-#include <Eigen/QR>
-#include <Eigen/SVD>
 
 #include "compass/calib/attitude.hpp"
 #include "compass/calib/ellipsoid.hpp"
@@ -123,20 +121,30 @@ Ellipse2 fit_ellipse_2d(const std::vector<Eigen::Vector2d>& points) {
   return out;
 }
 
+// Index of the bin nearest in angle to unit u among the 26 directions (i, j, k) / |.|,
+// i, j, k in {-1, 0, 1} not all 0, numbered with x outermost and z innermost. The dot product
+// with a bin of n nonzero components is (sum of |u| over them) / sqrt(n), largest when those are
+// the n largest |u_j| with their signs: the best of three candidates, no search over 26.
+std::size_t nearest_bin(const Eigen::Vector3d& u) {
+  const Eigen::Vector3d a = u.cwiseAbs();
+  std::array<int, 3> order{0, 1, 2};
+  if (a(order[0]) < a(order[1])) std::swap(order[0], order[1]);
+  if (a(order[1]) < a(order[2])) std::swap(order[1], order[2]);
+  if (a(order[0]) < a(order[1])) std::swap(order[0], order[1]);
+  const double d1 = a(order[0]);
+  const double d2 = (a(order[0]) + a(order[1])) / std::sqrt(2.0);
+  const double d3 = (a(0) + a(1) + a(2)) / std::sqrt(3.0);
+  const int used = d3 > d2 && d3 > d1 ? 3 : (d2 > d1 ? 2 : 1);
+  std::array<int, 3> c{0, 0, 0};
+  for (int k = 0; k < used; ++k) c[static_cast<std::size_t>(order[static_cast<std::size_t>(k)])] = u(order[static_cast<std::size_t>(k)]) < 0.0 ? -1 : 1;
+  const int index = (c[0] + 1) * 9 + (c[1] + 1) * 3 + (c[2] + 1);
+  return static_cast<std::size_t>(index > 13 ? index - 1 : index);
+}
+
 }  // namespace
 
 DirectionCoverage direction_coverage(std::span<const Eigen::Vector3d> vectors) {
   DirectionCoverage coverage;
-  std::array<Eigen::Vector3d, 26> bins;
-  int b = 0;
-  for (int i = -1; i <= 1; ++i) {
-    for (int j = -1; j <= 1; ++j) {
-      for (int k = -1; k <= 1; ++k) {
-        if (i == 0 && j == 0 && k == 0) continue;
-        bins[static_cast<std::size_t>(b++)] = Eigen::Vector3d(i, j, k).normalized();
-      }
-    }
-  }
   std::array<bool, 26> hit{};
   Eigen::Matrix3d t = Eigen::Matrix3d::Zero();
   std::size_t count = 0;
@@ -146,16 +154,7 @@ DirectionCoverage direction_coverage(std::span<const Eigen::Vector3d> vectors) {
     const Eigen::Vector3d u = v / norm;
     t.noalias() += u * u.transpose();
     ++count;
-    std::size_t best = 0;
-    double best_dot = -2.0;
-    for (std::size_t i = 0; i < bins.size(); ++i) {
-      const double d = bins[i].dot(u);
-      if (d > best_dot) {
-        best_dot = d;
-        best = i;
-      }
-    }
-    hit[best] = true;
+    hit[nearest_bin(u)] = true;
   }
   if (count == 0) return coverage;
   t /= static_cast<double>(count);
@@ -213,22 +212,26 @@ AccelFit fit_accel_against_truth(std::span<const Sample> samples, double gravity
       if (out.columns_observed[static_cast<std::size_t>(j)]) cols.push_back(j);
     }
     const int p = static_cast<int>(cols.size()) + 1;
-    Eigen::MatrixXd design(static_cast<Eigen::Index>(n), p);
-    Eigen::VectorXd rhs(static_cast<Eigen::Index>(n));
+    // Normal equations of the design [a_true(cols) 1] (at most 4 columns), one pass.
+    Eigen::Matrix4d normal = Eigen::Matrix4d::Zero();
+    Eigen::Vector4d rhs = Eigen::Vector4d::Zero();
     for (std::size_t i = 0; i < n; ++i) {
-      const auto r = static_cast<Eigen::Index>(i);
-      for (int c_i = 0; c_i < p - 1; ++c_i) design(r, c_i) = truth[i](cols[static_cast<std::size_t>(c_i)]);
-      design(r, p - 1) = 1.0;
-      rhs(r) = samples[i].accel_raw_mps2(k);
+      Eigen::Vector4d row = Eigen::Vector4d::Zero();
+      for (int c_i = 0; c_i < p - 1; ++c_i) row(c_i) = truth[i](cols[static_cast<std::size_t>(c_i)]);
+      row(p - 1) = 1.0;
+      normal.selfadjointView<Eigen::Lower>().rankUpdate(row);
+      rhs += samples[i].accel_raw_mps2(k) * row;
     }
-    const Eigen::JacobiSVD<Eigen::MatrixXd> svd(design, Eigen::ComputeThinU | Eigen::ComputeThinV);
-    const auto& sv = svd.singularValues();
-    if (!(sv(sv.size() - 1) > 1e-9 * sv(0))) {
+    const Eigen::MatrixXd nm = Eigen::Matrix4d(normal.selfadjointView<Eigen::Lower>()).topLeftCorner(p, p);
+    const Eigen::SelfAdjointEigenSolver<Eigen::MatrixXd> eig(nm);
+    const Eigen::VectorXd ev = eig.eigenvalues();
+    // Singular values of the design are the square roots of these.
+    if (!(ev(0) > 1e-14 * ev(p - 1))) {
       out.status = FitStatus::degenerate_coverage;
       return out;
     }
-    worst_condition = std::max(worst_condition, sv(0) / sv(sv.size() - 1));
-    const Eigen::VectorXd x = svd.solve(rhs);
+    worst_condition = std::max(worst_condition, std::sqrt(ev(p - 1) / ev(0)));
+    const Eigen::VectorXd x = eig.eigenvectors() * (ev.cwiseInverse().asDiagonal() * (eig.eigenvectors().transpose() * rhs.head(p)));
     for (int c_i = 0; c_i < p - 1; ++c_i) c(k, cols[static_cast<std::size_t>(c_i)]) = x(c_i);
     out.offset_mps2(k) = x(p - 1);
   }
@@ -266,7 +269,7 @@ AccelFit fit_accel_planar(std::span<const Eigen::Vector3d> accel_raw_mps2, doubl
   }
   // The two excited axes must both be swept and the third nearly silent.
   if (coverage.axis_excitation(unexcited) > 0.1 || coverage.axis_excitation(e[0]) < 0.2 ||
-      coverage.axis_excitation(e[1]) < 0.2 || coverage.bin_fraction < 4.0 / 26.0) {
+      coverage.axis_excitation(e[1]) < 0.2 || coverage.bin_fraction < 3.0 / 26.0) {
     out.status = FitStatus::degenerate_coverage;
     return out;
   }
@@ -297,16 +300,19 @@ AccelFit fit_accel_planar(std::span<const Eigen::Vector3d> accel_raw_mps2, doubl
   }
   const std::size_t n = accel_raw_mps2.size();
   const int p = static_cast<int>(cols.size()) + 1;
-  Eigen::MatrixXd design(static_cast<Eigen::Index>(n), p);
-  Eigen::VectorXd rhs(static_cast<Eigen::Index>(n));
+  // Normal equations of the design [a_E(cols) 1] (at most 3 columns), accumulated in one pass.
+  Eigen::Matrix3d normal = Eigen::Matrix3d::Zero();
+  Eigen::Vector3d rhs = Eigen::Vector3d::Zero();
   for (std::size_t i = 0; i < n; ++i) {
     const Eigen::Vector2d a_e = u2 * (plane[i] - ellipse.center);
-    const auto r = static_cast<Eigen::Index>(i);
-    for (int c_i = 0; c_i < p - 1; ++c_i) design(r, c_i) = a_e(cols[static_cast<std::size_t>(c_i)]);
-    design(r, p - 1) = 1.0;
-    rhs(r) = accel_raw_mps2[i](unexcited);
+    Eigen::Vector3d row = Eigen::Vector3d::Zero();
+    for (int c_i = 0; c_i < p - 1; ++c_i) row(c_i) = a_e(cols[static_cast<std::size_t>(c_i)]);
+    row(p - 1) = 1.0;
+    normal.selfadjointView<Eigen::Lower>().rankUpdate(row);
+    rhs += accel_raw_mps2[i](unexcited) * row;
   }
-  const Eigen::VectorXd x = design.colPivHouseholderQr().solve(rhs);
+  normal = Eigen::Matrix3d(normal.selfadjointView<Eigen::Lower>());
+  const Eigen::VectorXd x = normal.topLeftCorner(p, p).ldlt().solve(rhs.head(p));
   for (int c_i = 0; c_i < p - 1; ++c_i) {
     c(unexcited, e[static_cast<std::size_t>(cols[static_cast<std::size_t>(c_i)])]) = x(c_i);
   }

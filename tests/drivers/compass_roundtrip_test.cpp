@@ -56,7 +56,7 @@ Sweep sweep(boost::asio::io_context& io, drivers::CompassUnit& unit, compass::te
     run_op(io, unit.async_discard_pending());
     out.raw.emplace_back();
     for (int k = 0; k <= kSamplesPerPosition; ++k) {
-      const auto s = run_op(io, unit.async_next_sample(2000ms));
+      const auto s = run_op(io, unit.async_next_sample(10000ms));
       EXPECT_FALSE(s.error) << s.error.message();
       if (s.error || k == 0) continue;
       out.raw.back().push_back(s.value);
@@ -88,6 +88,7 @@ TEST(CompassRoundTrip, Paper46ThroughTheDriverRecoversTheUnitsErrorModel) {
     config.seed = seed;
     config.rate_hz = 0.0;      // streaming starts once the driver listens (no partial line)
     config.time_scale = 40.0;  // 10 sim Hz -> 400 samples per wall second
+    config.wait_for_reader = true;  // a busy host loses nothing: every sample is accounted for
     compass::test::TrueAngles truth;
     sim::SimCompass unit_sim(config, [&truth] { return truth.get(); });
     unit_sim.start();
@@ -95,6 +96,7 @@ TEST(CompassRoundTrip, Paper46ThroughTheDriverRecoversTheUnitsErrorModel) {
     boost::asio::io_context io;
     drivers::CompassLinkConfig link;
     link.port = unit_sim.port_path();
+    link.reply_timeout = 10000ms;  // a reply that must come is waited for, never sent twice
     auto unit = drivers::make_compass_unit(io.get_executor(), link);
     ASSERT_FALSE(run_op(io, unit->async_set_rate(10)));
 

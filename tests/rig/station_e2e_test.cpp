@@ -7,7 +7,15 @@
 
 #include <gtest/gtest.h>
 #include <nlohmann/json.hpp>
+#include <sqlite3.h>
 
+#include <utility>  // before asio awaitable (Boost 1.74, g++ 12)
+
+#include <boost/asio/co_spawn.hpp>
+#include <boost/asio/io_context.hpp>
+
+#include "compass/db/record_writer.hpp"
+#include "compass/rig/station/engine.hpp"
 #include "rig_test_support.hpp"
 
 namespace compass::rig::test {
@@ -57,6 +65,20 @@ TEST(StationRun, ReportDirGetsTheJsonSummaryAndTheHtmlCertificate) {
     ++rows;
   EXPECT_EQ(rows, store.positions(r.run_id, db::Phase::verification).size());
   EXPECT_NE(html.find(">certificate<"), std::string::npos);  // the certificate's own event is listed
+}
+
+TEST(StationRun, ACompletedRunWhoseReportCannotBeWrittenNeverSuggestsResume) {
+  TestRig t;
+  t.dir.write("not-a-directory", "x");
+  t.config.report_dir = t.dir.path / "not-a-directory" / "reports";
+  std::ostringstream log;
+  const RunResult r = run_quietly(t.config, "SIM-0001", log);
+  EXPECT_EQ(r.exit_code, kExitError);
+  EXPECT_NE(r.message.find("is complete (PASS), but its report could not be written"), std::string::npos) << r.message;
+  EXPECT_EQ(r.message.find("--resume"), std::string::npos) << r.message;
+  ASSERT_TRUE(r.verdict.has_value());
+  EXPECT_EQ(*r.verdict, db::Verdict::pass);
+  expect_complete_run(t.config.db_path, r.run_id, t.config);
 }
 
 TEST(StationRun, TightLimitFailsWithTheFailVerdict) {
@@ -135,6 +157,151 @@ TEST(StationRun, SerialSilenceAndDisconnectReopenThePort) {
   expect_complete_run(t.config.db_path, r.run_id, t.config);
   EXPECT_TRUE(has_event(t.config.db_path, r.run_id, "serial"));
   EXPECT_GE(t.rig->compass().counters().disconnects, 1u);
+}
+
+TEST(StationRun, ACleanEndDisarmsTheHeartbeat) {
+  TestRig t;
+  std::ostringstream log;
+  auto future = std::async(std::launch::async, [&] { return run_quietly(t.config, "SIM-0001", log); });
+  ASSERT_TRUE(wait_until([&] { return t.rig->world().commands_taken() >= 5; }, 60s));
+  EXPECT_NE(read_holding_register(t.rig->modbus_port(), 1, 8), 0) << "armed while the run goes";
+  const RunResult r = future.get();
+  ASSERT_EQ(r.exit_code, kExitPass) << r.message << "\n" << log.str();
+  EXPECT_EQ(read_holding_register(t.rig->modbus_port(), 1, 8), 0) << "the heartbeat register after the run";
+  EXPECT_FALSE(t.rig->world().table_status().moving);
+}
+
+TEST(StationRun, ATableThatStopsAnsweringAbortsResumableWithinTheReconnectTimeout) {
+  TestRig t;
+  t.config.turntable.reconnect_timeout_s = 2;
+  std::ostringstream log;
+  auto future = std::async(std::launch::async, [&] { return run_quietly(t.config, "SIM-0001", log); });
+  ASSERT_TRUE(wait_until([&] { return t.rig->world().commands_taken() >= 10; }, 60s));
+  // Connections are accepted, requests never answered: reconnecting succeeds every time, yet
+  // no request completes.
+  t.rig->modbus_server().set_no_reply_for(600s);
+  const bool ended = future.wait_for(60s) == std::future_status::ready;
+  t.rig->modbus_server().clear_faults();  // lets a run that did not give up finish
+  ASSERT_TRUE(ended) << "the run kept reconnecting to a table that never answers";
+  const RunResult r = future.get();
+  EXPECT_EQ(r.exit_code, kExitAborted) << r.message;
+  EXPECT_NE(r.message.find("no completed request"), std::string::npos) << r.message;
+  db::RunStore store = db::RunStore::open(t.config.db_path, db::RunStore::Mode::read_only);
+  EXPECT_EQ(store.run(r.run_id)->state, db::RunState::interrupted);
+  int retries = 0;
+  int lost = 0;
+  for (const db::Event& e : store.events(r.run_id)) {
+    retries += e.kind == "retry" ? 1 : 0;
+    lost += e.kind == "connection_lost" ? 1 : 0;
+  }
+  EXPECT_LE(retries, 2 * t.config.turntable.link.retries);  // one outage: the retries once per link
+  EXPECT_LE(lost, 2);
+  EXPECT_GE(lost, 1);
+}
+
+TEST(StationRun, ATransientDeviceFailureOfAReadIsRetried) {
+  TestRig t;
+  t.config.encoder.link.backoff_initial_ms = 300;  // a wide window to lift the fault in
+  std::ostringstream log;
+  auto future = std::async(std::launch::async, [&] { return run_quietly(t.config, "SIM-0001", log); });
+  ASSERT_TRUE(wait_until([&] { return t.rig->world().commands_taken() >= 10; }, 60s));
+  const std::uint64_t before = t.rig->modbus_server().counters().exceptions;
+  // Every encoder read answers with exception 4 (server device failure) until lifted.
+  t.rig->modbus_server().set_exception_on_register(2, 6, 4, drivers::sim::RegisterKind::input);
+  const bool hit = wait_until([&] { return t.rig->modbus_server().counters().exceptions > before; }, 60s);
+  t.rig->modbus_server().clear_faults();
+  ASSERT_TRUE(hit);
+  const RunResult r = future.get();
+  ASSERT_EQ(r.exit_code, kExitPass) << r.message << "\n" << log.str();
+  expect_complete_run(t.config.db_path, r.run_id, t.config);
+  EXPECT_NE(log.str().find("encoder read: device failure (attempt 1 of"), std::string::npos) << log.str();
+}
+
+TEST(StationRun, APersistentDeviceFailureAbortsResumableAndTheRunResumes) {
+  TestRig t;
+  t.config.encoder.link.retries = 2;
+  std::ostringstream log;
+  auto future = std::async(std::launch::async, [&] { return run_quietly(t.config, "SIM-0001", log); });
+  ASSERT_TRUE(wait_until([&] { return t.rig->world().commands_taken() >= 10; }, 60s));
+  t.rig->modbus_server().set_exception_on_register(2, 6, 4, drivers::sim::RegisterKind::input);
+  const RunResult r = future.get();
+  t.rig->modbus_server().clear_faults();
+  EXPECT_EQ(r.exit_code, kExitAborted) << r.message << "\n" << log.str();
+  EXPECT_NE(r.message.find("device failure (Modbus exception 4) after 2 retries"), std::string::npos) << r.message;
+  EXPECT_NE(r.message.find("can be continued with --resume"), std::string::npos) << r.message;
+  std::ostringstream again;
+  const RunResult resumed = run_quietly(t.config, "SIM-0001", again, true);
+  ASSERT_EQ(resumed.exit_code, kExitPass) << resumed.message << "\n" << again.str();
+  EXPECT_EQ(resumed.run_id, r.run_id);
+  expect_complete_run(t.config.db_path, r.run_id, t.config);
+}
+
+TEST(StationRun, AStalledStoreDoesNotStarveTheHeartbeat) {
+  TestRig t;
+  t.config.turntable.heartbeat_period_ms = 100;
+  { db::RunStore::open(t.config.db_path); }  // the store exists: another writer's lock stalls every write
+  sqlite3* other = nullptr;
+  ASSERT_EQ(sqlite3_open(t.config.db_path.c_str(), &other), SQLITE_OK);
+  ASSERT_EQ(sqlite3_exec(other, "BEGIN IMMEDIATE", nullptr, nullptr, nullptr), SQLITE_OK);
+  std::ostringstream log;
+  auto future = std::async(std::launch::async, [&] { return run_quietly(t.config, "SIM-0001", log); });
+  // Connected, heartbeat started; the run now waits for the store to begin the run.
+  ASSERT_TRUE(wait_until([&] { return t.rig->modbus_server().counters().heartbeats >= 1; }, 60s));
+  const std::uint64_t beats = t.rig->modbus_server().counters().heartbeats;
+  // The store stays locked longer than the table's 2 s watchdog (and less than the store's 5 s
+  // busy timeout): the heartbeat must go on meanwhile.
+  EXPECT_FALSE(wait_until([&] { return t.rig->world().table_status().heartbeat_lost; }, 2500ms))
+      << "the table lost its heartbeat while the store was stalled";
+  EXPECT_GE(t.rig->modbus_server().counters().heartbeats, beats + 5);
+  {
+    db::RunStore reader = db::RunStore::open(t.config.db_path, db::RunStore::Mode::read_only);
+    EXPECT_TRUE(reader.runs().empty()) << "the store was not stalled";
+  }
+  ASSERT_EQ(sqlite3_exec(other, "ROLLBACK", nullptr, nullptr, nullptr), SQLITE_OK);
+  sqlite3_close(other);
+  const RunResult r = future.get();
+  ASSERT_EQ(r.exit_code, kExitPass) << r.message << "\n" << log.str();
+  expect_complete_run(t.config.db_path, r.run_id, t.config);
+  EXPECT_FALSE(has_event(t.config.db_path, r.run_id, "fault")) << log.str();
+}
+
+TEST(StationEngine, TwoStationsOnOneIoContextAndOneStoreBothFinish) {
+  TestRig a("SIM-0001");
+  TestRig b("SIM-0002");
+  b.config.station_id = "line1-st2";
+  db::RunStore store = db::RunStore::open(a.config.db_path);
+  db::RecordWriter writer(store);  // one writer per store, shared by its stations
+  std::ostringstream log_a;
+  std::ostringstream log_b;
+  RunOutput out_a(OutputMode::plain, log_a);
+  RunOutput out_b(OutputMode::plain, log_b);
+  boost::asio::io_context io;  // one thread for both stations, heartbeats included
+  StationEngine station_a(io.get_executor(), a.config, store, writer, out_a);
+  StationEngine station_b(io.get_executor(), b.config, store, writer, out_b);
+  UnitRequest unit_a;
+  unit_a.unit_serial = "SIM-0001";
+  UnitRequest unit_b;
+  unit_b.unit_serial = "SIM-0002";
+  std::optional<RunResult> result_a;
+  std::optional<RunResult> result_b;
+  boost::asio::co_spawn(io, station_a.run_unit(unit_a), [&](std::exception_ptr e, RunResult r) {
+    EXPECT_FALSE(e);
+    result_a = r;
+  });
+  boost::asio::co_spawn(io, station_b.run_unit(unit_b), [&](std::exception_ptr e, RunResult r) {
+    EXPECT_FALSE(e);
+    result_b = r;
+  });
+  io.run();
+  ASSERT_TRUE(result_a && result_b);
+  ASSERT_EQ(result_a->exit_code, kExitPass) << result_a->message << "\n" << log_a.str();
+  ASSERT_EQ(result_b->exit_code, kExitPass) << result_b->message << "\n" << log_b.str();
+  EXPECT_NE(result_a->run_id, result_b->run_id);
+  expect_complete_run(a.config.db_path, result_a->run_id, a.config);
+  expect_complete_run(a.config.db_path, result_b->run_id, b.config);
+  EXPECT_EQ(store.run(result_b->run_id)->station_id, "line1-st2");
+  EXPECT_EQ(read_holding_register(a.rig->modbus_port(), 1, 8), 0);
+  EXPECT_EQ(read_holding_register(b.rig->modbus_port(), 1, 8), 0);
 }
 
 }  // namespace

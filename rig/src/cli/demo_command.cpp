@@ -10,6 +10,7 @@
 #include "cli/commands.hpp"
 #include "compass/drivers/sim/sim_rig.hpp"
 #include "compass/rig/demo.hpp"
+#include "compass/rig/station/unit_serial.hpp"
 #include "compass/rig/station.hpp"
 
 namespace compass::rig::cli {
@@ -37,6 +38,7 @@ void add_demo_command(CLI::App& app, int& exit_code) {
   add_output_flags(*sub, args->output);
   sub->callback([args, &exit_code] {
     if (args->unit.empty()) throw UsageError("--unit: the serial number must not be empty");
+    check_unit_serial(args->unit);  // before the simulated unit is made with it
     drivers::sim::SimRigConfig sim_config = demo_sim_config(args->unit, args->time_scale);
     drivers::sim::SimRig rig(sim_config);
     rig.start();
@@ -45,6 +47,7 @@ void add_demo_command(CLI::App& app, int& exit_code) {
     RunOptions options;
     options.unit_serial = args->unit;
     options.output = output_mode(args->output);
+    options.can_resume = false;  // demo has no --resume: its messages say what fits
     if (options.output != OutputMode::json && options.output != OutputMode::quiet) {
       std::cout << fmt::format("simulated rig: Modbus on {}:{}, unit {} on {}, time x{:g}\n", rig.modbus_host(),
                                rig.modbus_port(), args->unit, rig.compass_pty_path(), args->time_scale)
