@@ -129,6 +129,7 @@ std::int64_t check_consistent(const std::string& conninfo, const std::vector<std
 }
 
 TEST(LineSyncKill, SyncKilledAtRandomMomentsLeavesOnlyWholeRunsAndARerunCompletesIt) {
+  COMPASS_REQUIRE_POSTGRES();
   test::TempDir dir;
   const auto stores = make_stores(dir, 3, 10);
   std::mt19937 rng(20261215);
@@ -166,6 +167,7 @@ TEST(LineSyncKill, SyncKilledAtRandomMomentsLeavesOnlyWholeRunsAndARerunComplete
 }
 
 TEST(LineSyncKill, TheServerStoppedDuringASyncThenStartedAgainLosesNothingAndDoublesNothing) {
+  COMPASS_REQUIRE_POSTGRES();
   test::PgServer server;  // its own: this test stops it
   const std::string conninfo = server.create_database();
   test::TempDir dir;

@@ -10,6 +10,7 @@
 // the restart test starts one of its own.
 #pragma once
 
+#include <gtest/gtest.h>
 #include <libpq-fe.h>
 #include <grp.h>
 #include <pwd.h>
@@ -21,6 +22,8 @@
 #include <unistd.h>
 
 #include <chrono>
+#include <cstdlib>
+#include <functional>
 #include <filesystem>
 #include <fstream>
 #include <memory>
@@ -64,16 +67,57 @@ inline pid_t spawn_as_postgres(const std::vector<std::string>& argv, const std::
   ::_exit(127);
 }
 
-/// The bin directory of the installed PostgreSQL (Debian: /usr/lib/postgresql/N/bin), newest.
+/// The directory of the PostgreSQL server binaries (`postgres` with `initdb` beside it, links
+/// resolved): the newest /usr/lib/postgresql/N/bin (Debian's), else the first on PATH or in
+/// /usr/local/bin. Empty when there are none.
 inline std::filesystem::path postgres_bin_dir() {
-  std::filesystem::path best;
+  namespace fs = std::filesystem;
   std::error_code ec;
-  for (const auto& e : std::filesystem::directory_iterator("/usr/lib/postgresql", ec))
-    if (std::filesystem::exists(e.path() / "bin" / "postgres") && e.path() > best.parent_path()) best = e.path() / "bin";
-  if (best.empty())
-    throw std::runtime_error("PostgreSQL is not installed (/usr/lib/postgresql/*/bin/postgres): run scripts/setup.sh");
-  return best;
+  auto usable = [&](const fs::path& dir) {
+    return ::access((dir / "postgres").c_str(), X_OK) == 0 && ::access((dir / "initdb").c_str(), X_OK) == 0;
+  };
+  fs::path best;
+  long best_version = -1;
+  for (const auto& e : fs::directory_iterator("/usr/lib/postgresql", ec)) {
+    const long version = std::strtol(e.path().filename().c_str(), nullptr, 10);
+    if (usable(e.path() / "bin") && version > best_version) {
+      best = e.path() / "bin";
+      best_version = version;
+    }
+  }
+  if (!best.empty()) return best;
+  std::vector<fs::path> dirs;
+  if (const char* path = std::getenv("PATH")) {
+    std::stringstream ss(path);
+    for (std::string d; std::getline(ss, d, ':');)
+      if (!d.empty()) dirs.emplace_back(d);
+  }
+  dirs.emplace_back("/usr/local/bin");
+  for (const auto& d : dirs)
+    if (usable(d)) {
+      const fs::path real = fs::canonical(d / "postgres", ec);
+      if (!ec && usable(real.parent_path())) return real.parent_path();
+    }
+  return {};
 }
+
+/// Why the line store tests cannot start a server here, or empty when they can.
+inline std::string postgres_unavailable() {
+  if (postgres_bin_dir().empty())
+    return "no PostgreSQL server binaries (postgres and initdb in /usr/lib/postgresql/*/bin, on PATH or in "
+           "/usr/local/bin): install the postgresql package (scripts/setup.sh) to run the line store tests";
+  if (::geteuid() == 0 && ::getpwnam("postgres") == nullptr)
+    return "running as root and there is no 'postgres' user to run the PostgreSQL server as (the postgresql "
+           "package creates it)";
+  return {};
+}
+
+/// Skips the current test, with the reason, when no PostgreSQL server can be started.
+#define COMPASS_REQUIRE_POSTGRES()                                                        \
+  do {                                                                                    \
+    if (const std::string why = ::compass::db::test::postgres_unavailable(); !why.empty()) \
+      GTEST_SKIP() << why;                                                                \
+  } while (false)
 
 /// Runs SQL on the database at `conninfo` through libpq; throws on failure. Returns the first
 /// column of the first row, if any.
@@ -97,6 +141,7 @@ class PgServer {
     std::filesystem::create_directories(dir_);
     ::chmod(dir_.c_str(), 0755);
     bin_ = postgres_bin_dir();
+    if (bin_.empty()) throw std::runtime_error(postgres_unavailable());
     data_ = dir_ / "data";
     socket_ = dir_ / "sock";
     log_ = dir_ / "server.log";
@@ -166,10 +211,11 @@ class PgServer {
            " connect_timeout=10";
   }
 
-  /// A new empty database of its own for one test; returns its conninfo.
-  std::string create_database() {
+  /// A new database of its own for one test, empty or a copy of database `from_template` (which
+  /// nothing may be connected to); returns its conninfo.
+  std::string create_database(const std::string& from_template = {}) {
     const std::string name = "t" + std::to_string(::getpid()) + "_" + std::to_string(++databases_);
-    exec("postgres", "CREATE DATABASE " + name);
+    exec("postgres", "CREATE DATABASE " + name + (from_template.empty() ? "" : " TEMPLATE " + from_template));
     return conninfo(name);
   }
 
@@ -189,7 +235,9 @@ class PgServer {
   /// The initdb'ed cluster to copy: made in a directory of its own and renamed into place, so
   /// that processes starting together make at most one each and never see half of one.
   std::filesystem::path template_cluster() const {
-    const std::string version = bin_.parent_path().filename().string();
+    // Keyed by the binaries' directory (Debian's names the version): a cluster is only for them.
+    const std::string version = bin_.parent_path().filename().string() + "-" +
+                                std::to_string(std::hash<std::string>{}(bin_.string()) % 1000000);
     const std::filesystem::path base = std::filesystem::temp_directory_path() /
                                        ("compass-pg-template-" + std::to_string(::geteuid()) + "-" + version);
     const std::filesystem::path data = base / "data";

@@ -31,7 +31,10 @@ std::size_t newlines(const std::string& s) { return static_cast<std::size_t>(std
 
 class LineSync : public ::testing::Test {
  protected:
-  void SetUp() override { conninfo_ = test::shared_server().create_database(); }
+  void SetUp() override {
+    COMPASS_REQUIRE_POSTGRES();
+    conninfo_ = test::shared_server().create_database();
+  }
 
   /// A station store with `units` certified runs (serials PREFIX-k), the first one signed.
   std::filesystem::path station(const std::string& name, int units, std::uint64_t seed) {
