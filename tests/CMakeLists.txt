@@ -118,8 +118,14 @@ pkg_check_modules(libpq_tests REQUIRED IMPORTED_TARGET libpq)
 add_executable(test_db_pg db/pg/sync_test.cpp db/pg/kill_test.cpp db/pg/line_view_test.cpp)
 target_link_libraries(test_db_pg PRIVATE compass::db_pg compass::rig compass::db compass::calib PkgConfig::libpq_tests
                       SQLite::SQLite3 fmt::fmt nlohmann_json::nlohmann_json GTest::gtest GTest::gtest_main compass_warnings)
-# Each test starts a PostgreSQL server; the kill test runs 8 trials: generous on a busy machine.
-gtest_discover_tests(test_db_pg DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 900)
+# One ctest entry per suite, not per test: a process starts one server for all of its tests,
+# and the line view's station stores are recorded and synced once per suite (about 45 s in all
+# on 2 cores). Without PostgreSQL's server binaries every test skips, saying why.
+foreach(suite LineSync LineSyncKill LineView)
+  add_test(NAME test_db_pg.${suite} COMMAND test_db_pg --gtest_filter=${suite}.*)
+  set_tests_properties(test_db_pg.${suite} PROPERTIES TIMEOUT 600
+                       SKIP_REGULAR_EXPRESSION "no PostgreSQL server binaries|no 'postgres' user")
+endforeach()
 target_include_directories(test_db_pg PRIVATE ${PROJECT_SOURCE_DIR}/tests/db ${PROJECT_SOURCE_DIR}/rig/src)
 add_dependencies(test_db_pg compass-rig)
 target_compile_definitions(test_db_pg PRIVATE COMPASS_RIG_EXE="$<TARGET_FILE:compass-rig>")

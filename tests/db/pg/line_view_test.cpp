@@ -96,14 +96,19 @@ Counts counts_of(const rig::YieldFigures& g) {
 
 class LineView : public ::testing::Test {
  protected:
-  void SetUp() override {
-    conninfo_ = test::shared_server().create_database();
+  // The station stores and their sync are made once for the suite (recording 72 runs takes
+  // most of the time on a busy machine) into a template database; each test gets a copy of it
+  // (CREATE DATABASE ... TEMPLATE), so that one changing its line store leaves the others' alone.
+  // The station stores themselves are only read by the tests.
+  static void SetUpTestSuite() {
+    if (!test::postgres_unavailable().empty()) return;
+    dir_ = new test::TempDir;
     // st1 steady, st2 drifting after its baseline, st3 retests units that failed at st1.
     std::mt19937 rng(7);
     std::normal_distribution<double> noise(0.0, 0.01);
     for (int s = 1; s <= 3; ++s) {
       const std::string station = "st" + std::to_string(s);
-      stores_.push_back(dir_ / (station + ".db"));
+      stores_.push_back(*dir_ / (station + ".db"));
       auto store = RunStore::open(stores_.back());
       const int runs = s == 3 ? 4 : 34;
       for (int k = 0; k < runs; ++k) {
@@ -130,15 +135,29 @@ class LineView : public ::testing::Test {
       }
       if (s == 1) test::record_unfinished_run(store, station, "st1-WIP", RunState::running);
     }
-    for (const auto& [key, t] : ended_) test::set_ended(dir_ / (key.first + ".db"), key.second, t);
-    pg::Replicator replicator(conninfo_);
+    for (const auto& [key, t] : ended_) test::set_ended(*dir_ / (key.first + ".db"), key.second, t);
+    test::shared_server().exec("postgres", "CREATE DATABASE " + std::string(kTemplate));
+    pg::Replicator replicator(test::shared_server().conninfo(kTemplate));
     for (const auto& f : stores_) replicator.sync_once(f);
+    synced_ = true;
   }
+  static void TearDownTestSuite() {
+    delete dir_;
+    dir_ = nullptr;
+  }
+  void SetUp() override {
+    COMPASS_REQUIRE_POSTGRES();
+    ASSERT_TRUE(synced_) << "the suite's station stores were not made and synced";
+    conninfo_ = test::shared_server().create_database(kTemplate);
+  }
+  const test::TempDir& dir() const { return *dir_; }
 
-  test::TempDir dir_;
+  static inline test::TempDir* dir_ = nullptr;
+  static constexpr const char* kTemplate = "line_view_template";
+  static inline bool synced_ = false;
+  static inline std::vector<std::filesystem::path> stores_;
+  static inline std::map<std::pair<std::string, RunId>, std::int64_t> ended_;
   std::string conninfo_;
-  std::vector<std::filesystem::path> stores_;
-  std::map<std::pair<std::string, RunId>, std::int64_t> ended_;
 };
 
 TEST_F(LineView, FiguresFromTheLineStoreAreThoseOfTheStationStores) {
@@ -220,9 +239,9 @@ TEST_F(LineView, ADriftingFixtureShowsBeyondItsControlLimitsAndASteadyOneDoesNot
   EXPECT_TRUE(drifting.points.back().out_of_limits);
   EXPECT_EQ(steady.out_of_limits, 0);
   EXPECT_FALSE(f.charts[2].mean_deg.has_value());  // st3: 4 runs, too few for limits
-  const auto html = cli({"report", "--pg", conninfo_, "--output", (dir_ / "line.html").string()});
+  const auto html = cli({"report", "--pg", conninfo_, "--output", (dir() / "line.html").string()});
   ASSERT_EQ(html.exit_code, 0) << html.err;
-  const std::string page = test::read_bytes(dir_ / "line.html");
+  const std::string page = test::read_bytes(dir() / "line.html");
   EXPECT_NE(page.find("aria-label=\"run chart of station st2\""), std::string::npos);
   std::size_t out = 0;
   for (auto at = page.find("class=\"out\""); at != std::string::npos; at = page.find("class=\"out\"", at + 1)) ++out;
@@ -231,9 +250,9 @@ TEST_F(LineView, ADriftingFixtureShowsBeyondItsControlLimitsAndASteadyOneDoesNot
 }
 
 TEST_F(LineView, AUnitPageFromTheLineStoreShowsItsLatestRunAndItsEvidence) {
-  const auto r = cli({"report", "--pg", conninfo_, "--unit", "st1-2", "--output", (dir_ / "u.html").string()});
+  const auto r = cli({"report", "--pg", conninfo_, "--unit", "st1-2", "--output", (dir() / "u.html").string()});
   ASSERT_EQ(r.exit_code, 0) << r.err;
-  const std::string html = test::read_bytes(dir_ / "u.html");
+  const std::string html = test::read_bytes(dir() / "u.html");
   const auto st3 = RunStore::open_read_only(stores_[2]);
   const auto run = st3.latest_run("st1-2", RunState::completed);
   ASSERT_TRUE(run);
@@ -242,10 +261,10 @@ TEST_F(LineView, AUnitPageFromTheLineStoreShowsItsLatestRunAndItsEvidence) {
   EXPECT_NE(html.find(sha), std::string::npos);
   EXPECT_NE(html.find("matches: the certificate rests on the recorded samples"), std::string::npos);
   EXPECT_NE(html.find("station st3"), std::string::npos);
-  const auto missing = cli({"report", "--pg", conninfo_, "--unit", "NOPE", "--output", (dir_ / "n.html").string()});
+  const auto missing = cli({"report", "--pg", conninfo_, "--unit", "NOPE", "--output", (dir() / "n.html").string()});
   EXPECT_EQ(missing.exit_code, 1);
   EXPECT_NE(missing.err.find("unit 'NOPE' has no run"), std::string::npos) << missing.err;
-  EXPECT_FALSE(std::filesystem::exists(dir_ / "n.html"));
+  EXPECT_FALSE(std::filesystem::exists(dir() / "n.html"));
 }
 
 TEST_F(LineView, VerifyChecksEveryCopiedCertificateAndFindsAChangedOrMissingSample) {

@@ -30,8 +30,9 @@ struct UnitRun {
 };
 
 /// Records one completed run of `u` at `station` into `store`, with its calibration, certificate
-/// and two events; returns the run id.
+/// and two events, in one transaction (one commit, not one per position); returns the run id.
 inline RunId record_station_run(RunStore& store, const std::string& station, const UnitRun& u) {
+  Transaction tx(store);
   store.upsert_station({station, "station " + station});
   store.upsert_unit({u.serial, "CMPS-3", "2.0.1"});
   NewRun nr;
@@ -109,6 +110,7 @@ inline RunId record_station_run(RunStore& store, const std::string& station, con
   store.store_certificate(cert);
   store.record_event({0, run, 0, EventLevel::warning, "retry", "modbus timeout, retried"});
   store.set_run_state(run, RunState::completed);
+  tx.commit();
   return run;
 }
 
