@@ -8,8 +8,11 @@ set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 bench="$root/build/rig/bench/line_store_benchmark"
 [ -x "$bench" ] || { echo "line-store-benchmark: build $bench first (scripts/build.sh)" >&2; exit 1; }
+# The server binaries: Debian's newest /usr/lib/postgresql/N/bin, else postgres on PATH (links resolved).
 bin=$(ls -d /usr/lib/postgresql/*/bin 2>/dev/null | sort -V | tail -1)
-[ -n "$bin" ] || { echo "line-store-benchmark: PostgreSQL is not installed (scripts/setup.sh)" >&2; exit 1; }
+if [ -z "$bin" ] && command -v postgres >/dev/null; then bin=$(dirname "$(readlink -f "$(command -v postgres)")"); fi
+[ -n "$bin" ] && [ -x "$bin/initdb" ] && [ -x "$bin/pg_ctl" ] ||
+  { echo "line-store-benchmark: PostgreSQL is not installed (scripts/setup.sh)" >&2; exit 1; }
 dir=$(mktemp -d /tmp/compass-line-bench-pg.XXXXXX)
 chmod 755 "$dir"
 as_pg=()
@@ -24,5 +27,7 @@ trap cleanup EXIT
   "-k $dir -c listen_addresses= -c shared_buffers=1GB -c wal_buffers=64MB -c max_wal_size=16GB \
    -c checkpoint_timeout=30min -c checkpoint_completion_target=0.9 -c work_mem=64MB \
    -c maintenance_work_mem=256MB -c effective_cache_size=8GB" >/dev/null
-"${as_pg[@]}" "$bin/psql" -h "$dir" -U postgres -d postgres -qc "CREATE DATABASE line" >/dev/null
+psql="$bin/psql"
+[ -x "$psql" ] || psql=$(command -v psql)
+"${as_pg[@]}" "$psql" -h "$dir" -U postgres -d postgres -qc "CREATE DATABASE line" >/dev/null
 "$bench" --pg "host=$dir user=postgres dbname=line" "$@"
