@@ -228,12 +228,31 @@ TEST_F(LineView, ADriftingFixtureShowsBeyondItsControlLimitsAndASteadyOneDoesNot
   EXPECT_EQ(drifting.station_id, "st2");
   EXPECT_EQ(drifting.baseline, rig::kBaselineRuns);
   ASSERT_TRUE(drifting.upper_limit_deg);
-  // Baseline limits as defined: mean -+ 3 sample standard deviations of the first 25 runs.
+  // Baseline limits as defined, from st2's own store: mean -+ 3 sample standard deviations of
+  // the peak errors of its first 25 certified runs in time order (its runs end in id order).
+  const auto st2 = RunStore::open_read_only(stores_[1]);
+  std::vector<double> peaks;
+  for (const db::Run& r : st2.runs())
+    if (const auto c = st2.run_certificate(r.id)) peaks.push_back(c->peak_error_deg);
+  ASSERT_EQ(peaks.size(), 34u);
+  ASSERT_EQ(drifting.points.size(), peaks.size());
   double sum = 0, ss = 0;
-  for (int i = 0; i < 25; ++i) sum += drifting.points[static_cast<std::size_t>(i)].peak_error_deg;
+  for (int i = 0; i < 25; ++i) sum += peaks[static_cast<std::size_t>(i)];
   const double mean = sum / 25;
-  for (int i = 0; i < 25; ++i) ss += std::pow(drifting.points[static_cast<std::size_t>(i)].peak_error_deg - mean, 2);
-  EXPECT_NEAR(*drifting.upper_limit_deg, mean + 3 * std::sqrt(ss / 24), 1e-12);
+  for (int i = 0; i < 25; ++i) ss += std::pow(peaks[static_cast<std::size_t>(i)] - mean, 2);
+  const double sigma = std::sqrt(ss / 24);
+  ASSERT_TRUE(drifting.mean_deg && drifting.lower_limit_deg);
+  EXPECT_NEAR(*drifting.mean_deg, mean, 1e-12);
+  EXPECT_NEAR(*drifting.upper_limit_deg, mean + 3 * sigma, 1e-12);
+  EXPECT_NEAR(*drifting.lower_limit_deg, mean - 3 * sigma, 1e-12);
+  int beyond = 0;
+  for (std::size_t i = 0; i < peaks.size(); ++i) {
+    const bool out = peaks[i] > mean + 3 * sigma || peaks[i] < mean - 3 * sigma;
+    beyond += out;
+    EXPECT_EQ(drifting.points[i].out_of_limits, out) << i;
+    EXPECT_EQ(drifting.points[i].peak_error_deg, peaks[i]) << i;
+  }
+  EXPECT_EQ(drifting.out_of_limits, beyond);
   EXPECT_GE(drifting.out_of_limits, 4);
   for (std::size_t i = 0; i < 28; ++i) EXPECT_FALSE(drifting.points[i].out_of_limits) << i;
   EXPECT_TRUE(drifting.points.back().out_of_limits);

@@ -109,6 +109,27 @@ TEST_F(LineSync, SeveralStationStoresArrivedWithEveryRowAndNoUnfinishedRun) {
   EXPECT_EQ(sql("SELECT count(*) FROM events WHERE run_id IS NOT NULL"), "12");
 }
 
+TEST_F(LineSync, EachRunIsWrittenInOneTransactionOfItsOwn) {
+  const auto a = station("st-a", 4, 15);
+  const auto b = station("st-b", 2, 25);
+  pg::Replicator replicator(conninfo_);
+  ASSERT_EQ(replicator.sync_once(a).copied.size(), 4u);
+  ASSERT_EQ(cli({"sync", "--db", b.string(), "--pg", conninfo_}).exit_code, 0);
+  // xmin is the transaction that inserted a row: every row of a run (the run, its positions,
+  // samples, calibrations, certificates and events) has its run's, and no two runs share one.
+  const std::string per_run = sql(
+      "WITH r AS (SELECT id AS run_id, xmin::text AS x FROM runs UNION ALL SELECT run_id, xmin::text FROM positions "
+      "UNION ALL SELECT run_id, xmin::text FROM samples UNION ALL SELECT run_id, xmin::text FROM calibrations "
+      "UNION ALL SELECT run_id, xmin::text FROM certificates UNION ALL SELECT run_id, xmin::text FROM events "
+      "WHERE run_id IS NOT NULL) "
+      "SELECT string_agg(n::text, ',' ORDER BY run_id) FROM (SELECT run_id, count(DISTINCT x) AS n FROM r GROUP BY run_id) k");
+  EXPECT_EQ(per_run, "1,1,1,1,1,1");
+  EXPECT_EQ(sql("SELECT count(DISTINCT xmin::text) FROM runs"), "6");
+  EXPECT_EQ(sql("SELECT count(*) FROM runs r WHERE EXISTS (SELECT 1 FROM samples s WHERE s.run_id = r.id "
+                "AND s.xmin::text <> r.xmin::text)"),
+            "0");
+}
+
 TEST_F(LineSync, ARerunCopiesNothingTwiceAndARunThatEndedSinceFollows) {
   const auto a = station("st-a", 3, 30);
   RunId running = 0, interrupted = 0;
