@@ -13,6 +13,8 @@ command -v dpkg >/dev/null && command -v ldd >/dev/null || { echo "check-runtime
 
 mapfile -t listed < <(bash "$root/scripts/setup.sh" --list-runtime)
 base=(libc6)
+# Loaded with dlopen when first used (the line store's libpq), so ldd never lists them.
+loaded_at_first_use=(libpq5)
 
 if ! ldd_out=$(ldd "$binary" 2>&1); then
   echo "check-runtime-deps: ldd $binary failed: $ldd_out" >&2
@@ -49,7 +51,7 @@ done < <(awk '/=>/ {print $3; next} /^\s*\/.* \(0x/ {print $1}' <<<"$ldd_out")
 
 for p in "${listed[@]}"; do
   case "$p" in
-    lib*) [[ " ${needed[*]} " == *" $p "* ]] || echo "check-runtime-deps: note: $p is listed but $binary does not load it" ;;
+    lib*) [[ " ${needed[*]} ${loaded_at_first_use[*]} " == *" $p "* ]] || echo "check-runtime-deps: note: $p is listed but $binary does not load it" ;;
   esac
 done
 [ "$status" -eq 0 ] && echo "check-runtime-deps: every shared library of $binary comes from the runtime list (${needed[*]})"
