@@ -3,6 +3,7 @@
 // for a single station store, a drifting fixture that shows on its run chart, the unit page,
 // verify finding a changed sample, and the certified units CSV for a MES.
 #include <algorithm>
+#include <chrono>
 #include <cmath>
 #include <ctime>
 #include <map>
@@ -148,7 +149,19 @@ class LineView : public ::testing::Test {
   void SetUp() override {
     COMPASS_REQUIRE_POSTGRES();
     ASSERT_TRUE(synced_) << "the suite's station stores were not made and synced";
-    conninfo_ = test::shared_server().create_database(kTemplate);
+    // The suite's sync has disconnected, but its server process may still be on its way out:
+    // the copy waits for that (PostgreSQL itself waits 5 s, a busy machine may need longer).
+    const auto deadline = std::chrono::steady_clock::now() + std::chrono::seconds(60);
+    for (;;) {
+      try {
+        conninfo_ = test::shared_server().create_database(kTemplate);
+        break;
+      } catch (const std::runtime_error& e) {
+        if (std::string(e.what()).find("is being accessed by other users") == std::string::npos ||
+            std::chrono::steady_clock::now() > deadline)
+          throw;
+      }
+    }
   }
   const test::TempDir& dir() const { return *dir_; }
 
