@@ -45,6 +45,7 @@ add_library(compass_station
   src/records.cpp
   src/report.cpp
   src/certificate_check.cpp
+  src/line_figures.cpp
   ${COMPASS_GIT_REVISION_CPP}
 )
 add_library(compass::station ALIAS compass_station)
@@ -72,6 +73,7 @@ add_library(compass_rig
   src/cli/verify_command.cpp
   src/cli/report_command.cpp
   src/cli/keygen_command.cpp
+  src/cli/sync_command.cpp
 )
 add_library(compass::rig ALIAS compass_rig)
 target_include_directories(compass_rig
@@ -79,7 +81,7 @@ target_include_directories(compass_rig
   PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
 target_link_libraries(compass_rig
   PUBLIC compass::station CLI11::CLI11
-  PRIVATE tomlplusplus::tomlplusplus nlohmann_json::nlohmann_json fmt::fmt compass_warnings)
+  PRIVATE compass::db_pg tomlplusplus::tomlplusplus nlohmann_json::nlohmann_json fmt::fmt compass_warnings)
 
 add_executable(compass-rig app/main.cpp)
 target_link_libraries(compass-rig PRIVATE compass::rig compass_warnings)

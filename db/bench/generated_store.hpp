@@ -6,6 +6,7 @@
 #include <cstdint>
 #include <filesystem>
 #include <random>
+#include <string>
 
 #include "compass/calib/attitude.hpp"
 #include "compass/calib/sensor_model.hpp"
@@ -26,6 +27,12 @@ Position make_position(Phase phase, int index, const calib::Attitude& truth, int
 /// signed with `key` as a station signs it (certificate_payload.hpp) when one is given.
 /// Prints what it generated and how long it took.
 void generate_store(const std::filesystem::path& file, int units, int samples_per_position,
+                    const SigningKey* key = nullptr);
+
+/// The same for a named station: units "SERIAL_PREFIX-00000", ..., error models drawn from `seed`,
+/// certificates signed with `key` when one is given. With `quiet`, prints nothing.
+void generate_store(const std::filesystem::path& file, int units, int samples_per_position, const std::string& station_id,
+                    const std::string& serial_prefix, std::uint64_t seed, bool quiet = false,
                     const SigningKey* key = nullptr);
 
 }  // namespace compass::db::bench

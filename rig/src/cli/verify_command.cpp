@@ -1,10 +1,14 @@
-// `compass-rig verify --db FILE [--trust KEY.pub ...] [--unit SERIAL]`: checks every stored
-// certificate against the raw samples it rests on, the rows it states and, given trusted station
-// keys, its Ed25519 signature (docs/certificates.md). SQLite's integrity check and the hashing of
-// each run's samples (the three digests of docs/database.md, once per run) run in parallel, each
-// on a read-only connection of its own; a failed integrity check is reported alone. Then each
-// certificate is judged by check_certificate() (certificate_check.hpp), one line each in run
-// order, then a count. The store is opened read-only and never modified.
+// `compass-rig verify (--db FILE | --pg CONNINFO) [--trust KEY.pub ...] [--unit SERIAL]`: checks
+// every stored certificate against the raw samples it rests on, the rows it states and, given
+// trusted station keys, its Ed25519 signature (docs/certificates.md). Both kinds of store go
+// through one per-certificate check, check_certificate() (certificate_check.hpp), so a station
+// store and the line-wide store (--pg, docs/line-store.md) give the same statuses and exit codes.
+// Station store: SQLite's integrity check and the hashing of each run's samples (the three
+// digests of docs/database.md, once per run) run in parallel, each on a read-only connection of
+// its own; a failed integrity check is reported alone. Line store: its check is that every
+// copied run holds the positions and samples sync copied with it (INCOMPLETE lines); the samples
+// are hashed from PostgreSQL. Then one line per certificate in run order, then a count. Neither
+// store is modified.
 #include <algorithm>
 #include <atomic>
 #include <exception>
@@ -21,6 +25,7 @@
 
 #include "certificate_check.hpp"
 #include "cli/commands.hpp"
+#include "compass/db/pg/line_store.hpp"
 #include "compass/db/run_store.hpp"
 #include "compass/db/signing.hpp"
 
@@ -30,6 +35,7 @@ namespace {
 
 struct VerifyOptions {
   std::string db_path;
+  std::string pg;
   std::string unit_serial;
   std::vector<std::string> trust;
 };
@@ -49,12 +55,57 @@ TrustedKeys load_trusted(const std::vector<std::string>& files) {
   return trusted;
 }
 
-/// What verify reads for one run with certificates.
+/// What verify reads for one run with certificates, from either kind of store.
 struct RunWork {
-  db::Run run;
-  std::vector<db::Certificate> certificates;
+  db::Run run;  ///< as recorded in its station store
+  std::vector<db::Certificate> certificates;  ///< oldest first
+  std::vector<db::Calibration> calibrations;  ///< those the certificates rest on
   std::optional<db::CertificateId> own;
   db::SamplesDigests now;
+  std::string where;  ///< "" for a station store; "  station S (line run N)" for the line store
+};
+
+const db::Calibration* find_calibration(const RunWork& w, db::CalibrationId id) {
+  for (const db::Calibration& c : w.calibrations)
+    if (c.id == id) return &c;
+  return nullptr;
+}
+
+/// Judges certificates (check_certificate), prints one line each and counts them by status and
+/// failure (unsigned ones fail only where signatures are asked for).
+struct Tally {
+  std::size_t checked = 0, failed = 0;
+  std::map<CertificateStatus, std::size_t> counts;
+
+  void add(const RunWork& w, const TrustedKeys& trusted) {
+    for (const db::Certificate& certificate : w.certificates) {
+      ++checked;
+      const CertificateCheck check = check_certificate(w.run, certificate, find_calibration(w, certificate.calibration_id),
+                                                       w.own, w.now, trusted);
+      ++counts[check.status];
+      if (check.status != CertificateStatus::ok && (check.status != CertificateStatus::unsigned_ || trusted.given()))
+        ++failed;
+      const std::string signer = certificate.signature
+                                     ? "key " + certificate.key_fingerprint.value_or("?").substr(0, 16)
+                                     : std::string("unsigned");
+      std::cout << terminal_safe(fmt::format("{:<17}  unit {}  run {}{}  certificate {} ({}, {})  {}{}",
+                                             to_string(check.status), w.run.unit_serial, w.run.id, w.where,
+                                             certificate.id, db::to_string(certificate.verdict),
+                                             db::to_string(certificate.source), signer,
+                                             check.detail.empty() ? "" : ": " + check.detail))
+                << '\n';
+    }
+  }
+
+  /// "N certificate(s) checked: ...; signatures ..." (`extra` before the semicolon).
+  void print_summary(const TrustedKeys& trusted, const std::string& extra) const {
+    std::string list;
+    for (const auto& [status, n] : counts) list += fmt::format("{}{} {}", list.empty() ? "" : ", ", n, to_string(status));
+    std::cout << fmt::format("{} certificate(s) checked{}{}{}; {}\n", checked, list.empty() ? "" : ": ", list, extra,
+                             trusted.given()
+                                 ? fmt::format("signatures checked against {} trusted key(s)", trusted.keys.size())
+                                 : std::string("signatures not checked (no --trust): rows, payloads and samples only"));
+  }
 };
 
 /// SQLite's integrity check and the samples digests of every run, in parallel: each on a
@@ -100,9 +151,11 @@ int verify_store(const VerifyOptions& options) {
   for (db::Run& run : store.runs(options.unit_serial)) {
     auto certificates = store.certificates(run.id);
     if (certificates.empty()) continue;
-    std::optional<db::CertificateId> own;
-    if (const auto c = store.run_certificate(run.id)) own = c->id;
-    work.push_back({std::move(run), std::move(certificates), own, {}});
+    const auto own = own_certificate(certificates);
+    std::vector<db::Calibration> calibrations;
+    for (const db::Certificate& c : certificates)
+      if (const auto k = store.calibration(c.calibration_id)) calibrations.push_back(*k);
+    work.push_back({std::move(run), std::move(certificates), std::move(calibrations), own, {}, ""});
   }
   const std::string integrity = check_and_hash(store, work);
   if (integrity != "ok") {
@@ -110,38 +163,35 @@ int verify_store(const VerifyOptions& options) {
     return kExitMismatch;
   }
 
-  std::size_t checked = 0;
-  std::size_t failed = 0;
-  std::map<CertificateStatus, std::size_t> counts;
-  for (const RunWork& w : work) {
-    const db::Run& run = w.run;
-    for (const db::Certificate& certificate : w.certificates) {
-      ++checked;
-      const CertificateCheck check = check_certificate(store, run, certificate, w.own, w.now, trusted);
-      ++counts[check.status];
-      // Unsigned certificates fail only where signatures are asked for.
-      if (check.status != CertificateStatus::ok && (check.status != CertificateStatus::unsigned_ || trusted.given()))
-        ++failed;
-      const std::string signer = certificate.signature
-                                     ? "key " + certificate.key_fingerprint.value_or("?").substr(0, 16)
-                                     : std::string("unsigned");
-      std::cout << terminal_safe(fmt::format("{:<17}  unit {}  run {}  certificate {} ({}, {})  {}{}",
-                                             to_string(check.status), run.unit_serial, run.id, certificate.id,
-                                             db::to_string(certificate.verdict), db::to_string(certificate.source),
-                                             signer, check.detail.empty() ? "" : ": " + check.detail))
-                << '\n';
-    }
-  }
-  if (checked == 0 && !options.unit_serial.empty() && !store.unit(options.unit_serial)) {
+  Tally tally;
+  for (const RunWork& w : work) tally.add(w, trusted);
+  if (tally.checked == 0 && !options.unit_serial.empty() && !store.unit(options.unit_serial)) {
     throw UsageError(fmt::format("{}: no unit '{}' in this store", options.db_path, options.unit_serial));
   }
-  std::string tally;
-  for (const auto& [status, n] : counts) tally += fmt::format("{}{} {}", tally.empty() ? "" : ", ", n, to_string(status));
-  std::cout << fmt::format("{} certificate(s) checked{}{}; {}\n", checked, tally.empty() ? "" : ": ", tally,
-                           trusted.given() ? fmt::format("signatures checked against {} trusted key(s)", trusted.keys.size())
-                                           : std::string("signatures not checked (no --trust): rows, payloads and "
-                                                         "samples only"));
-  return failed == 0 ? 0 : kExitMismatch;
+  tally.print_summary(trusted, "");
+  return tally.failed == 0 ? 0 : kExitMismatch;
+}
+
+int verify_line_store(const VerifyOptions& options) {
+  const TrustedKeys trusted = load_trusted(options.trust);
+  const auto line = db::pg::LineStore::connect(options.pg, db::pg::LineStore::Mode::read_only);
+  const auto incomplete = line.incomplete_runs();
+  for (const auto& r : incomplete)
+    std::cout << fmt::format("INCOMPLETE  line run {} (store {} run {}): {} of {} positions, {} of {} samples\n", r.line_run_id,
+                             r.store_id, r.run_id, r.positions_found, r.positions_expected, r.samples_found,
+                             r.samples_expected);
+  Tally tally;
+  for (auto& run : line.certified_runs(options.unit_serial)) {
+    RunWork w{std::move(run.run), std::move(run.certificates), std::move(run.calibrations), {}, {},
+              fmt::format("  station {} (line run {})", run.station_id, run.line_run_id)};
+    w.own = own_certificate(w.certificates);
+    w.now = line.samples_digests(run.line_run_id);
+    tally.add(w, trusted);
+  }
+  if (tally.checked == 0 && !options.unit_serial.empty() && !line.unit_run(options.unit_serial))
+    throw UsageError(fmt::format("{}: no unit '{}' in the line store", line.name(), options.unit_serial));
+  tally.print_summary(trusted, incomplete.empty() ? "" : fmt::format(", {} incomplete run(s)", incomplete.size()));
+  return tally.failed == 0 && incomplete.empty() ? 0 : kExitMismatch;
 }
 
 }  // namespace
@@ -150,15 +200,19 @@ void add_verify_command(CLI::App& app, int& exit_code) {
   auto options = std::make_shared<VerifyOptions>();
   auto* sub = app.add_subcommand(
       "verify", "Check every stored certificate: its samples' SHA-256, its rows against its payload, its signature");
-  sub->add_option("--db", options->db_path, "run store (SQLite file)")->required();
+  auto* db = sub->add_option("--db", options->db_path, "run store (SQLite file)");
+  sub->add_option("--pg", options->pg, "the line-wide PostgreSQL store (connection string or URI) instead of --db")
+      ->excludes(db);
   sub->add_option("--trust", options->trust, "trusted station public key(s) (PEM, compass-rig keygen's NAME.pub)");
   sub->add_option("--unit", options->unit_serial, "only this unit's certificates");
   sub->footer(
-      "One line per certificate: OK, UNSIGNED, UNTRUSTED KEY, SIGNATURE INVALID, SAMPLES CHANGED or DUPLICATE.\n"
-      "Exit codes: 0 every certificate OK (without --trust, UNSIGNED ones too), 3 otherwise or a damaged file, "
-      "1 bad input.");
+      "One line per certificate: OK, UNSIGNED, UNTRUSTED KEY, SIGNATURE INVALID, SAMPLES CHANGED or DUPLICATE;\n"
+      "with --pg, one INCOMPLETE line per copied run that lacks rows.\n"
+      "Exit codes: 0 every certificate OK (without --trust, UNSIGNED ones too), 3 otherwise, a damaged file or an "
+      "incomplete run, 1 bad input.");
   sub->callback([options, &exit_code] {
-    exit_code = verify_store(*options);
+    if (options->db_path.empty() == options->pg.empty()) throw UsageError("give the store: --db FILE or --pg CONNINFO");
+    exit_code = options->pg.empty() ? verify_store(*options) : verify_line_store(*options);
     finish_stdout();
   });
 }
