@@ -19,6 +19,8 @@ build_packages=(
   # tests (openssl: the command line that checks an exported certificate as a customer would;
   # postgresql: the line store tests start a throwaway PostgreSQL server)
   libgtest-dev libgmock-dev openssl postgresql
+  # fuzzing (scripts/fuzz.sh): clang, and its libFuzzer and sanitizer runtimes
+  clang libclang-rt-14-dev
 )
 
 runtime_packages=(

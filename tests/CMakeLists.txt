@@ -135,3 +135,21 @@ endforeach()
 target_include_directories(test_db_pg PRIVATE ${PROJECT_SOURCE_DIR}/tests/db ${PROJECT_SOURCE_DIR}/rig/src)
 add_dependencies(test_db_pg compass-rig)
 target_compile_definitions(test_db_pg PRIVATE COMPASS_RIG_EXE="$<TARGET_FILE:compass-rig>")
+
+# The fault matrix (tests/rig/fault_matrix_test.cpp, docs/fault-matrix.md): every fault of the
+# simulators at several moments of a run, the compass-rig binary against an in-process rig.
+# One test of a few minutes, labelled so that it can be run alone: ctest -L fault-matrix.
+add_executable(test_fault_matrix rig/fault_matrix_test.cpp)
+target_link_libraries(test_fault_matrix PRIVATE compass::rig compass::drivers compass::db fmt::fmt PkgConfig::libmodbus
+                      GTest::gtest GTest::gtest_main compass_warnings)
+target_include_directories(test_fault_matrix PRIVATE ${PROJECT_SOURCE_DIR}/tests/rig)
+add_dependencies(test_fault_matrix compass-rig)
+target_compile_definitions(test_fault_matrix PRIVATE COMPASS_RIG_BINARY="$<TARGET_FILE:compass-rig>")
+add_test(NAME fault_matrix COMMAND test_fault_matrix)
+set_tests_properties(fault_matrix PROPERTIES LABELS fault-matrix TIMEOUT 900)
+
+# The bad-input catalogue (docs/bad-input.md): every bad input run against the built binary,
+# each message compared with the page and required to be one line (skipped without sqlite3).
+add_test(NAME bad_input_catalogue
+         COMMAND bash ${PROJECT_SOURCE_DIR}/scripts/bad-input-catalogue.sh --check --binary $<TARGET_FILE:compass-rig>)
+set_tests_properties(bad_input_catalogue PROPERTIES LABELS bad-input SKIP_RETURN_CODE 77 TIMEOUT 300)

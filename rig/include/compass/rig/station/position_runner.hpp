@@ -6,14 +6,18 @@
 // or a link re-established meanwhile takes the position again. The truth is the mean of the
 // encoder readings before and after sampling. The position and its samples are committed as
 // one record (Recorder); only then does it count as done. A table fault stops the table and
-// waits for it to be cleared, then repeats the position; a settle timeout stops the table and
-// repeats it, up to PositionRules::settle_attempts; RestartPosition (moved table, reconnect,
-// reopened port) repeats it up to PositionRules::restarts times.
+// waits for it to be cleared, then repeats the position, up to PositionRules::fault_attempts
+// faults of the table's own (an e-stop is the operator's and is not counted); a settle timeout
+// stops the table and repeats it, up to PositionRules::settle_attempts; RestartPosition (moved
+// table, reconnect, reopened port) repeats it up to PositionRules::restarts times. What the
+// unit's link dropped during a phase (garbage, bad checksums, implausible values) is recorded
+// as one `dropped_sentences` event at its end.
 //
 // Thread safety: none; used by one run on the engine's executor.
 #pragma once
 
 #include <optional>
+#include <string>
 #include <vector>
 
 #include <utility>  // before asio awaitable (Boost 1.74, g++ 12)
@@ -34,6 +38,9 @@ namespace compass::rig {
 
 struct PositionRules {
   int settle_attempts = 3;  ///< settle timeouts of one position before the run aborts
+  /// Table faults at one position (e-stops aside) before the run aborts: a table that is
+  /// cleared but faults again on every move (a stalled axis) must not be retried for ever.
+  int fault_attempts = 3;
   int restarts = 20;        ///< restarts of one position before the run aborts
 };
 
@@ -52,6 +59,8 @@ class PositionRunner {
 
  private:
   boost::asio::awaitable<void> take_position(db::Phase phase, int index, const drivers::AxisAngles& setpoint, int count);
+  /// One `dropped_sentences` event for what the unit's link dropped since `before`, if anything.
+  void record_dropped(const std::string& phase, const drivers::DropCounters& before);
 
   const StationConfig& config_;
   TableLink& table_;
