@@ -30,6 +30,7 @@ compass_add_test(test_db
     db/record_writer_test.cpp
     db/read_only_test.cpp
     db/signing_test.cpp
+    db/store_identity_test.cpp
   LIBS compass::db SQLite::SQLite3 nlohmann_json::nlohmann_json)
 # The migration tests make stores of earlier versions with the store's own (private) migrations.
 target_include_directories(test_db PRIVATE ${PROJECT_SOURCE_DIR}/db/src)
@@ -115,6 +116,25 @@ endif()
 
 # The fuzz targets over their seed corpus (tests/fuzz; the libFuzzer build is scripts/fuzz.sh).
 add_subdirectory(fuzz)
+
+# The line-wide PostgreSQL store: sync, the line view, verify and export against a real
+# throwaway PostgreSQL server that the tests start themselves (tests/db/pg/pg_server.hpp), and
+# the compass-rig binary killed during a sync. The tests talk to the server with libpq directly.
+pkg_check_modules(libpq_tests REQUIRED IMPORTED_TARGET libpq)
+add_executable(test_db_pg db/pg/sync_test.cpp db/pg/kill_test.cpp db/pg/line_view_test.cpp)
+target_link_libraries(test_db_pg PRIVATE compass::db_pg compass::rig compass::db compass::calib PkgConfig::libpq_tests
+                      SQLite::SQLite3 fmt::fmt nlohmann_json::nlohmann_json GTest::gtest GTest::gtest_main compass_warnings)
+# One ctest entry per suite, not per test: a process starts one server for all of its tests,
+# and the line view's station stores are recorded and synced once per suite (about 45 s in all
+# on 2 cores). Without PostgreSQL's server binaries every test skips, saying why.
+foreach(suite LineSync LineSyncKill LineView)
+  add_test(NAME test_db_pg.${suite} COMMAND test_db_pg --gtest_filter=${suite}.*)
+  set_tests_properties(test_db_pg.${suite} PROPERTIES TIMEOUT 600
+                       SKIP_REGULAR_EXPRESSION "no PostgreSQL server binaries|no 'postgres' user")
+endforeach()
+target_include_directories(test_db_pg PRIVATE ${PROJECT_SOURCE_DIR}/tests/db ${PROJECT_SOURCE_DIR}/rig/src)
+add_dependencies(test_db_pg compass-rig)
+target_compile_definitions(test_db_pg PRIVATE COMPASS_RIG_EXE="$<TARGET_FILE:compass-rig>")
 
 # The fault matrix (tests/rig/fault_matrix_test.cpp, docs/fault-matrix.md): every fault of the
 # simulators at several moments of a run, the compass-rig binary against an in-process rig.

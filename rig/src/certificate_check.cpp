@@ -83,7 +83,13 @@ const db::PublicKey* TrustedKeys::find(const std::string& fingerprint) const {
   return nullptr;
 }
 
-CertificateCheck check_certificate(const db::RunStore& store, const db::Run& run, const db::Certificate& c,
+std::optional<db::CertificateId> own_certificate(const std::vector<db::Certificate>& oldest_first) {
+  for (const db::Certificate& c : oldest_first)
+    if (c.source == db::Source::run) return c.id;
+  return std::nullopt;
+}
+
+CertificateCheck check_certificate(const db::Run& run, const db::Certificate& c, const db::Calibration* calibration,
                                    std::optional<db::CertificateId> own, const db::SamplesDigests& now,
                                    const TrustedKeys& trusted) {
   using S = CertificateStatus;
@@ -112,8 +118,7 @@ CertificateCheck check_certificate(const db::RunStore& store, const db::Run& run
 
   // What the rows say now, in the payload's own form. The unit's model and firmware are taken
   // from the payload: the units table keeps only the latest seen, a run records none of its own.
-  const auto calibration = store.calibration(c.calibration_id);
-  if (!calibration || calibration->run_id != run.id)
+  if (calibration == nullptr || calibration->id != c.calibration_id || calibration->run_id != run.id)
     return {S::signature_invalid, fmt::format("calibration {} it rests on is not a calibration of run {}", c.calibration_id, run.id)};
   if (run.config_sha256 != db::RunStore::sha256_hex(run.config_text))
     return {S::signature_invalid, "the run's configuration text no longer hashes to its config_sha256"};
@@ -122,7 +127,7 @@ CertificateCheck check_certificate(const db::RunStore& store, const db::Run& run
   records.unit_model = string_at(payload, "unit", "model");
   records.unit_firmware = string_at(payload, "unit", "firmware");
   records.run = &run;
-  records.calibration = &*calibration;
+  records.calibration = calibration;
   records.certificate = &c;
   records.samples = now;
   const std::string expected = db::certificate_payload(records);
