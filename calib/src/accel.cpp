@@ -11,6 +11,7 @@
 
 #include "compass/calib/attitude.hpp"
 #include "compass/calib/ellipsoid.hpp"
+#include "fit_internals.hpp"
 
 namespace compass::calib {
 
@@ -18,8 +19,11 @@ namespace {
 
 constexpr std::size_t kMinAccelSamples = 10;
 
-bool all_finite(std::span<const Eigen::Vector3d> v) {
-  return std::all_of(v.begin(), v.end(), [](const Eigen::Vector3d& x) { return x.allFinite(); });
+bool all_finite(const detail::Vec3View& v) {
+  for (std::size_t i = 0; i < v.size(); ++i) {
+    if (!v[i].allFinite()) return false;
+  }
+  return true;
 }
 
 // Fills the unobserved columns of an upper triangular C: the diagonal with the mean observed
@@ -57,20 +61,28 @@ struct Ellipse2 {
   double condition_number = 0.0;
 };
 
-Ellipse2 fit_ellipse_2d(const std::vector<Eigen::Vector2d>& points) {
+// The 2-D points (v_i(e0), v_i(e1)) of 3-vectors v_i.
+struct PlaneView {
+  const detail::Vec3View& v;
+  std::array<int, 2> e;
+  std::size_t size() const { return v.size(); }
+  Eigen::Vector2d operator[](std::size_t i) const { return {v[i](e[0]), v[i](e[1])}; }
+};
+
+Ellipse2 fit_ellipse_2d(const PlaneView& points) {
   Ellipse2 out;
   if (points.size() < 6) return out;
   Eigen::Vector2d mean = Eigen::Vector2d::Zero();
-  for (const auto& p : points) mean += p;
+  for (std::size_t i = 0; i < points.size(); ++i) mean += points[i];
   mean /= static_cast<double>(points.size());
   double spread = 0.0;
-  for (const auto& p : points) spread += (p - mean).squaredNorm();
+  for (std::size_t i = 0; i < points.size(); ++i) spread += (points[i] - mean).squaredNorm();
   const double s = std::sqrt(spread / static_cast<double>(points.size()));
   if (!(s > 0.0)) return out;
   using Vector6d = Eigen::Matrix<double, 6, 1>;
   Eigen::Matrix<double, 6, 6> scatter = Eigen::Matrix<double, 6, 6>::Zero();
-  for (const auto& p : points) {
-    const Eigen::Vector2d y = (p - mean) / s;
+  for (std::size_t i = 0; i < points.size(); ++i) {
+    const Eigen::Vector2d y = (points[i] - mean) / s;
     Vector6d row;
     row << y.x() * y.x(), y.y() * y.y(), 2.0 * y.x() * y.y(), 2.0 * y.x(), 2.0 * y.y(), 1.0;
     scatter.noalias() += row * row.transpose();
@@ -143,30 +155,40 @@ std::size_t nearest_bin(const Eigen::Vector3d& u) {
 
 }  // namespace
 
-DirectionCoverage direction_coverage(std::span<const Eigen::Vector3d> vectors) {
+namespace detail {
+
+void CoverageAccumulator::add(const Eigen::Vector3d& v) {
+  const double norm = v.norm();
+  if (!(norm > 0.0) || !std::isfinite(norm)) return;
+  const Eigen::Vector3d u = v / norm;
+  t_.noalias() += u * u.transpose();
+  ++count_;
+  hit_[nearest_bin(u)] = true;
+}
+
+DirectionCoverage CoverageAccumulator::result() const {
   DirectionCoverage coverage;
-  std::array<bool, 26> hit{};
-  Eigen::Matrix3d t = Eigen::Matrix3d::Zero();
-  std::size_t count = 0;
-  for (const auto& v : vectors) {
-    const double norm = v.norm();
-    if (!(norm > 0.0) || !std::isfinite(norm)) continue;
-    const Eigen::Vector3d u = v / norm;
-    t.noalias() += u * u.transpose();
-    ++count;
-    hit[nearest_bin(u)] = true;
-  }
-  if (count == 0) return coverage;
-  t /= static_cast<double>(count);
+  if (count_ == 0) return coverage;
+  const Eigen::Matrix3d t = t_ / static_cast<double>(count_);
   const Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> eig(t);
   coverage.isotropy = std::clamp(3.0 * eig.eigenvalues()(0), 0.0, 1.0);
   coverage.weakest_direction = eig.eigenvectors().col(0);
   coverage.axis_excitation = 3.0 * t.diagonal();
-  coverage.bin_fraction = static_cast<double>(std::count(hit.begin(), hit.end(), true)) / 26.0;
+  coverage.bin_fraction = static_cast<double>(std::count(hit_.begin(), hit_.end(), true)) / 26.0;
   return coverage;
 }
 
-AccelFit fit_accel_ellipsoid(std::span<const Eigen::Vector3d> accel_raw_mps2, double gravity_mps2) {
+}  // namespace detail
+
+DirectionCoverage direction_coverage(std::span<const Eigen::Vector3d> vectors) {
+  detail::CoverageAccumulator coverage;
+  for (const auto& v : vectors) coverage.add(v);
+  return coverage.result();
+}
+
+namespace detail {
+
+AccelFit fit_accel_ellipsoid(const Vec3View& accel_raw_mps2, double gravity_mps2) {
   AccelFit out;
   if (!(gravity_mps2 > 0.0) || !std::isfinite(gravity_mps2)) return out;
   const EllipsoidFit fit = fit_ellipsoid(accel_raw_mps2);
@@ -180,7 +202,7 @@ AccelFit fit_accel_ellipsoid(std::span<const Eigen::Vector3d> accel_raw_mps2, do
   return out;
 }
 
-AccelFit fit_accel_against_truth(std::span<const Sample> samples, double gravity_mps2) {
+AccelFit fit_accel_against_truth(const SampleSet& samples, double gravity_mps2) {
   AccelFit out;
   if (!(gravity_mps2 > 0.0) || !std::isfinite(gravity_mps2)) return out;
   if (samples.size() < kMinAccelSamples) {
@@ -188,50 +210,63 @@ AccelFit fit_accel_against_truth(std::span<const Sample> samples, double gravity
     return out;
   }
   const std::size_t n = samples.size();
-  std::vector<Eigen::Vector3d> truth(n);
+  const auto true_force = [&](const Sample& s) { return Eigen::Vector3d(body_R_ned(*s.truth) * Eigen::Vector3d(0.0, 0.0, -gravity_mps2)); };
+  // One pass: coverage of the true specific force t and the sums every row's normal equations
+  // are made of (each row's design [t(cols) 1] is a sub-block of [t 1]).
+  CoverageAccumulator coverage_sum;
+  Eigen::Matrix4d moments = Eigen::Matrix4d::Zero();          // sum [t 1] [t 1]^T (lower)
+  Eigen::Matrix<double, 4, 3> cross = Eigen::Matrix<double, 4, 3>::Zero();  // sum [t 1] a_raw^T
   for (std::size_t i = 0; i < n; ++i) {
     const Sample& s = samples[i];
     if (!s.truth || !s.accel_raw_mps2.allFinite() || !std::isfinite(s.truth->heading_deg) ||
         !std::isfinite(s.truth->pitch_deg) || !std::isfinite(s.truth->roll_deg)) {
       return out;  // invalid_input
     }
-    truth[i] = body_R_ned(*s.truth) * Eigen::Vector3d(0.0, 0.0, -gravity_mps2);
+    const Eigen::Vector3d t = true_force(s);
+    coverage_sum.add(t);
+    const Eigen::Vector4d row(t.x(), t.y(), t.z(), 1.0);
+    for (int c = 0; c < 4; ++c) {
+      for (int r = c; r < 4; ++r) moments(r, c) += row(c) * row(r);
+    }
+    for (int k = 0; k < 3; ++k) cross.col(k) += s.accel_raw_mps2(k) * row;
   }
-  const DirectionCoverage coverage = direction_coverage(truth);
+  const DirectionCoverage coverage = coverage_sum.result();
   for (int j = 0; j < 3; ++j) out.columns_observed[j] = coverage.axis_excitation(j) >= kMinAxisExcitation;
   if (std::count(out.columns_observed.begin(), out.columns_observed.end(), true) < 2) {
     out.status = FitStatus::degenerate_coverage;
     return out;
   }
   // Row k: a_raw_k = sum_{j >= k, j observed} C_kj a_true_j + b_k.
+  using Matrix4Max = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, 0, 4, 4>;
+  using Vector4Max = Eigen::Matrix<double, Eigen::Dynamic, 1, 0, 4, 1>;
   Eigen::Matrix3d c = Eigen::Matrix3d::Zero();
   double worst_condition = 0.0;
   for (int k = 0; k < 3; ++k) {
-    std::vector<int> cols;
+    std::array<int, 4> cols{};
+    int p = 0;
     for (int j = k; j < 3; ++j) {
-      if (out.columns_observed[static_cast<std::size_t>(j)]) cols.push_back(j);
+      if (out.columns_observed[static_cast<std::size_t>(j)]) cols[static_cast<std::size_t>(p++)] = j;
     }
-    const int p = static_cast<int>(cols.size()) + 1;
-    // Normal equations of the design [a_true(cols) 1] (at most 4 columns), one pass.
-    Eigen::Matrix4d normal = Eigen::Matrix4d::Zero();
-    Eigen::Vector4d rhs = Eigen::Vector4d::Zero();
-    for (std::size_t i = 0; i < n; ++i) {
-      Eigen::Vector4d row = Eigen::Vector4d::Zero();
-      for (int c_i = 0; c_i < p - 1; ++c_i) row(c_i) = truth[i](cols[static_cast<std::size_t>(c_i)]);
-      row(p - 1) = 1.0;
-      normal.selfadjointView<Eigen::Lower>().rankUpdate(row);
-      rhs += samples[i].accel_raw_mps2(k) * row;
+    cols[static_cast<std::size_t>(p++)] = 3;  // the bias
+    Matrix4Max nm(p, p);
+    Vector4Max rhs(p);
+    for (int a = 0; a < p; ++a) {
+      const int ca = cols[static_cast<std::size_t>(a)];
+      rhs(a) = cross(ca, k);
+      for (int b = 0; b < p; ++b) {
+        const int cb = cols[static_cast<std::size_t>(b)];
+        nm(a, b) = ca >= cb ? moments(ca, cb) : moments(cb, ca);
+      }
     }
-    const Eigen::MatrixXd nm = Eigen::Matrix4d(normal.selfadjointView<Eigen::Lower>()).topLeftCorner(p, p);
-    const Eigen::SelfAdjointEigenSolver<Eigen::MatrixXd> eig(nm);
-    const Eigen::VectorXd ev = eig.eigenvalues();
+    const Eigen::SelfAdjointEigenSolver<Matrix4Max> eig(nm);
+    const Vector4Max ev = eig.eigenvalues();
     // Singular values of the design are the square roots of these.
     if (!(ev(0) > 1e-14 * ev(p - 1))) {
       out.status = FitStatus::degenerate_coverage;
       return out;
     }
     worst_condition = std::max(worst_condition, std::sqrt(ev(p - 1) / ev(0)));
-    const Eigen::VectorXd x = eig.eigenvectors() * (ev.cwiseInverse().asDiagonal() * (eig.eigenvectors().transpose() * rhs.head(p)));
+    const Vector4Max x = eig.eigenvectors() * (ev.cwiseInverse().asDiagonal() * (eig.eigenvectors().transpose() * rhs));
     for (int c_i = 0; c_i < p - 1; ++c_i) c(k, cols[static_cast<std::size_t>(c_i)]) = x(c_i);
     out.offset_mps2(k) = x(p - 1);
   }
@@ -243,7 +278,8 @@ AccelFit fit_accel_against_truth(std::span<const Sample> samples, double gravity
   out.matrix = upper_inverse(c);
   double sum_sq = 0.0;
   for (std::size_t i = 0; i < n; ++i) {
-    sum_sq += (out.matrix * (samples[i].accel_raw_mps2 - out.offset_mps2) - truth[i]).squaredNorm();
+    const Sample& s = samples[i];
+    sum_sq += (out.matrix * (s.accel_raw_mps2 - out.offset_mps2) - true_force(s)).squaredNorm();
   }
   out.residual_rms = std::sqrt(sum_sq / static_cast<double>(n)) / gravity_mps2;
   out.condition_number = worst_condition;
@@ -251,7 +287,7 @@ AccelFit fit_accel_against_truth(std::span<const Sample> samples, double gravity
   return out;
 }
 
-AccelFit fit_accel_planar(std::span<const Eigen::Vector3d> accel_raw_mps2, double gravity_mps2) {
+AccelFit fit_accel_planar(const Vec3View& accel_raw_mps2, double gravity_mps2, const DirectionCoverage& coverage) {
   AccelFit out;
   if (!(gravity_mps2 > 0.0) || !std::isfinite(gravity_mps2)) return out;
   if (accel_raw_mps2.size() < kMinAccelSamples) {
@@ -259,7 +295,6 @@ AccelFit fit_accel_planar(std::span<const Eigen::Vector3d> accel_raw_mps2, doubl
     return out;
   }
   if (!all_finite(accel_raw_mps2)) return out;
-  const DirectionCoverage coverage = direction_coverage(accel_raw_mps2);
   int unexcited = 0;
   coverage.axis_excitation.minCoeff(&unexcited);
   std::array<int, 2> e{};
@@ -273,9 +308,7 @@ AccelFit fit_accel_planar(std::span<const Eigen::Vector3d> accel_raw_mps2, doubl
     out.status = FitStatus::degenerate_coverage;
     return out;
   }
-  std::vector<Eigen::Vector2d> plane;
-  plane.reserve(accel_raw_mps2.size());
-  for (const auto& a : accel_raw_mps2) plane.emplace_back(a(e[0]), a(e[1]));
+  const PlaneView plane{accel_raw_mps2, e};
   const Ellipse2 ellipse = fit_ellipse_2d(plane);
   if (!ellipse.ok) {
     out.status = FitStatus::not_positive_definite;
@@ -326,14 +359,28 @@ AccelFit fit_accel_planar(std::span<const Eigen::Vector3d> accel_raw_mps2, doubl
   }
   out.matrix = upper_inverse(c);
   double sum_sq = 0.0;
-  for (const auto& a : accel_raw_mps2) {
-    const double r = (out.matrix * (a - out.offset_mps2)).norm() / gravity_mps2 - 1.0;
+  for (std::size_t i = 0; i < n; ++i) {
+    const double r = (out.matrix * (accel_raw_mps2[i] - out.offset_mps2)).norm() / gravity_mps2 - 1.0;
     sum_sq += r * r;
   }
   out.residual_rms = std::sqrt(sum_sq / static_cast<double>(n));
   out.condition_number = ellipse.condition_number;
   out.status = FitStatus::ok;
   return out;
+}
+
+}  // namespace detail
+
+AccelFit fit_accel_ellipsoid(std::span<const Eigen::Vector3d> accel_raw_mps2, double gravity_mps2) {
+  return detail::fit_accel_ellipsoid(detail::Vec3View(accel_raw_mps2), gravity_mps2);
+}
+
+AccelFit fit_accel_planar(std::span<const Eigen::Vector3d> accel_raw_mps2, double gravity_mps2) {
+  return detail::fit_accel_planar(detail::Vec3View(accel_raw_mps2), gravity_mps2, direction_coverage(accel_raw_mps2));
+}
+
+AccelFit fit_accel_against_truth(std::span<const Sample> samples, double gravity_mps2) {
+  return detail::fit_accel_against_truth(detail::SampleSet(samples), gravity_mps2);
 }
 
 }  // namespace compass::calib

@@ -3,7 +3,6 @@
 #include <cmath>
 #include <numbers>
 
-#include <Eigen/Geometry>
 
 namespace compass::calib {
 
@@ -12,14 +11,19 @@ constexpr double kRadPerDeg = std::numbers::pi / 180.0;
 }
 
 Eigen::Matrix3d body_R_ned(const Attitude& attitude) {
-  // Passive rotations: the frame turns by +angle, so vectors turn by -angle.
-  const Eigen::Matrix3d rz =
-      Eigen::AngleAxisd(-attitude.heading_deg * kRadPerDeg, Eigen::Vector3d::UnitZ()).toRotationMatrix();
-  const Eigen::Matrix3d ry =
-      Eigen::AngleAxisd(-attitude.pitch_deg * kRadPerDeg, Eigen::Vector3d::UnitY()).toRotationMatrix();
-  const Eigen::Matrix3d rx =
-      Eigen::AngleAxisd(-attitude.roll_deg * kRadPerDeg, Eigen::Vector3d::UnitX()).toRotationMatrix();
-  return rx * ry * rz;
+  // Rx(roll) Ry(pitch) Rz(heading) of passive rotations (the frame turns by +angle, vectors by
+  // -angle), multiplied out.
+  const double ps = attitude.heading_deg * kRadPerDeg;
+  const double th = attitude.pitch_deg * kRadPerDeg;
+  const double ph = attitude.roll_deg * kRadPerDeg;
+  const double cps = std::cos(ps), sps = std::sin(ps);
+  const double cth = std::cos(th), sth = std::sin(th);
+  const double cph = std::cos(ph), sph = std::sin(ph);
+  Eigen::Matrix3d r;
+  r << cth * cps, cth * sps, -sth,                                 //
+      sph * sth * cps - cph * sps, sph * sth * sps + cph * cps, sph * cth,  //
+      cph * sth * cps + sph * sps, cph * sth * sps - sph * cps, cph * cth;
+  return r;
 }
 
 double wrap_deg_180(double angle_deg) {

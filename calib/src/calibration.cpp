@@ -3,6 +3,8 @@
 #include "compass/calib/calibration.hpp"
 
 #include <algorithm>
+#include <array>
+#include <cstdint>
 #include <cmath>
 #include <cstdio>
 #include <functional>
@@ -16,10 +18,15 @@
 #include "compass/calib/attitude.hpp"
 #include "compass/calib/cia_joint.hpp"
 #include "compass/calib/ellipsoid.hpp"
+#include "fit_internals.hpp"
 
 namespace compass::calib {
 
 namespace {
+
+using detail::CoverageAccumulator;
+using detail::SampleSet;
+using detail::Vec3View;
 
 constexpr double kDegPerRad = 180.0 / std::numbers::pi;
 constexpr double kRadPerDeg = std::numbers::pi / 180.0;
@@ -35,10 +42,10 @@ struct FitAttempt {
   // Field model of the reference fit (for the against-truth residuals).
   double reference_dip_deg = 0.0;
   double reference_field_uT = 0.0;
-  // Per fitted sample: calibrated field and gravity magnitude, dip (deg), in the fit's order.
-  std::vector<double> field;
-  std::vector<double> gravity;
-  std::vector<double> dip;
+  // The magnetometer ellipsoid's root and the field scale of the CIA methods: a cia fit is the
+  // start of cia-joint.
+  Eigen::Matrix3d G = Eigen::Matrix3d::Identity();
+  double scale = 0.0;
 };
 
 FitAttempt failure(FitStatus status, std::string message) {
@@ -48,18 +55,30 @@ FitAttempt failure(FitStatus status, std::string message) {
   return a;
 }
 
-double mean_of(const std::vector<double>& v) {
-  double s = 0.0;
-  for (double x : v) s += x;
-  return v.empty() ? 0.0 : s / static_cast<double>(v.size());
-}
+// Mean and sample standard deviation in one pass: sums of the differences from the first
+// value (close to the mean, so the sum of squares loses nothing to cancellation).
+class RunningStats {
+ public:
+  void add(double x) {
+    if (count_ == 0) shift_ = x;
+    const double d = x - shift_;
+    sum_ += d;
+    sum_sq_ += d * d;
+    ++count_;
+  }
+  double mean() const { return count_ == 0 ? 0.0 : shift_ + sum_ / static_cast<double>(count_); }
+  double std() const {
+    if (count_ < 2) return 0.0;
+    const auto n = static_cast<double>(count_);
+    return std::sqrt(std::max(0.0, (sum_sq_ - sum_ * sum_ / n) / (n - 1.0)));
+  }
 
-double std_of(const std::vector<double>& v, double mean) {
-  if (v.size() < 2) return 0.0;
-  double s = 0.0;
-  for (double x : v) s += (x - mean) * (x - mean);
-  return std::sqrt(s / static_cast<double>(v.size() - 1));
-}
+ private:
+  double shift_ = 0.0;
+  double sum_ = 0.0;
+  double sum_sq_ = 0.0;
+  std::size_t count_ = 0;
+};
 
 // |v|, also for components beyond sqrt(DBL_MAX) (a 1e300 reading).
 double safe_norm(const Eigen::Vector3d& v) {
@@ -81,22 +100,111 @@ double rotation_angle_deg(const Eigen::Matrix3d& r) {
   return Eigen::AngleAxisd(Eigen::Matrix3d(r)).angle() * kDegPerRad;
 }
 
+// Dip angle (deg) between a calibrated field m (|m| = field) and the gravity direction -a/|a|.
+double dip_deg_of(const Eigen::Vector3d& m, double field, const Eigen::Vector3d& a, double gravity) {
+  if (!(field > 0.0) || !(gravity > 0.0)) return 0.0;
+  return std::asin(std::clamp(-m.dot(a) / (field * gravity), -1.0, 1.0)) * kDegPerRad;
+}
+
+// Quality figures over the fitted samples under the final calibration; false (and a failure
+// message) when a calibrated accelerometer sample vanishes.
+bool fill_quality(const SampleSet& samples, Calibration& cal) {
+  Quality& q = cal.quality;
+  RunningStats field, gravity, dip;
+  CoverageAccumulator mag_cov;
+  for (std::size_t i = 0; i < samples.size(); ++i) {
+    const Sample& s = samples[i];
+    const Eigen::Vector3d m = apply(cal.mag, s.mag_raw_uT);
+    const Eigen::Vector3d a = apply(cal.accel, s.accel_raw_mps2);
+    const double fm = m.norm();
+    const double am = a.norm();
+    if (!(am > 0.0)) return false;
+    field.add(fm);
+    gravity.add(am);
+    dip.add(dip_deg_of(m, fm, a, am));
+    mag_cov.add(m);
+  }
+  q.field_magnitude_mean_uT = field.mean();
+  q.field_magnitude_std_uT = field.std();
+  q.gravity_mean_mps2 = gravity.mean();
+  q.gravity_std_mps2 = gravity.std();
+  q.dip_mean_deg = dip.mean();
+  q.dip_std_deg = dip.std();
+  const DirectionCoverage coverage = mag_cov.result();
+  q.mag_coverage_isotropy = coverage.isotropy;
+  q.mag_coverage_bins = coverage.bin_fraction;
+  return true;
+}
+
+// Shared end of every fit: finite coefficients, quality figures, the reference fit's field model.
+FitAttempt finish_attempt(const SampleSet& samples, Calibration cal, Method method) {
+  if (!cal.mag.matrix.allFinite() || !cal.mag.offset_uT.allFinite() || !cal.accel.matrix.allFinite() ||
+      !cal.accel.offset_mps2.allFinite()) {
+    return failure(FitStatus::invalid_input, "the fit produced non-finite coefficients");
+  }
+  if (!fill_quality(samples, cal)) return failure(FitStatus::invalid_input, "a calibrated accelerometer sample is zero");
+  FitAttempt attempt;
+  attempt.status = FitStatus::ok;
+  if (method == Method::reference) {
+    for (const auto& [name, value] : cal.quality.extra) {
+      if (name == "reference_dip_deg") attempt.reference_dip_deg = value;
+      if (name == "reference_field_magnitude_uT") attempt.reference_field_uT = value;
+    }
+  }
+  attempt.calibration = std::move(cal);
+  return attempt;
+}
+
+// cia-joint from a finished cia fit of the same samples: the joint refinement only (the
+// ellipsoid, accelerometer and rotation steps are those of the cia fit).
+FitAttempt joint_from(const SampleSet& samples, const FitAttempt& cia, const CalibrationOptions& options) {
+  Calibration cal = cia.calibration;
+  cal.method = Method::cia_joint;
+  Quality& q = cal.quality;
+  // What only the cia method reports.
+  std::erase_if(q.extra, [](const auto& e) { return e.first.starts_with("cia_rotation_sigma_"); });
+  CiaJointStart start;
+  start.mag_matrix = cal.mag.matrix;
+  start.mag_offset_uT = cal.mag.offset_uT;
+  start.accel_matrix = cal.accel.matrix;
+  start.accel_offset_mps2 = cal.accel.offset_mps2;
+  start.accel_columns_observed = cal.accel.columns_observed;
+  const CiaJointResult j =
+      detail::fit_cia_joint(samples.mag(), samples.accel(), start, cia.scale, options.gravity_mps2, options.cia_joint);
+  if (j.status != FitStatus::ok) {
+    return failure(j.status, std::string("joint fit (cia-joint) failed: ") + to_string(j.status));
+  }
+  cal.mag.matrix = j.mag_matrix;
+  cal.mag.offset_uT = j.mag_offset_uT;
+  cal.accel.matrix = j.accel_matrix;
+  cal.accel.offset_mps2 = j.accel_offset_mps2;
+  q.rotation_angle_deg = rotation_angle_deg(nearest_rotation(j.mag_matrix * cia.G.inverse()));
+  q.iterations += j.iterations;
+  q.extra.emplace_back("cia_joint_dip_deg", j.dip_deg);
+  q.extra.emplace_back("cia_joint_iterations", j.iterations);
+  q.extra.emplace_back("cia_joint_parameters", j.parameters);
+  q.extra.emplace_back("cia_joint_cost", j.cost);
+  q.extra.emplace_back("cia_joint_start_cost", j.start_cost);
+  q.extra.emplace_back("cia_joint_mag_sigma_rel", j.mag_sigma_rel);
+  q.extra.emplace_back("cia_joint_accel_sigma_rel", j.accel_sigma_rel);
+  FitAttempt attempt = finish_attempt(samples, std::move(cal), Method::cia_joint);
+  attempt.G = cia.G;
+  attempt.scale = cia.scale;
+  return attempt;
+}
+
 // One fit of the chosen method on the given samples (no outlier handling).
-FitAttempt fit_once(std::span<const Sample> samples, Method method, const CalibrationOptions& options) {
+FitAttempt fit_once(const SampleSet& samples, Method method, const CalibrationOptions& options) {
   const std::size_t n = samples.size();
   const double g = options.gravity_mps2;
-  std::vector<Eigen::Vector3d> mag(n);
-  std::vector<Eigen::Vector3d> acc(n);
-  for (std::size_t i = 0; i < n; ++i) {
-    mag[i] = samples[i].mag_raw_uT;
-    acc[i] = samples[i].accel_raw_mps2;
-  }
+  const Vec3View mag = samples.mag();
+  const Vec3View acc = samples.accel();
   Calibration cal;
   cal.method = method;
   Quality& q = cal.quality;
 
   // Step 1: magnetometer ellipsoid (Li & Griffiths 2004).
-  const EllipsoidFit ellipsoid = fit_ellipsoid(mag);
+  const EllipsoidFit ellipsoid = detail::fit_ellipsoid(mag);
   if (ellipsoid.status != FitStatus::ok && method != Method::reference) {
     return failure(ellipsoid.status, std::string("magnetometer ellipsoid fit failed: ") + to_string(ellipsoid.status));
   }
@@ -110,18 +218,20 @@ FitAttempt fit_once(std::span<const Sample> samples, Method method, const Calibr
   }
 
   // Step 2: accelerometer.
-  const DirectionCoverage accel_cov = direction_coverage(acc);
+  CoverageAccumulator accel_coverage;
+  for (std::size_t i = 0; i < n; ++i) accel_coverage.add(acc[i]);
+  const DirectionCoverage accel_cov = accel_coverage.result();
   q.accel_coverage_isotropy = accel_cov.isotropy;
   q.accel_coverage_bins = accel_cov.bin_fraction;
   AccelFit accel;
   if (method == Method::reference) {
-    accel = fit_accel_against_truth(samples, g);
+    accel = detail::fit_accel_against_truth(samples, g);
     q.accel_route = "truth";
   } else if (accel_cov.isotropy >= options.accel_min_isotropy && accel_cov.bin_fraction >= options.accel_min_bins) {
-    accel = fit_accel_ellipsoid(acc, g);
+    accel = detail::fit_accel_ellipsoid(acc, g);
     q.accel_route = "ellipsoid";
   } else {
-    accel = fit_accel_planar(acc, g);
+    accel = detail::fit_accel_planar(acc, g, accel_cov);
     q.accel_route = "planar";
   }
   if (accel.status != FitStatus::ok) {
@@ -132,36 +242,45 @@ FitAttempt fit_once(std::span<const Sample> samples, Method method, const Calibr
   cal.accel.columns_observed = accel.columns_observed;
   q.accel_residual_rms = accel.residual_rms;
   q.accel_condition_number = accel.condition_number;
-
-  std::vector<Eigen::Vector3d> g_body(n);
-  for (std::size_t i = 0; i < n; ++i) {
-    const Eigen::Vector3d a = apply(cal.accel, acc[i]);
-    const double norm = a.norm();
-    if (!(norm > 0.0)) return failure(FitStatus::invalid_input, "a calibrated accelerometer sample is zero");
-    g_body[i] = -a / norm;
+  const auto zero_accel = [] { return failure(FitStatus::invalid_input, "a calibrated accelerometer sample is zero"); };
+  if (method == Method::ellipsoid || method == Method::reference) {
+    for (std::size_t i = 0; i < n; ++i) {
+      if (!(apply(cal.accel, acc[i]).norm() > 0.0)) return zero_accel();
+    }
   }
 
   // Step 3: rotation (or the full reference fit).
+  FitAttempt cia_start;
   switch (method) {
     case Method::ellipsoid:
-    case Method::automatic: {
-      cal.method = Method::ellipsoid;
       cal.mag.matrix = scale * G;
       cal.mag.offset_uT = ellipsoid.center;
       break;
-    }
     case Method::cia_linear:
     case Method::cia:
     case Method::cia_joint: {
-      std::vector<Eigen::Vector3d> h(n);
-      for (std::size_t i = 0; i < n; ++i) h[i] = G * (mag[i] - ellipsoid.center);
-      const CiaResult r = method == Method::cia_linear ? solve_cia_linear(h, g_body, options.cia_linear)
-                                                       : solve_cia_so3(h, g_body, options.cia_so3);
-      if (r.status != FitStatus::ok) {
-        return failure(r.status, std::string("constant intersection angle (") +
-                                     to_string(method == Method::cia_linear ? method : Method::cia) +
-                                     ") failed: " + to_string(r.status));
+      // The rotation step reads h_i = G (m_i - b) and g_i = -a_cal_i / |a_cal_i| through their sums.
+      const bool normalize_h = method == Method::cia_linear ? options.cia_linear.normalize_h : options.cia_so3.normalize_h;
+      const Method solver = method == Method::cia_linear ? method : Method::cia;
+      const auto cia_failed = [&](FitStatus status) {
+        return failure(status, std::string("constant intersection angle (") + to_string(solver) +
+                                   ") failed: " + to_string(status));
+      };
+      detail::CiaMoments moments;
+      for (std::size_t i = 0; i < n; ++i) {
+        const Eigen::Vector3d a = apply(cal.accel, acc[i]);
+        const double a_norm = a.norm();
+        if (!(a_norm > 0.0)) return zero_accel();
+        const Eigen::Vector3d h = G * (mag[i] - ellipsoid.center);
+        const double h_norm = h.norm();
+        if (!h.allFinite() || !(h_norm > 1e-12)) return cia_failed(FitStatus::invalid_input);
+        const Eigen::Vector3d direction = h / h_norm;
+        moments.add(normalize_h ? direction : h, -a / a_norm, direction);
       }
+      moments.finish();
+      const CiaResult r = method == Method::cia_linear ? detail::solve_cia_linear(moments, options.cia_linear)
+                                                       : detail::solve_cia_so3(moments, options.cia_so3);
+      if (r.status != FitStatus::ok) return cia_failed(r.status);
       cal.mag.matrix = scale * r.R * G;
       cal.mag.offset_uT = ellipsoid.center;
       q.rotation_condition_number = r.condition_number;
@@ -177,44 +296,13 @@ FitAttempt fit_once(std::span<const Sample> samples, Method method, const Calibr
           q.extra.emplace_back(std::string("cia_rotation_sigma_") + "xyz"[k] + "_deg", r.rotation_sigma_deg(k));
         }
       }
-      if (method == Method::cia_joint) {
-        CiaJointStart start;
-        start.mag_matrix = cal.mag.matrix;
-        start.mag_offset_uT = cal.mag.offset_uT;
-        start.accel_matrix = cal.accel.matrix;
-        start.accel_offset_mps2 = cal.accel.offset_mps2;
-        start.accel_columns_observed = cal.accel.columns_observed;
-        const CiaJointResult j = fit_cia_joint(mag, acc, start, scale, g, options.cia_joint);
-        if (j.status != FitStatus::ok) {
-          return failure(j.status, std::string("joint fit (cia-joint) failed: ") + to_string(j.status));
-        }
-        cal.mag.matrix = j.mag_matrix;
-        cal.mag.offset_uT = j.mag_offset_uT;
-        cal.accel.matrix = j.accel_matrix;
-        cal.accel.offset_mps2 = j.accel_offset_mps2;
-        q.rotation_angle_deg = rotation_angle_deg(nearest_rotation(j.mag_matrix * G.inverse()));
-        q.iterations += j.iterations;
-        q.extra.emplace_back("cia_joint_dip_deg", j.dip_deg);
-        q.extra.emplace_back("cia_joint_iterations", j.iterations);
-        q.extra.emplace_back("cia_joint_parameters", j.parameters);
-        q.extra.emplace_back("cia_joint_cost", j.cost);
-        q.extra.emplace_back("cia_joint_start_cost", j.start_cost);
-        q.extra.emplace_back("cia_joint_mag_sigma_rel", j.mag_sigma_rel);
-        q.extra.emplace_back("cia_joint_accel_sigma_rel", j.accel_sigma_rel);
-        for (std::size_t i = 0; i < n; ++i) {
-          const Eigen::Vector3d a = apply(cal.accel, acc[i]);
-          const double norm = a.norm();
-          if (!(norm > 0.0)) return failure(FitStatus::invalid_input, "a calibrated accelerometer sample is zero");
-          g_body[i] = -a / norm;
-        }
-      }
       break;
     }
     case Method::reference: {
       ReferenceFitOptions ro = options.reference;
       ro.north_offset_deg = options.north_offset_deg;
       if (options.field_magnitude_uT) ro.field_magnitude_uT = *options.field_magnitude_uT;
-      const ReferenceFitResult r = fit_reference(samples, ro);
+      const ReferenceFitResult r = detail::fit_reference(samples, ro);
       if (r.status != FitStatus::ok) {
         return failure(r.status, std::string("reference fit against encoder truth failed: ") + to_string(r.status));
       }
@@ -236,55 +324,28 @@ FitAttempt fit_once(std::span<const Sample> samples, Method method, const Calibr
       q.extra.emplace_back("reference_samples_downweighted", r.samples_downweighted);
       break;
     }
+    case Method::automatic:
+      return failure(FitStatus::invalid_input, "automatic is not a fit");
   }
-  if (!cal.mag.matrix.allFinite() || !cal.mag.offset_uT.allFinite() || !cal.accel.matrix.allFinite() ||
-      !cal.accel.offset_mps2.allFinite()) {
-    return failure(FitStatus::invalid_input, "the fit produced non-finite coefficients");
+  if (method == Method::cia_joint) {
+    FitAttempt cia;
+    cia.calibration = std::move(cal);
+    cia.calibration.method = Method::cia;
+    cia.G = G;
+    cia.scale = scale;
+    return joint_from(samples, cia, options);
   }
-
-  // Quality and residual channels over the fitted samples.
-  std::vector<double> field(n), gravity(n), dip(n);
-  std::vector<Eigen::Vector3d> m_cal(n);
-  for (std::size_t i = 0; i < n; ++i) {
-    m_cal[i] = apply(cal.mag, mag[i]);
-    field[i] = m_cal[i].norm();
-    gravity[i] = apply(cal.accel, acc[i]).norm();
-    const double s = field[i] > 0.0 ? std::clamp(m_cal[i].dot(g_body[i]) / field[i], -1.0, 1.0) : 0.0;
-    dip[i] = std::asin(s) * kDegPerRad;
-  }
-  q.field_magnitude_mean_uT = mean_of(field);
-  q.field_magnitude_std_uT = std_of(field, q.field_magnitude_mean_uT);
-  q.gravity_mean_mps2 = mean_of(gravity);
-  q.gravity_std_mps2 = std_of(gravity, q.gravity_mean_mps2);
-  q.dip_mean_deg = mean_of(dip);
-  q.dip_std_deg = std_of(dip, q.dip_mean_deg);
-  const DirectionCoverage mag_cov = direction_coverage(m_cal);
-  q.mag_coverage_isotropy = mag_cov.isotropy;
-  q.mag_coverage_bins = mag_cov.bin_fraction;
-
-  FitAttempt attempt;
-  attempt.status = FitStatus::ok;
-  if (method == Method::reference) {
-    for (const auto& [name, value] : q.extra) {
-      if (name == "reference_dip_deg") attempt.reference_dip_deg = value;
-      if (name == "reference_field_magnitude_uT") attempt.reference_field_uT = value;
-    }
-  }
-  attempt.calibration = std::move(cal);
-  attempt.field = std::move(field);
-  attempt.gravity = std::move(gravity);
-  attempt.dip = std::move(dip);
+  FitAttempt attempt = finish_attempt(samples, std::move(cal), method);
+  attempt.G = G;
+  attempt.scale = scale;
   return attempt;
 }
 
-// Residual channels of every sample under a fitted calibration, with their sigma floors:
+// Residual channels of a sample under a fitted calibration, with their sigma floors:
 // calibrated field magnitude and gravity magnitude (relative to their means), dip angle; for
 // the reference method also the distance from the encoder's prediction (a sample taken while
 // the table moved agrees with itself but not with the encoder).
-struct Channels {
-  std::vector<std::vector<double>> values;
-  std::vector<double> floors;
-};
+constexpr int kMaxChannels = 5;
 
 // The distance of a sample from the encoder's prediction is the norm of a 3-D Gaussian error:
 // chi-distributed, with a long right tail that a median/MAD rule on |e| cuts too early (clean
@@ -292,91 +353,111 @@ struct Channels {
 // Hilferty 1931), so the same k-sigma rule applies to it.
 double gaussianised_norm(double norm) { return std::cbrt(norm * norm); }
 
-Channels residual_channels(const FitAttempt& fit, std::span<const Sample> samples, Method method,
-                           const CalibrationOptions& options) {
-  const Calibration& cal = fit.calibration;
-  const std::size_t n = samples.size();
-  const double g = options.gravity_mps2;
-  const double field_mean = cal.quality.field_magnitude_mean_uT > 0.0 ? cal.quality.field_magnitude_mean_uT : 1.0;
-  const double gravity_mean = cal.quality.gravity_mean_mps2 > 0.0 ? cal.quality.gravity_mean_mps2 : 1.0;
-  Channels c;
-  c.values.assign(method == Method::reference ? 5 : 3, std::vector<double>(n, 0.0));
-  c.floors = {options.outliers.min_sigma_rel, options.outliers.min_sigma_rel, options.outliers.min_sigma_deg};
-  const double field_ref = fit.reference_field_uT > 0.0 ? fit.reference_field_uT : field_mean;
-  const Eigen::Vector3d m_ned = field_ref * Eigen::Vector3d(std::cos(fit.reference_dip_deg * kRadPerDeg), 0.0,
-                                                            std::sin(fit.reference_dip_deg * kRadPerDeg));
-  // A fit of every sample already holds the first three channels.
-  const bool reuse = fit.field.size() == n && fit.gravity.size() == n && fit.dip.size() == n;
-  if (reuse) {
-    for (std::size_t i = 0; i < n; ++i) {
-      c.values[0][i] = fit.field[i] / field_mean - 1.0;
-      c.values[1][i] = fit.gravity[i] / gravity_mean - 1.0;
-      c.values[2][i] = fit.dip[i];
+class Channels {
+ public:
+  Channels(const FitAttempt& fit, Method method, const CalibrationOptions& options)
+      : cal_(fit.calibration),
+        reference_(method == Method::reference),
+        gravity_(options.gravity_mps2),
+        north_offset_deg_(options.north_offset_deg) {
+    field_mean_ = cal_.quality.field_magnitude_mean_uT > 0.0 ? cal_.quality.field_magnitude_mean_uT : 1.0;
+    gravity_mean_ = cal_.quality.gravity_mean_mps2 > 0.0 ? cal_.quality.gravity_mean_mps2 : 1.0;
+    field_ref_ = fit.reference_field_uT > 0.0 ? fit.reference_field_uT : field_mean_;
+    m_ned_ = field_ref_ * Eigen::Vector3d(std::cos(fit.reference_dip_deg * kRadPerDeg), 0.0,
+                                          std::sin(fit.reference_dip_deg * kRadPerDeg));
+    floors_ = {options.outliers.min_sigma_rel, options.outliers.min_sigma_rel, options.outliers.min_sigma_deg, 0.0, 0.0};
+    if (reference_) {
+      // Floor carried through the transform so that, as in the other channels, a distance of
+      // k_sigma floors is exactly at the threshold when the noise is below the floor.
+      const double k = std::max(options.outliers.k_sigma, 1e-9);
+      const double floor = gaussianised_norm(k * options.outliers.min_sigma_rel) / k;
+      floors_[3] = floor;
+      floors_[4] = floor;
     }
-    if (method != Method::reference) return c;
   }
-  for (std::size_t i = 0; i < n; ++i) {
-    const Eigen::Vector3d m = apply(cal.mag, samples[i].mag_raw_uT);
-    const Eigen::Vector3d a = apply(cal.accel, samples[i].accel_raw_mps2);
-    if (reuse) {
-      Attitude t = *samples[i].truth;
-      t.heading_deg += options.north_offset_deg;
-      const Eigen::Matrix3d r = body_R_ned(t);
-      c.values[3][i] = gaussianised_norm((m - r * m_ned).norm() / field_ref);
-      c.values[4][i] = gaussianised_norm((a - r * Eigen::Vector3d(0.0, 0.0, -g)).norm() / g);
-      continue;
-    }
+  int count() const { return reference_ ? 5 : 3; }
+  double floor(int c) const { return floors_[static_cast<std::size_t>(c)]; }
+  void evaluate(const Sample& s, std::array<double, kMaxChannels>& out) const {
+    const Eigen::Vector3d m = apply(cal_.mag, s.mag_raw_uT);
+    const Eigen::Vector3d a = apply(cal_.accel, s.accel_raw_mps2);
     const double fm = m.norm();
     const double am = a.norm();
-    c.values[0][i] = fm / field_mean - 1.0;
-    c.values[1][i] = am / gravity_mean - 1.0;
-    c.values[2][i] = fm > 0.0 && am > 0.0 ? std::asin(std::clamp(-m.dot(a) / (fm * am), -1.0, 1.0)) * kDegPerRad : 0.0;
-    if (method == Method::reference) {
-      Attitude t = *samples[i].truth;
-      t.heading_deg += options.north_offset_deg;
-      const Eigen::Matrix3d r = body_R_ned(t);
-      c.values[3][i] = gaussianised_norm((m - r * m_ned).norm() / field_ref);
-      c.values[4][i] = gaussianised_norm((a - r * Eigen::Vector3d(0.0, 0.0, -g)).norm() / g);
-    }
+    out[0] = fm / field_mean_ - 1.0;
+    out[1] = am / gravity_mean_ - 1.0;
+    out[2] = dip_deg_of(m, fm, a, am);
+    if (!reference_) return;
+    Attitude t = *s.truth;
+    t.heading_deg += north_offset_deg_;
+    const Eigen::Matrix3d r = body_R_ned(t);
+    out[3] = gaussianised_norm((m - r * m_ned_).norm() / field_ref_);
+    out[4] = gaussianised_norm((a - r * Eigen::Vector3d(0.0, 0.0, -gravity_)).norm() / gravity_);
   }
-  if (method == Method::reference) {
-    // Floor carried through the transform so that, as in the other channels, a distance of
-    // k_sigma floors is exactly at the threshold when the noise is below the floor.
-    const double k = std::max(options.outliers.k_sigma, 1e-9);
-    const double floor = gaussianised_norm(k * options.outliers.min_sigma_rel) / k;
-    c.floors.push_back(floor);
-    c.floors.push_back(floor);
-  }
-  return c;
-}
 
-// Outlier score of every sample: max over channels of |r - median| / (k * max(1.4826 MAD,
-// floor)), median and MAD taken over the currently kept samples only.
-// Above kMedianSamples kept samples the median and MAD come from every k-th kept sample (at
-// least kMedianSamples of them): their sampling error is then ~2 % of sigma, and the cost no
-// longer grows with N.
+ private:
+  const Calibration& cal_;
+  bool reference_;
+  double gravity_;
+  double north_offset_deg_;
+  double field_mean_ = 1.0;
+  double gravity_mean_ = 1.0;
+  double field_ref_ = 1.0;
+  Eigen::Vector3d m_ned_ = Eigen::Vector3d::Zero();
+  std::array<double, kMaxChannels> floors_{};
+};
+
+// Outlier scores (docs/calibration.md): max over channels of |r - median| / (k * max(1.4826
+// MAD, floor)), median and MAD taken over the currently kept samples only. Above
+// kMedianSamples kept samples the median and MAD come from every k-th kept sample (at least
+// kMedianSamples of them): their sampling error is then ~2 % of sigma, and the cost no longer
+// grows with N.
 constexpr std::size_t kMedianSamples = 8192;
 
-std::vector<double> outlier_scores(const Channels& channels, const std::vector<bool>& kept, double k_sigma) {
+struct Scores {
+  /// Samples over the threshold (score > 1, or not a number), with their scores (+inf for NaN).
+  std::vector<std::pair<std::size_t, double>> over;
+  /// Every sample's score (NaN as +inf), when asked for.
+  std::vector<double> all;
+};
+
+Scores outlier_scores(const Channels& channels, std::span<const Sample> samples, const std::vector<bool>& kept,
+                      double k_sigma, bool want_all) {
   const std::size_t n = kept.size();
-  std::vector<double> score(n, 0.0);
+  const int nc = channels.count();
   const auto kept_count = static_cast<std::size_t>(std::count(kept.begin(), kept.end(), true));
   const std::size_t stride = std::max<std::size_t>(1, kept_count / kMedianSamples);
-  std::vector<double> kept_values;
-  kept_values.reserve(kept_count / stride + 1);
-  for (std::size_t c = 0; c < channels.values.size(); ++c) {
-    const auto& r = channels.values[c];
-    kept_values.clear();
-    std::size_t k = 0;
-    for (std::size_t i = 0; i < n; ++i) {
-      if (kept[i] && k++ % stride == 0) kept_values.push_back(r[i]);
-    }
-    const double med = median_in_place(kept_values);
-    for (double& v : kept_values) v = std::abs(v - med);
-    const double sigma = std::max(1.4826 * median_in_place(kept_values), channels.floors[c]);
-    for (std::size_t i = 0; i < n; ++i) score[i] = std::max(score[i], std::abs(r[i] - med) / (k_sigma * sigma));
+  std::array<std::vector<double>, kMaxChannels> values;
+  for (int c = 0; c < nc; ++c) values[static_cast<std::size_t>(c)].reserve(kept_count / stride + 1);
+  std::array<double, kMaxChannels> r{};
+  std::size_t k = 0;
+  for (std::size_t i = 0; i < n; ++i) {
+    if (!kept[i] || k++ % stride != 0) continue;
+    channels.evaluate(samples[i], r);
+    for (int c = 0; c < nc; ++c) values[static_cast<std::size_t>(c)].push_back(r[static_cast<std::size_t>(c)]);
   }
-  return score;
+  std::array<double, kMaxChannels> median{};
+  std::array<double, kMaxChannels> inv_width{};
+  for (int c = 0; c < nc; ++c) {
+    auto& v = values[static_cast<std::size_t>(c)];
+    const double med = median_in_place(v);
+    for (double& x : v) x = std::abs(x - med);
+    const double sigma = std::max(1.4826 * median_in_place(v), channels.floor(c));
+    median[static_cast<std::size_t>(c)] = med;
+    inv_width[static_cast<std::size_t>(c)] = 1.0 / (k_sigma * sigma);
+  }
+  Scores scores;
+  if (want_all) scores.all.resize(n);
+  for (std::size_t i = 0; i < n; ++i) {
+    channels.evaluate(samples[i], r);
+    double score = 0.0;
+    for (int c = 0; c < nc; ++c) {
+      const auto cc = static_cast<std::size_t>(c);
+      score = std::max(score, std::abs(r[cc] - median[cc]) * inv_width[cc]);
+      if (std::isnan(r[cc])) score = std::numeric_limits<double>::infinity();
+    }
+    if (want_all) scores.all[i] = score;
+    if (!(score <= 1.0)) scores.over.emplace_back(i, score);
+  }
+  return scores;
 }
 
 // Robust centre of the raw magnetometer readings: a sphere fitted by iteratively reweighted
@@ -388,6 +469,7 @@ std::vector<double> outlier_scores(const Channels& channels, const std::vector<b
 Eigen::Vector3d robust_sphere_centre(std::span<const Sample> samples) {
   const std::size_t stride = std::max<std::size_t>(1, samples.size() / 2048);
   std::vector<Eigen::Vector3d> m;
+  m.reserve(samples.size() / stride + 1);
   for (std::size_t i = 0; i < samples.size(); i += stride) m.push_back(samples[i].mag_raw_uT);
   std::vector<double> x(m.size()), y(m.size()), z(m.size());
   for (std::size_t i = 0; i < m.size(); ++i) {
@@ -396,12 +478,14 @@ Eigen::Vector3d robust_sphere_centre(std::span<const Sample> samples) {
     z[i] = m[i].z();
   }
   Eigen::Vector3d centre(median_in_place(x), median_in_place(y), median_in_place(z));
-  std::vector<double> r(m.size());
+  std::vector<double>& r = x;  // reused
+  std::vector<double>& r_sorted = y;
   for (std::size_t i = 0; i < m.size(); ++i) r[i] = safe_norm(m[i] - centre);
-  std::vector<double> r_sorted = r;
+  r_sorted = r;
   const double r0 = median_in_place(r_sorted);
   if (!(r0 > 0.0) || !std::isfinite(r0)) return centre;
   std::vector<Eigen::Vector3d> near;
+  near.reserve(m.size());
   for (std::size_t i = 0; i < m.size(); ++i) {
     if (r[i] <= 3.0 * r0) near.push_back((m[i] - centre) / r0);  // scaled to ~unit radius
   }
@@ -409,6 +493,8 @@ Eigen::Vector3d robust_sphere_centre(std::span<const Sample> samples) {
   // |y|^2 = 2 c . y + k, k = R^2 - |c|^2, weighted.
   std::vector<double> w(near.size(), 1.0);
   std::vector<double> e(near.size());
+  std::vector<double>& abs_e = z;
+  abs_e.resize(near.size());
   Eigen::Vector3d c = Eigen::Vector3d::Zero();
   for (int it = 0; it < 4; ++it) {
     Eigen::Matrix4d normal = Eigen::Matrix4d::Zero();
@@ -424,7 +510,6 @@ Eigen::Vector3d robust_sphere_centre(std::span<const Sample> samples) {
     c = sol.head<3>();
     const double radius = std::sqrt(radius_sq);
     for (std::size_t i = 0; i < near.size(); ++i) e[i] = (near[i] - c).norm() - radius;
-    std::vector<double> abs_e(e.size());
     for (std::size_t i = 0; i < e.size(); ++i) abs_e[i] = std::abs(e[i]);
     const double scale = std::max(1.4826 * median_in_place(abs_e), 1e-3);
     for (std::size_t i = 0; i < near.size(); ++i) {
@@ -449,6 +534,8 @@ std::vector<bool> robust_start(std::span<const Sample> samples, double fraction,
   // Medians from at most ~4096 readings (a strided subsample): only a gross screen.
   const std::size_t stride = std::max<std::size_t>(1, n / 4096);
   std::vector<double> radius, accel;
+  radius.reserve(n / stride + 1);
+  accel.reserve(n / stride + 1);
   for (std::size_t i = 0; i < n; i += stride) {
     radius.push_back(safe_norm(samples[i].mag_raw_uT - centre));
     accel.push_back(safe_norm(samples[i].accel_raw_mps2));
@@ -522,21 +609,28 @@ std::string implausibility(const Calibration& cal, const PlausibilityOptions& o)
   return {};
 }
 
-CalibrationOutcome calibrate_with(std::span<const Sample> samples, Method method, const CalibrationOptions& options) {
+// The outlier procedure of one method (calibration.hpp, OutlierOptions), its final fit and the
+// samples that fit used.
+struct Procedure {
+  CalibrationOutcome outcome;
+  FitAttempt best;
+};
+
+Procedure run_procedure(std::span<const Sample> samples, Method method, const CalibrationOptions& options) {
   // cia-joint weighs every residual by the noise: a spike left in would pull all parameters at
-  // once. Its samples are therefore those the robust cia procedure keeps; its own rounds then
-  // judge every sample again against the joint fit.
-  std::vector<bool> start_kept;
+  // once. Its samples are therefore those the robust cia procedure keeps, and its first fit
+  // starts from that procedure's cia fit; its own rounds then judge every sample again against
+  // the joint fit.
+  Procedure cia;
+  bool from_cia = false;
   if (method == Method::cia_joint && options.outliers.enabled) {
     CalibrationOptions cia_options = options;
     cia_options.plausibility.enabled = false;
-    const CalibrationOutcome cia = calibrate_with(samples, Method::cia, cia_options);
-    if (cia.status == FitStatus::ok) {
-      start_kept.resize(samples.size());
-      for (std::size_t i = 0; i < samples.size(); ++i) start_kept[i] = !cia.rejected[i];
-    }
+    cia = run_procedure(samples, Method::cia, cia_options);
+    from_cia = cia.outcome.status == FitStatus::ok;
   }
-  CalibrationOutcome outcome;
+  Procedure result;
+  CalibrationOutcome& outcome = result.outcome;
   const std::size_t n = samples.size();
   outcome.rejected.assign(n, false);
   outcome.calibration.method = method;
@@ -547,35 +641,36 @@ CalibrationOutcome calibrate_with(std::span<const Sample> samples, Method method
                                           static_cast<double>(n)));
   std::vector<bool> kept(n, true);
   bool concentrated = false;
-  if (!start_kept.empty()) {
-    kept = start_kept;
+  if (from_cia) {
+    for (std::size_t i = 0; i < n; ++i) kept[i] = !cia.outcome.rejected[i];
     concentrated = true;  // already done by the cia pass
   } else if (options.outliers.enabled) {
     kept = robust_start(samples, options.outliers.gross_fraction, options.outliers.accel_gross_fraction, max_rejected);
   }
   const bool screened = std::find(kept.begin(), kept.end(), false) != kept.end();
-  FitAttempt best;
+  FitAttempt& best = result.best;
   const int rounds = options.outliers.enabled ? std::max(0, options.outliers.max_rounds) : 0;
-  std::vector<Sample> subset;
-  subset.reserve(n);
-  const auto fit_kept = [&](const std::vector<bool>& which) {
-    if (std::find(which.begin(), which.end(), false) == which.end()) return fit_once(samples, method, options);
-    subset.clear();
+  std::vector<std::uint32_t> index;
+  const auto subset_of = [&](const std::vector<bool>& which) {
+    if (std::find(which.begin(), which.end(), false) == which.end()) return SampleSet(samples);
+    index.clear();
     for (std::size_t i = 0; i < n; ++i) {
-      if (which[i]) subset.push_back(samples[i]);
+      if (which[i]) index.push_back(static_cast<std::uint32_t>(i));
     }
-    return fit_once(subset, method, options);
+    return SampleSet(samples, index);
   };
-  const auto scores_of = [&](const FitAttempt& fit, const std::vector<bool>& which) {
-    return outlier_scores(residual_channels(fit, samples, method, options), which, options.outliers.k_sigma);
+  const auto fit_kept = [&](const std::vector<bool>& which) { return fit_once(subset_of(which), method, options); };
+  const auto scores_of = [&](const FitAttempt& fit, const std::vector<bool>& which, bool want_all) {
+    return outlier_scores(Channels(fit, method, options), samples, which, options.outliers.k_sigma, want_all);
   };
   for (int round = 0;; ++round) {
-    FitAttempt attempt = fit_kept(kept);
+    FitAttempt attempt =
+        round == 0 && from_cia ? joint_from(subset_of(kept), cia.best, options) : fit_kept(kept);
     if (attempt.status != FitStatus::ok) {
       if (round == 0) {
         outcome.status = attempt.status;
         outcome.message = attempt.message;
-        return outcome;
+        return result;
       }
       break;  // keep the previous round's fit and its rejections
     }
@@ -584,24 +679,19 @@ CalibrationOutcome calibrate_with(std::span<const Sample> samples, Method method
     if (round >= rounds || max_rejected == 0) break;
     // Every sample, rejected ones included, is judged against the current fit, so a sample
     // rejected because an outlier distorted the first fit comes back once the fit is clean.
-    std::vector<double> score = scores_of(best, kept);
-    std::vector<std::size_t> order;
-    for (std::size_t i = 0; i < n; ++i) {
-      if (!(score[i] <= 1.0)) order.push_back(i);
-    }
     // A few tail samples of clean data (or a lone spike) need no concentration: the rounds
     // below handle them. Gross samples or more than 1 % over the threshold do.
-    if (!concentrated && (screened || order.size() * 100 > n)) {
+    Scores scores = scores_of(best, kept, false);
+    if (!concentrated && (screened || scores.over.size() * 100 > n)) {
       // Contaminated data: several outliers bend the first fit and inflate the MAD of every
       // residual, so some hide below the threshold. Concentration steps (as in least trimmed
       // squares) refit on the samples with the lowest scores, leaving out as many as may be
       // rejected, until that set is stable; the rounds below then start from a clean fit and
       // bring every good sample back.
       concentrated = true;
-      const std::size_t suspect = static_cast<std::size_t>(std::count(kept.begin(), kept.end(), false)) + order.size();
-      for (double& v : score) {
-        if (std::isnan(v)) v = std::numeric_limits<double>::infinity();
-      }
+      const std::size_t suspect =
+          static_cast<std::size_t>(std::count(kept.begin(), kept.end(), false)) + scores.over.size();
+      scores = scores_of(best, kept, true);
       // The largest trim whose fits succeed: as many as may be rejected first, then half of
       // that, then twice the suspects (leaving out every pitch +-90 sample can make a two-axis
       // accelerometer fit degenerate).
@@ -611,10 +701,11 @@ CalibrationOutcome calibrate_with(std::span<const Sample> samples, Method method
       for (const std::size_t trim : trims) {
         if (trim == 0) continue;
         std::vector<bool> trial_kept = kept;
-        std::vector<double> trial_score = score;
+        Scores trial_scores = scores;
         FitAttempt trial_best;
         bool fitted = false;
         for (int step = 0; step < 4; ++step) {
+          const std::vector<double>& trial_score = trial_scores.all;
           std::vector<std::size_t> by_score(n);
           for (std::size_t i = 0; i < n; ++i) by_score[i] = i;
           std::stable_sort(by_score.begin(), by_score.end(),
@@ -627,33 +718,27 @@ CalibrationOutcome calibrate_with(std::span<const Sample> samples, Method method
           fitted = true;
           trial_kept = std::move(core);
           trial_best = std::move(trimmed);
-          trial_score = scores_of(trial_best, trial_kept);
-          for (double& v : trial_score) {
-            if (std::isnan(v)) v = std::numeric_limits<double>::infinity();
-          }
+          trial_scores = scores_of(trial_best, trial_kept, true);
         }
         if (!fitted) continue;
         kept = std::move(trial_kept);
         best = std::move(trial_best);
-        score = std::move(trial_score);
+        scores = std::move(trial_scores);
         break;
       }
-      order.clear();
-      for (std::size_t i = 0; i < n; ++i) {
-        if (!(score[i] <= 1.0)) order.push_back(i);
-      }
     }
-    std::sort(order.begin(), order.end(), [&](std::size_t a, std::size_t b) { return score[a] > score[b]; });
+    std::vector<std::pair<std::size_t, double>>& order = scores.over;
+    std::sort(order.begin(), order.end(), [](const auto& a, const auto& b) { return a.second > b.second; });
     if (order.size() > max_rejected) order.resize(max_rejected);
     std::vector<bool> next(n, true);
-    for (std::size_t i : order) next[i] = false;
+    for (const auto& o : order) next[o.first] = false;
     if (next == kept) {
       for (std::size_t i = 0; i < n; ++i) outcome.rejected[i] = !kept[i];
       break;
     }
     kept = std::move(next);
   }
-  outcome.calibration = std::move(best.calibration);
+  outcome.calibration = best.calibration;
   Quality& q = outcome.calibration.quality;
   q.samples_total = n;
   q.samples_rejected = static_cast<std::size_t>(std::count(outcome.rejected.begin(), outcome.rejected.end(), true));
@@ -662,10 +747,14 @@ CalibrationOutcome calibrate_with(std::span<const Sample> samples, Method method
   if (!why.empty()) {
     outcome.status = FitStatus::implausible;
     outcome.message = std::string(to_string(method)) + " fit is implausible: " + why;
-    return outcome;
+    return result;
   }
   outcome.status = FitStatus::ok;
-  return outcome;
+  return result;
+}
+
+CalibrationOutcome calibrate_with(std::span<const Sample> samples, Method method, const CalibrationOptions& options) {
+  return run_procedure(samples, method, options).outcome;
 }
 
 }  // namespace

@@ -1,11 +1,14 @@
 // Constant intersection angle solvers (see cia.hpp for the method and conventions).
 #include "compass/calib/cia.hpp"
+#include "fit_internals.hpp"
 #include "scalar_search.hpp"
 
 #include <algorithm>
+#include <array>
 #include <cmath>
 #include <limits>
 #include <numbers>
+#include <utility>
 #include <vector>
 
 #include <Eigen/Dense>
@@ -14,61 +17,76 @@
 
 namespace compass::calib {
 
+namespace detail {
+
+void CiaMoments::add(const Eigen::Vector3d& h_used, const Eigen::Vector3d& g_unit, const Eigen::Vector3d& h_direction) {
+  Vector9d phi;
+  for (int j = 0; j < 3; ++j) phi.segment<3>(3 * j) = g_unit(j) * h_used;
+  for (int c = 0; c < 9; ++c) {
+    for (int r = c; r < 9; ++r) S(r, c) += phi(c) * phi(r);
+  }
+  s += phi;
+  n += 1.0;
+  g_scatter.noalias() += g_unit * g_unit.transpose();
+  h_scatter.noalias() += h_direction * h_direction.transpose();
+}
+
+void CiaMoments::finish() { S = Matrix9d(S.selfadjointView<Eigen::Lower>()); }
+
+}  // namespace detail
+
 namespace {
+
+using detail::CiaMoments;
+using detail::Matrix9d;
+using detail::Vector9d;
 
 constexpr double kDegPerRad = 180.0 / std::numbers::pi;
 constexpr double kLCurveSign = -1.0;
 /// Singular values of Phi above this fraction of the largest count as informative.
 constexpr double kMinInformativeSingular = 1e-4;
 
-// Validates the two input arrays and returns the unit gravity directions (normalised), or a
-// status explaining why they cannot be used.
-FitStatus check_inputs(std::span<const Eigen::Vector3d> h, std::span<const Eigen::Vector3d> g, std::size_t min_samples,
-                       std::vector<Eigen::Vector3d>& g_unit) {
+// Validates the two input arrays and sums them into the solvers' moments (h normalised when
+// asked), or returns a status explaining why they cannot be used.
+FitStatus moments_of(std::span<const Eigen::Vector3d> h, std::span<const Eigen::Vector3d> g, std::size_t min_samples,
+                     bool normalize_h, CiaMoments& moments) {
   if (h.size() != g.size()) return FitStatus::invalid_input;
   for (std::size_t i = 0; i < h.size(); ++i) {
     if (!h[i].allFinite() || !g[i].allFinite()) return FitStatus::invalid_input;
   }
   if (h.size() < min_samples) return FitStatus::too_few_samples;
-  g_unit.resize(g.size());
   for (std::size_t i = 0; i < g.size(); ++i) {
     const double gn = g[i].norm();
     const double hn = h[i].norm();
     if (!(gn > 1e-12) || !(hn > 1e-12)) return FitStatus::invalid_input;
-    g_unit[i] = g[i] / gn;
+    const Eigen::Vector3d direction = h[i] / hn;
+    moments.add(normalize_h ? direction : h[i], g[i] / gn, direction);
   }
-  // Coverage: the gravity directions (and the field directions) must not all be parallel,
-  // otherwise the rotation about that common direction is unobservable.
-  auto spread = [](auto&& vec_of, std::size_t n) {
-    Eigen::Matrix3d scatter = Eigen::Matrix3d::Zero();
-    for (std::size_t i = 0; i < n; ++i) {
-      const Eigen::Vector3d u = vec_of(i);
-      scatter += u * u.transpose();
-    }
-    scatter /= static_cast<double>(n);
-    const Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> eig(scatter, Eigen::EigenvaluesOnly);
-    return eig.eigenvalues()(1);  // second smallest: ~0 when all directions are parallel
-  };
-  const double g_spread = spread([&](std::size_t i) { return g_unit[i]; }, g.size());
-  const double h_spread = spread([&](std::size_t i) { return Eigen::Vector3d(h[i].normalized()); }, h.size());
-  if (!(g_spread > 1e-8) || !(h_spread > 1e-8)) return FitStatus::degenerate_coverage;
+  moments.finish();
   return FitStatus::ok;
 }
 
-// The field vectors the solvers use: unit length (default) or as given. check_inputs has
-// already rejected zero and non-finite vectors.
-std::vector<Eigen::Vector3d> prepare_h(std::span<const Eigen::Vector3d> h, bool normalize) {
-  std::vector<Eigen::Vector3d> out(h.begin(), h.end());
-  if (normalize) {
-    for (auto& v : out) v.normalize();
-  }
-  return out;
+// Coverage: the gravity directions (and the field directions) must not all be parallel,
+// otherwise the rotation about that common direction is unobservable.
+bool spread_enough(const CiaMoments& m) {
+  auto second_smallest = [&](const Eigen::Matrix3d& scatter) {
+    const Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> eig(scatter / m.n, Eigen::EigenvaluesOnly);
+    return eig.eigenvalues()(1);  // ~0 when all directions are parallel
+  };
+  return second_smallest(m.g_scatter) > 1e-8 && second_smallest(m.h_scatter) > 1e-8;
 }
 
 Eigen::Matrix3d exp_so3(const Eigen::Vector3d& w) {
   const double angle = w.norm();
   if (angle < 1e-300) return Eigen::Matrix3d::Identity();
   return Eigen::AngleAxisd(angle, w / angle).toRotationMatrix();
+}
+
+// One step of the polar iteration: a product of rotations is orthonormal to rounding; this
+// keeps it so over many iterations (to second order in the rounding, as the SVD projection).
+Eigen::Matrix3d orthonormalised(const Eigen::Matrix3d& r) {
+  const Eigen::Matrix3d e = Eigen::Matrix3d::Identity() - r.transpose() * r;
+  return r + 0.5 * r * e;
 }
 
 double rotation_angle_deg(const Eigen::Matrix3d& r) {
@@ -84,16 +102,56 @@ double condition_of(const Eigen::VectorXd& s) {
   return smax / smin;
 }
 
-// Residual statistics of g^T R h - c for a given R: returns (mean of g^T R h, rms about it).
-std::pair<double, double> dot_stats(std::span<const Eigen::Vector3d> h, const std::vector<Eigen::Vector3d>& g,
-                                    const Eigen::Matrix3d& r) {
+Vector9d row_major(const Eigen::Matrix3d& r) {
+  Vector9d x;
+  for (int j = 0; j < 3; ++j) {
+    for (int k = 0; k < 3; ++k) x(3 * j + k) = r(j, k);
+  }
+  return x;
+}
+
+// Sum of (g^T R h - c)^2 from the moments. It is a difference of terms ~N c^2 and loses about
+// five digits to cancellation: good for reporting, not for comparing two nearby costs
+// (cost_change does that).
+double moment_cost(const CiaMoments& m, const Eigen::Matrix3d& r, double c) {
+  const Vector9d x = row_major(r);
+  return std::max(0.0, x.dot(m.S * x) - 2.0 * c * m.s.dot(x) + m.n * c * c);
+}
+
+// cost(x2, c2) - cost(x, c) written in the residuals at (x, c): S x - c s = sum phi r_i and
+// s . x - N c = sum r_i carry no cancellation, so the change is exact to rounding of its own size.
+double cost_change(const CiaMoments& m, const Vector9d& x, double c, const Vector9d& x2, double c2) {
+  const Vector9d d = x2 - x;
+  const double dc = c2 - c;
+  const Vector9d r9 = m.S * x - c * m.s;
+  const double r1 = m.s.dot(x) - m.n * c;
+  return 2.0 * d.dot(r9) - 2.0 * dc * r1 + d.dot(m.S * d) - 2.0 * dc * m.s.dot(d) + m.n * dc * dc;
+}
+
+// (mean of g^T R h, rms about it) from the moments.
+std::pair<double, double> moment_dot_stats(const CiaMoments& m, const Eigen::Matrix3d& r) {
+  const double mean = m.s.dot(row_major(r)) / m.n;
+  return {mean, std::sqrt(moment_cost(m, r, mean) / m.n)};
+}
+
+std::pair<double, double> dot_stats(const CiaMoments& m, const Eigen::Matrix3d& r, const detail::CiaDotStats& exact) {
+  return exact ? exact(r) : moment_dot_stats(m, r);
+}
+
+// Residual statistics of g^T R h - c for a given R over arrays: (mean of g^T R h, rms about it).
+std::pair<double, double> array_dot_stats(std::span<const Eigen::Vector3d> h, std::span<const Eigen::Vector3d> g,
+                                          bool normalize_h, const Eigen::Matrix3d& r) {
   const auto n = static_cast<double>(h.size());
+  auto dot = [&](std::size_t i) {
+    const Eigen::Vector3d hv = normalize_h ? Eigen::Vector3d(h[i].normalized()) : h[i];
+    return g[i].normalized().dot(r * hv);
+  };
   double sum = 0.0;
-  for (std::size_t i = 0; i < h.size(); ++i) sum += g[i].dot(r * h[i]);
+  for (std::size_t i = 0; i < h.size(); ++i) sum += dot(i);
   const double mean = sum / n;
   double ss = 0.0;
   for (std::size_t i = 0; i < h.size(); ++i) {
-    const double e = g[i].dot(r * h[i]) - mean;
+    const double e = dot(i) - mean;
     ss += e * e;
   }
   return {mean, std::sqrt(ss / n)};
@@ -109,44 +167,67 @@ struct TikhonovEval {
   double dof;          // N - trace(A_lambda)
 };
 
-TikhonovEval tikhonov_eval(const Eigen::VectorXd& s, const Eigen::VectorXd& z, double y_sq, double n, double lambda) {
+// What every lambda shares: beta = z / s over the nonzero singular values and |y_perp|^2.
+struct TikhonovSpectrum {
+  std::array<double, 9> s{};
+  std::array<double, 9> s2{};
+  std::array<double, 9> beta{};
+  int count = 0;
+  double y_perp_sq = 0.0;
+  double n = 0.0;
+};
+
+TikhonovSpectrum tikhonov_spectrum(const Eigen::VectorXd& s, const Eigen::VectorXd& z, double y_sq, double n) {
   // In the form of the SVD solution: residual = |y_perp|^2 + sum (1 - f)^2 beta^2, with
   // |y_perp|^2 = |y|^2 - sum beta^2 over the nonzero singular values.
-  const double l2 = lambda * lambda;
+  TikhonovSpectrum t;
   double beta_sq = 0.0;
   for (Eigen::Index i = 0; i < s.size(); ++i) {
-    if (s(i) > 0.0) beta_sq += (z(i) / s(i)) * (z(i) / s(i));
-  }
-  TikhonovEval e{std::max(0.0, y_sq - beta_sq), 0.0, n};
-  for (Eigen::Index i = 0; i < s.size(); ++i) {
     if (!(s(i) > 0.0)) continue;
-    const double s2 = s(i) * s(i);
-    const double f = s2 / (s2 + l2);
     const double beta = z(i) / s(i);
-    const double r = (1.0 - f) * beta;
+    beta_sq += beta * beta;
+    t.s[static_cast<std::size_t>(t.count)] = s(i);
+    t.s2[static_cast<std::size_t>(t.count)] = s(i) * s(i);
+    t.beta[static_cast<std::size_t>(t.count)] = beta;
+    ++t.count;
+  }
+  t.y_perp_sq = std::max(0.0, y_sq - beta_sq);
+  t.n = n;
+  return t;
+}
+
+TikhonovEval tikhonov_eval(const TikhonovSpectrum& t, double lambda) {
+  const double l2 = lambda * lambda;
+  TikhonovEval e{t.y_perp_sq, 0.0, t.n};
+  for (std::size_t i = 0; i < static_cast<std::size_t>(t.count); ++i) {
+    const double f = t.s2[i] / (t.s2[i] + l2);
+    const double r = (1.0 - f) * t.beta[i];
     e.residual_sq += r * r;
-    const double xi = f * beta / s(i);
+    const double xi = f * t.beta[i] / t.s[i];
     e.solution_sq += xi * xi;
     e.dof -= f;
   }
   return e;
 }
 
-double gcv_value(const Eigen::VectorXd& s, const Eigen::VectorXd& z, double y_sq, double n, double lambda) {
-  const TikhonovEval e = tikhonov_eval(s, z, y_sq, n, lambda);
+double gcv_value(const TikhonovSpectrum& t, double lambda) {
+  const TikhonovEval e = tikhonov_eval(t, lambda);
   if (!(e.dof > 0.0)) return std::numeric_limits<double>::max();
   return e.residual_sq / (e.dof * e.dof);
 }
+
+// 10^t.
+double exp10(double t) { return std::exp(t * std::numbers::ln10); }
 
 // Signed curvature of the L-curve (x, y) = (log |Phi x - y|, log |x|) at log10(lambda) = t,
 // by central differences in t. The L-curve corner (Hansen, "Rank-deficient and discrete
 // ill-posed problems", 1998, ch. 7) is where it turns from the flat branch (residual falling,
 // solution norm steady) to the steep one (solution norm growing on noise): the point of
 // largest curvature with the corner's orientation.
-double l_curve_curvature(const Eigen::VectorXd& s, const Eigen::VectorXd& z, double y_sq, double n, double t) {
+double l_curve_curvature(const TikhonovSpectrum& t_spec, double t) {
   constexpr double kH = 0.02;
   auto point = [&](double tt) {
-    const TikhonovEval e = tikhonov_eval(s, z, y_sq, n, std::pow(10.0, tt));
+    const TikhonovEval e = tikhonov_eval(t_spec, exp10(tt));
     return Eigen::Vector2d(0.5 * std::log(std::max(e.residual_sq, 1e-300)), 0.5 * std::log(std::max(e.solution_sq, 1e-300)));
   };
   const Eigen::Vector2d p0 = point(t - kH);
@@ -165,8 +246,8 @@ double search_log_lambda(F&& objective, double lo, double hi) {
   return detail::minimize_on_grid_then_golden(objective, lo, hi, 120, 40);
 }
 
-// Normal equations of the rows kron(g_i, h_i) (x[3j + k] = R(j, k)) with right-hand side 1:
-// Phi^T Phi, Phi^T y and their eigendecomposition (s = sqrt of the eigenvalues, descending).
+// Eigendecomposition of the normal equations Phi^T Phi of the rows kron(g_i, h_i)
+// (x[3j + k] = R(j, k)) with right-hand side 1 (s = sqrt of the eigenvalues, descending).
 struct LinearSystem {
   Eigen::VectorXd s;  // singular values of Phi, descending
   Eigen::MatrixXd v;  // right singular vectors (columns)
@@ -174,19 +255,8 @@ struct LinearSystem {
   double y_sq = 0.0;  // |y|^2 = N
 };
 
-LinearSystem linear_system(std::span<const Eigen::Vector3d> h, const std::vector<Eigen::Vector3d>& g) {
-  using Matrix9d = Eigen::Matrix<double, 9, 9>;
-  using Vector9d = Eigen::Matrix<double, 9, 1>;
-  Matrix9d normal = Matrix9d::Zero();
-  Vector9d rhs = Vector9d::Zero();
-  Vector9d row;
-  for (std::size_t i = 0; i < h.size(); ++i) {
-    for (int j = 0; j < 3; ++j) row.segment<3>(3 * j) = g[i](j) * h[i];
-    normal.selfadjointView<Eigen::Lower>().rankUpdate(row);
-    rhs += row;
-  }
-  normal = Matrix9d(normal.selfadjointView<Eigen::Lower>());
-  const Eigen::SelfAdjointEigenSolver<Matrix9d> eig(normal);
+LinearSystem linear_system(const CiaMoments& m) {
+  const Eigen::SelfAdjointEigenSolver<Matrix9d> eig(m.S);
   LinearSystem sys;
   sys.s.resize(9);
   sys.v.resize(9, 9);
@@ -194,8 +264,8 @@ LinearSystem linear_system(std::span<const Eigen::Vector3d> h, const std::vector
     sys.s(i) = std::sqrt(std::max(0.0, eig.eigenvalues()(8 - i)));
     sys.v.col(i) = eig.eigenvectors().col(8 - i);
   }
-  sys.z = sys.v.transpose() * rhs;
-  sys.y_sq = static_cast<double>(h.size());
+  sys.z = sys.v.transpose() * m.s;
+  sys.y_sq = m.n;
   return sys;
 }
 
@@ -209,8 +279,8 @@ Eigen::Matrix3d reshape_row_major(const Eigen::VectorXd& x) {
 
 // Rank-truncated linear solution (no regulariser): keep the singular values above the largest
 // relative gap. Used only as an alternative starting point for the SO(3) solver.
-Eigen::Matrix3d truncated_linear_start(std::span<const Eigen::Vector3d> h, const std::vector<Eigen::Vector3d>& g) {
-  const LinearSystem sys = linear_system(h, g);
+Eigen::Matrix3d truncated_linear_start(const CiaMoments& m) {
+  const LinearSystem sys = linear_system(m);
   const Eigen::VectorXd& s = sys.s;
   Eigen::Index keep = s.size();
   double best_gap = 1.0;
@@ -236,23 +306,30 @@ struct So3Run {
   int iterations = 0;
 };
 
-// Gauss-Newton normal equations J^T J and J^T r of the residuals g^T R h - c, accumulated
-// without forming the N x 4 Jacobian.
-void normal_equations(std::span<const Eigen::Vector3d> h, const std::vector<Eigen::Vector3d>& g,
-                      const Eigen::Matrix3d& r, double c, Eigen::Matrix4d& hess, Eigen::Vector4d& grad) {
-  hess.setZero();
-  grad.setZero();
-  Eigen::Vector4d row;
-  for (std::size_t i = 0; i < h.size(); ++i) {
-    const Eigen::Vector3d rh = r * h[i];
-    const Eigen::Vector3d& gi = g[i];
-    // d/d delta of g^T Exp(delta) R h at delta = 0: g^T (delta x Rh) = delta . (Rh x g).
-    row.head<3>() = rh.cross(gi);
-    row(3) = -1.0;
-    hess.selfadjointView<Eigen::Lower>().rankUpdate(row);
-    grad += (gi.dot(rh) - c) * row;
+// Gauss-Newton normal equations J^T J and J^T r of the residuals g^T R h - c from the moments.
+// The Jacobian row of a sample is (Rh x g, -1): d/d delta of g^T Exp(delta) R h at delta = 0 is
+// delta . (Rh x g). Rh x g = L phi with L (3 x 9) built from R (entry (a, 3c + k) is
+// eps_abc R(b, k)), so J^T J = [L S L^T, -L s; ., N] and J^T r = [L (S x - c s); N c - s . x].
+void normal_equations(const CiaMoments& m, const Eigen::Matrix3d& r, double c, Eigen::Matrix4d& hess,
+                      Eigen::Vector4d& grad) {
+  Eigen::Matrix<double, 3, 9> lever = Eigen::Matrix<double, 3, 9>::Zero();
+  for (int k = 0; k < 3; ++k) {
+    lever(0, 6 + k) = r(1, k);
+    lever(0, 3 + k) = -r(2, k);
+    lever(1, 0 + k) = r(2, k);
+    lever(1, 6 + k) = -r(0, k);
+    lever(2, 3 + k) = r(0, k);
+    lever(2, 0 + k) = -r(1, k);
   }
-  hess = Eigen::Matrix4d(hess.selfadjointView<Eigen::Lower>());
+  const Vector9d x = row_major(r);
+  const Eigen::Matrix<double, 3, 9> ls = lever * m.S;
+  hess.topLeftCorner<3, 3>() = ls * lever.transpose();
+  const Eigen::Vector3d cross = -(lever * m.s);
+  hess.topRightCorner<3, 1>() = cross;
+  hess.bottomLeftCorner<1, 3>() = cross.transpose();
+  hess(3, 3) = m.n;
+  grad.head<3>() = ls * x - c * (lever * m.s);
+  grad(3) = m.n * c - m.s.dot(x);
 }
 
 // Singular values (descending) and right singular vectors of the Jacobian from J^T J.
@@ -271,28 +348,18 @@ JacobianSpectrum spectrum_of(const Eigen::Matrix4d& hess) {
   return out;
 }
 
-double cost_of(std::span<const Eigen::Vector3d> h, const std::vector<Eigen::Vector3d>& g, const Eigen::Matrix3d& r,
-               double c) {
-  double sum = 0.0;
-  for (std::size_t i = 0; i < h.size(); ++i) {
-    const double e = g[i].dot(r * h[i]) - c;
-    sum += e * e;
-  }
-  return sum;
-}
-
-So3Run run_levenberg_marquardt(std::span<const Eigen::Vector3d> h, const std::vector<Eigen::Vector3d>& g,
-                               const Eigen::Matrix3d& start, const CiaSo3Options& options) {
+So3Run run_levenberg_marquardt(const CiaMoments& m, const Eigen::Matrix3d& start, const CiaSo3Options& options) {
   So3Run run;
   run.R = start;
-  run.c = dot_stats(h, g, start).first;
-  run.cost = cost_of(h, g, run.R, run.c);
+  run.c = moment_dot_stats(m, start).first;
+  run.cost = moment_cost(m, run.R, run.c);
   double mu = 1e-6;
   Eigen::Matrix4d hess;
   Eigen::Vector4d grad;
   for (int it = 1; it <= options.max_iterations; ++it) {
     run.iterations = it;
-    normal_equations(h, g, run.R, run.c, hess, grad);
+    normal_equations(m, run.R, run.c, hess, grad);
+    const Vector9d x = row_major(run.R);
     bool accepted = false;
     while (!accepted && mu < 1e16) {
       Eigen::Matrix4d damped = hess;
@@ -304,16 +371,16 @@ So3Run run_levenberg_marquardt(std::span<const Eigen::Vector3d> h, const std::ve
       }
       const Eigen::Matrix3d r_new = exp_so3(step.head<3>()) * run.R;
       const double c_new = run.c + step(3);
-      const double cost_new = cost_of(h, g, r_new, c_new);
+      const double change = cost_change(m, x, run.c, row_major(r_new), c_new);
       const double step_norm = step.norm();
-      if (cost_new <= run.cost) {
-        const double decrease = run.cost - cost_new;
-        run.R = nearest_rotation(r_new);  // keep exactly orthonormal
+      if (change <= 0.0) {
+        const double decrease = -change;
+        run.R = orthonormalised(r_new);
         run.c = c_new;
-        run.cost = cost_new;
+        run.cost = std::max(0.0, run.cost + change);
         mu = std::max(mu / 3.0, 1e-12);
         accepted = true;
-        if (step_norm < options.step_tolerance || decrease <= options.cost_tolerance * std::max(cost_new, 1e-300)) {
+        if (step_norm < options.step_tolerance || decrease <= options.cost_tolerance * std::max(run.cost, 1e-300)) {
           run.converged = true;
           return run;
         }
@@ -346,20 +413,24 @@ Eigen::Matrix3d nearest_rotation(const Eigen::Matrix3d& m) {
   return u * d * v.transpose();
 }
 
-CiaResult solve_cia_linear(std::span<const Eigen::Vector3d> h_input, std::span<const Eigen::Vector3d> g_body,
-                           const CiaLinearOptions& options) {
+namespace detail {
+
+CiaResult solve_cia_linear(const CiaMoments& moments, const CiaLinearOptions& options, const CiaDotStats& exact_stats) {
   CiaResult result;
-  std::vector<Eigen::Vector3d> g;
-  result.status = check_inputs(h_input, g_body, 9, g);
-  if (result.status != FitStatus::ok) return result;
-  const std::vector<Eigen::Vector3d> h_used = prepare_h(h_input, options.normalize_h);
-  const std::span<const Eigen::Vector3d> h_sphere(h_used);
+  if (moments.n < 9.0) {
+    result.status = FitStatus::too_few_samples;
+    return result;
+  }
+  if (!spread_enough(moments)) {
+    result.status = FitStatus::degenerate_coverage;
+    return result;
+  }
   if (options.lambda_rule == LambdaRule::fixed && !(std::isfinite(options.fixed_lambda) && options.fixed_lambda >= 0.0)) {
     result.status = FitStatus::invalid_input;
     return result;
   }
 
-  const LinearSystem sys = linear_system(h_sphere, g);
+  const LinearSystem sys = linear_system(moments);
   const Eigen::VectorXd& s = sys.s;
   result.singular_values = s;
   result.condition_number = condition_of(s);
@@ -373,9 +444,8 @@ CiaResult solve_cia_linear(std::span<const Eigen::Vector3d> h_input, std::span<c
     return result;
   }
 
-  const auto n = sys.y_sq;
   const Eigen::VectorXd& z = sys.z;
-  const double y_sq = sys.y_sq;
+  const TikhonovSpectrum spectrum = tikhonov_spectrum(s, z, sys.y_sq, sys.y_sq);
 
   // lambda search range: from well below the smallest useful singular value to the largest.
   const double lo = std::log10(smax) - 9.0;
@@ -386,13 +456,10 @@ CiaResult solve_cia_linear(std::span<const Eigen::Vector3d> h_input, std::span<c
       lambda = options.fixed_lambda;
       break;
     case LambdaRule::gcv:
-      lambda = std::pow(10.0, search_log_lambda(
-                                  [&](double t) { return gcv_value(s, z, y_sq, n, std::pow(10.0, t)); }, lo, hi));
+      lambda = exp10(search_log_lambda([&](double t) { return gcv_value(spectrum, exp10(t)); }, lo, hi));
       break;
     case LambdaRule::l_curve:
-      lambda = std::pow(10.0, search_log_lambda(
-                                  [&](double t) { return kLCurveSign * l_curve_curvature(s, z, y_sq, n, t); },
-                                  lo, hi));
+      lambda = exp10(search_log_lambda([&](double t) { return kLCurveSign * l_curve_curvature(spectrum, t); }, lo, hi));
       break;
   }
   result.lambda = lambda;
@@ -413,9 +480,7 @@ CiaResult solve_cia_linear(std::span<const Eigen::Vector3d> h_input, std::span<c
   // projection rebuilds that row from the two observed ones (R^T w = cross product).
   Eigen::Matrix3d x_observed = result.unprojected;
   {
-    Eigen::Matrix3d scatter = Eigen::Matrix3d::Zero();
-    for (const auto& gi : g) scatter += gi * gi.transpose();
-    const Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> eig(scatter);
+    const Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> eig(moments.g_scatter);
     if (options.rebuild_unobserved_row && eig.eigenvalues()(0) < options.planar_gravity_ratio * eig.eigenvalues()(2)) {
       result.unobserved_direction = eig.eigenvectors().col(0);
       if (result.unobserved_direction.maxCoeff() < -result.unobserved_direction.minCoeff()) {
@@ -430,7 +495,7 @@ CiaResult solve_cia_linear(std::span<const Eigen::Vector3d> h_input, std::span<c
     return result;
   }
   const Eigen::Matrix3d r = nearest_rotation(x_observed);
-  const auto [mean, rms] = dot_stats(h_sphere, g, r);
+  const auto [mean, rms] = dot_stats(moments, r, exact_stats);
   result.R = r;
   result.dot_c = mean;
   result.residual_rms = rms;
@@ -439,14 +504,16 @@ CiaResult solve_cia_linear(std::span<const Eigen::Vector3d> h_input, std::span<c
   return result;
 }
 
-CiaResult solve_cia_so3(std::span<const Eigen::Vector3d> h_input, std::span<const Eigen::Vector3d> g_body,
-                        const CiaSo3Options& options) {
+CiaResult solve_cia_so3(const CiaMoments& moments, const CiaSo3Options& options, const CiaDotStats& exact_stats) {
   CiaResult result;
-  std::vector<Eigen::Vector3d> g;
-  result.status = check_inputs(h_input, g_body, 6, g);
-  if (result.status != FitStatus::ok) return result;
-  const std::vector<Eigen::Vector3d> h_used = prepare_h(h_input, options.normalize_h);
-  const std::span<const Eigen::Vector3d> h_sphere(h_used);
+  if (moments.n < 6.0) {
+    result.status = FitStatus::too_few_samples;
+    return result;
+  }
+  if (!spread_enough(moments)) {
+    result.status = FitStatus::degenerate_coverage;
+    return result;
+  }
   if (!options.initial_R.allFinite() || options.max_iterations < 1) {
     result.status = FitStatus::invalid_input;
     return result;
@@ -457,7 +524,7 @@ CiaResult solve_cia_so3(std::span<const Eigen::Vector3d> h_input, std::span<cons
   {
     Eigen::Matrix4d hess;
     Eigen::Vector4d grad;
-    normal_equations(h_sphere, g, start, dot_stats(h_sphere, g, start).first, hess, grad);
+    normal_equations(moments, start, moment_dot_stats(moments, start).first, hess, grad);
     const Eigen::VectorXd s = spectrum_of(hess).s;
     if (!(s(3) > options.degeneracy_tolerance * s(0))) {
       result.singular_values = s;
@@ -468,9 +535,9 @@ CiaResult solve_cia_so3(std::span<const Eigen::Vector3d> h_input, std::span<cons
     }
   }
 
-  So3Run best = run_levenberg_marquardt(h_sphere, g, start, options);
+  So3Run best = run_levenberg_marquardt(moments, start, options);
   if (options.retry_from_linear && !best.converged) {
-    const So3Run alt = run_levenberg_marquardt(h_sphere, g, truncated_linear_start(h_sphere, g), options);
+    const So3Run alt = run_levenberg_marquardt(moments, truncated_linear_start(moments), options);
     if (alt.converged || alt.cost < best.cost) {
       const int total = best.iterations + alt.iterations;
       best = alt;
@@ -480,7 +547,7 @@ CiaResult solve_cia_so3(std::span<const Eigen::Vector3d> h_input, std::span<cons
 
   Eigen::Matrix4d hess;
   Eigen::Vector4d grad;
-  normal_equations(h_sphere, g, best.R, best.c, hess, grad);
+  normal_equations(moments, best.R, best.c, hess, grad);
   const JacobianSpectrum spectrum = spectrum_of(hess);
   const Eigen::VectorXd s = spectrum.s;
   result.singular_values = s;
@@ -492,8 +559,10 @@ CiaResult solve_cia_so3(std::span<const Eigen::Vector3d> h_input, std::span<cons
     return result;
   }
 
-  const auto n = static_cast<double>(h_sphere.size());
-  const double sigma2 = best.cost / std::max(1.0, n - 4.0);
+  const auto [mean, rms] = dot_stats(moments, best.R, exact_stats);
+  // Sum of (e_i - c)^2 = N (rms^2 + (mean - c)^2).
+  const double cost = exact_stats ? moments.n * (rms * rms + (mean - best.c) * (mean - best.c)) : best.cost;
+  const double sigma2 = cost / std::max(1.0, moments.n - 4.0);
   Eigen::Matrix4d inv_hess = Eigen::Matrix4d::Zero();
   for (Eigen::Index i = 0; i < 4; ++i) {
     inv_hess += spectrum.v.col(i) * spectrum.v.col(i).transpose() / (s(i) * s(i));
@@ -502,13 +571,36 @@ CiaResult solve_cia_so3(std::span<const Eigen::Vector3d> h_input, std::span<cons
   result.rotation_sigma_deg = result.covariance.diagonal().head<3>().cwiseMax(0.0).cwiseSqrt() * kDegPerRad;
 
   result.R = best.R;
-  const auto [mean, rms] = dot_stats(h_sphere, g, best.R);
   result.dot_c = mean;
   result.residual_rms = rms;
   result.rotation_angle_deg = rotation_angle_deg(best.R);
   result.status = best.converged ? FitStatus::ok : FitStatus::did_not_converge;
   if (!best.converged) result.R = Eigen::Matrix3d::Identity();
   return result;
+}
+
+}  // namespace detail
+
+CiaResult solve_cia_linear(std::span<const Eigen::Vector3d> h_input, std::span<const Eigen::Vector3d> g_body,
+                           const CiaLinearOptions& options) {
+  CiaMoments moments;
+  CiaResult result;
+  result.status = moments_of(h_input, g_body, 9, options.normalize_h, moments);
+  if (result.status != FitStatus::ok) return result;
+  return detail::solve_cia_linear(moments, options, [&](const Eigen::Matrix3d& r) {
+    return array_dot_stats(h_input, g_body, options.normalize_h, r);
+  });
+}
+
+CiaResult solve_cia_so3(std::span<const Eigen::Vector3d> h_input, std::span<const Eigen::Vector3d> g_body,
+                        const CiaSo3Options& options) {
+  CiaMoments moments;
+  CiaResult result;
+  result.status = moments_of(h_input, g_body, 6, options.normalize_h, moments);
+  if (result.status != FitStatus::ok) return result;
+  return detail::solve_cia_so3(moments, options, [&](const Eigen::Matrix3d& r) {
+    return array_dot_stats(h_input, g_body, options.normalize_h, r);
+  });
 }
 
 }  // namespace compass::calib

@@ -1,6 +1,7 @@
 // Joint maximum-likelihood fit of magnetometer and accelerometer under both constraints
 // (cia_joint.hpp).
 #include "compass/calib/cia_joint.hpp"
+#include "fit_internals.hpp"
 
 #include <algorithm>
 #include <array>
@@ -18,16 +19,17 @@ namespace {
 
 constexpr double kDegPerRad = 180.0 / std::numbers::pi;
 constexpr std::size_t kMinSamples = 12;
-// Parameter layout: Q row-major (0..8), b (9..11), U upper triangle (12..17, in kUpper order),
-// b_a (18..20), c = sin(dip) (21).
-constexpr int kP = 22;
-constexpr int kU = 12;
-constexpr int kBa = 18;
-constexpr int kC = 21;
+// Parameters: Q row-major (0..8), b (9..11), then the free accelerometer parameters (entries of
+// U's upper triangle in kUpper order, then biases, those the data excite), c = sin(dip) last.
+constexpr int kMag = 12;
+constexpr int kMaxFree = 22;
 constexpr std::array<std::pair<int, int>, 6> kUpper{{{0, 0}, {0, 1}, {0, 2}, {1, 1}, {1, 2}, {2, 2}}};
+// Samples per block of Jacobian rows: the normal equations are accumulated as products of
+// these blocks (a few cache-friendly matrix products instead of a rank-1 update per residual).
+constexpr int kBlock = 64;
 
-using VecP = Eigen::Matrix<double, kP, 1>;
-using MatP = Eigen::Matrix<double, kP, kP>;
+using MatF = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, 0, kMaxFree, kMaxFree>;
+using VecF = Eigen::Matrix<double, Eigen::Dynamic, 1, 0, kMaxFree, 1>;
 
 struct State {
   Eigen::Matrix3d Q;
@@ -43,22 +45,38 @@ struct Weights {
   double dot = 1.0;
 };
 
-struct Problem {
-  std::span<const Eigen::Vector3d> m;
-  std::span<const Eigen::Vector3d> a;
-  double field = 1.0;
-  double gravity = 1.0;
+// Which accelerometer parameters are free.
+struct Layout {
+  std::array<int, 6> upper{};  // indices into kUpper
+  int upper_count = 0;
+  std::array<int, 3> bias{};
+  int bias_count = 0;
+  int accel() const { return upper_count + bias_count; }
+  int free() const { return kMag + accel() + 1; }
 };
 
-State stepped(const State& s, const VecP& step) {
+struct Problem {
+  detail::Vec3View m;
+  detail::Vec3View a;
+  double field = 1.0;
+  double gravity = 1.0;
+  Layout layout;
+};
+
+State stepped(const State& s, const Layout& layout, const VecF& z) {
   State t = s;
   for (int k = 0; k < 3; ++k) {
-    for (int l = 0; l < 3; ++l) t.Q(k, l) += step(3 * k + l);
+    for (int l = 0; l < 3; ++l) t.Q(k, l) += z(3 * k + l);
   }
-  t.b += step.segment<3>(9);
-  for (std::size_t j = 0; j < kUpper.size(); ++j) t.U(kUpper[j].first, kUpper[j].second) += step(kU + static_cast<int>(j));
-  t.ba += step.segment<3>(kBa);
-  t.c += step(kC);
+  t.b += z.segment<3>(9);
+  for (int u = 0; u < layout.upper_count; ++u) {
+    const auto& e = kUpper[static_cast<std::size_t>(layout.upper[static_cast<std::size_t>(u)])];
+    t.U(e.first, e.second) += z(kMag + u);
+  }
+  for (int k = 0; k < layout.bias_count; ++k) {
+    t.ba(layout.bias[static_cast<std::size_t>(k)]) += z(kMag + layout.upper_count + k);
+  }
+  t.c += z(layout.free() - 1);
   return t;
 }
 
@@ -91,55 +109,88 @@ bool residual_sums(const Problem& p, const State& s, Sums& out) {
   return std::isfinite(out.mag + out.accel + out.dot);
 }
 
-// Gauss-Newton normal equations (lower triangle of H filled) and gradient J^T W r.
-void normal_equations(const Problem& p, const State& s, const Weights& w, MatP& H, VecP& grad) {
-  H.setZero();
-  grad.setZero();
-  Eigen::Matrix<double, 12, 12> h_mag = Eigen::Matrix<double, 12, 12>::Zero();
-  Eigen::Matrix<double, 9, 9> h_acc = Eigen::Matrix<double, 9, 9>::Zero();
-  Eigen::Matrix<double, 12, 1> j1;
-  Eigen::Matrix<double, 9, 1> j2;
-  VecP j3;
+// Gauss-Newton normal equations H = J^T W J and gradient J^T W r over the free parameters.
+// Rows of sqrt(W) J are gathered per block of samples and their products accumulated: the
+// field residual touches the magnetometer parameters, the gravity residual the accelerometer
+// ones, the angle residual all of them.
+void normal_equations(const Problem& p, const State& s, const Weights& w, MatF& H, VecF& grad) {
+  const Layout& layout = p.layout;
+  const int nf = layout.free();
+  const int na = layout.accel();
+  H.setZero(nf, nf);
+  grad.setZero(nf);
+  Eigen::Matrix<double, kMag, kMag> h_mag = Eigen::Matrix<double, kMag, kMag>::Zero();
+  Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, 0, 9, 9> h_acc = Eigen::MatrixXd::Zero(na, na);
+  Eigen::Matrix<double, kBlock, kMag> rows1;
+  Eigen::Matrix<double, kBlock, 9> rows2;
+  Eigen::Matrix<double, kBlock, kMaxFree> rows3;
+  Eigen::Matrix<double, kBlock, 1> res1;
+  Eigen::Matrix<double, kBlock, 1> res2;
+  Eigen::Matrix<double, kBlock, 1> res3;
+  const double sw1 = std::sqrt(w.mag);
+  const double sw2 = std::sqrt(w.accel);
+  const double sw3 = std::sqrt(w.dot);
+  const auto flush = [&](int count) {
+    const auto r1 = rows1.topRows(count);
+    h_mag.selfadjointView<Eigen::Lower>().rankUpdate(r1.transpose());
+    grad.head<kMag>() += r1.transpose() * res1.head(count);
+    if (na > 0) {
+      const auto r2 = rows2.topLeftCorner(count, na);
+      h_acc.selfadjointView<Eigen::Lower>().rankUpdate(r2.transpose());
+      grad.segment(kMag, na) += r2.transpose() * res2.head(count);
+    }
+    const auto r3 = rows3.topLeftCorner(count, nf);
+    H.selfadjointView<Eigen::Lower>().rankUpdate(r3.transpose());
+    grad += r3.transpose() * res3.head(count);
+  };
+  int k = 0;
   for (std::size_t i = 0; i < p.m.size(); ++i) {
     const Eigen::Vector3d dm = p.m[i] - s.b;
     const Eigen::Vector3d da = p.a[i] - s.ba;
     const Eigen::Vector3d h = s.Q * dm;
     const Eigen::Vector3d av = s.U * da;
     const double nh = h.norm();
-    const double na = av.norm();
+    const double nav = av.norm();
     const Eigen::Vector3d hu = h / nh;
-    const Eigen::Vector3d au = av / na;
-    const double r1 = nh / p.field - 1.0;
-    const double r2 = na / p.gravity - 1.0;
+    const Eigen::Vector3d au = av / nav;
     const double hd = hu.dot(au);
-    const double r3 = -hd - s.c;
     // d|h| = hu . dh, dh = dQ dm - Q db.
-    for (int k = 0; k < 3; ++k) j1.segment<3>(3 * k) = (hu(k) / p.field) * dm;
-    j1.segment<3>(9) = -(s.Q.transpose() * hu) / p.field;
-    for (std::size_t j = 0; j < kUpper.size(); ++j) {
-      j2(static_cast<int>(j)) = au(kUpper[j].first) * da(kUpper[j].second) / p.gravity;
+    for (int q = 0; q < 3; ++q) rows1.block<1, 3>(k, 3 * q) = (sw1 * hu(q) / p.field) * dm.transpose();
+    rows1.block<1, 3>(k, 9) = -(sw1 / p.field) * (s.Q.transpose() * hu).transpose();
+    res1(k) = sw1 * (nh / p.field - 1.0);
+    const Eigen::Vector3d ua = s.U.transpose() * au;
+    for (int u = 0; u < layout.upper_count; ++u) {
+      const auto& e = kUpper[static_cast<std::size_t>(layout.upper[static_cast<std::size_t>(u)])];
+      rows2(k, u) = sw2 * au(e.first) * da(e.second) / p.gravity;
     }
-    j2.segment<3>(6) = -(s.U.transpose() * au) / p.gravity;
-    // d(hu . au) = ph . dh + pa . da_cal.
+    for (int b = 0; b < layout.bias_count; ++b) {
+      rows2(k, layout.upper_count + b) = -sw2 * ua(layout.bias[static_cast<std::size_t>(b)]) / p.gravity;
+    }
+    res2(k) = sw2 * (nav / p.gravity - 1.0);
+    // d(hu . au) = ph . dh + pa . da_cal; the residual is -(hu . au) - c.
     const Eigen::Vector3d ph = (au - hd * hu) / nh;
-    const Eigen::Vector3d pa = (hu - hd * au) / na;
-    for (int k = 0; k < 3; ++k) j3.segment<3>(3 * k) = -ph(k) * dm;
-    j3.segment<3>(9) = s.Q.transpose() * ph;
-    for (std::size_t j = 0; j < kUpper.size(); ++j) {
-      j3(kU + static_cast<int>(j)) = -pa(kUpper[j].first) * da(kUpper[j].second);
+    const Eigen::Vector3d pa = (hu - hd * au) / nav;
+    for (int q = 0; q < 3; ++q) rows3.block<1, 3>(k, 3 * q) = (-sw3 * ph(q)) * dm.transpose();
+    rows3.block<1, 3>(k, 9) = sw3 * (s.Q.transpose() * ph).transpose();
+    const Eigen::Vector3d up = s.U.transpose() * pa;
+    for (int u = 0; u < layout.upper_count; ++u) {
+      const auto& e = kUpper[static_cast<std::size_t>(layout.upper[static_cast<std::size_t>(u)])];
+      rows3(k, kMag + u) = -sw3 * pa(e.first) * da(e.second);
     }
-    j3.segment<3>(kBa) = s.U.transpose() * pa;
-    j3(kC) = -1.0;
-    h_mag.selfadjointView<Eigen::Lower>().rankUpdate(j1, w.mag);
-    h_acc.selfadjointView<Eigen::Lower>().rankUpdate(j2, w.accel);
-    H.selfadjointView<Eigen::Lower>().rankUpdate(j3, w.dot);
-    grad.head<12>() += (w.mag * r1) * j1;
-    grad.segment<9>(kU) += (w.accel * r2) * j2;
-    grad += (w.dot * r3) * j3;
+    for (int b = 0; b < layout.bias_count; ++b) {
+      rows3(k, kMag + layout.upper_count + b) = sw3 * up(layout.bias[static_cast<std::size_t>(b)]);
+    }
+    rows3(k, nf - 1) = -sw3;
+    res3(k) = sw3 * (-hd - s.c);
+    if (++k == kBlock) {
+      flush(k);
+      k = 0;
+    }
   }
-  H.topLeftCorner<12, 12>() += Eigen::Matrix<double, 12, 12>(h_mag.selfadjointView<Eigen::Lower>());
-  H.block<9, 9>(kU, kU) += Eigen::Matrix<double, 9, 9>(h_acc.selfadjointView<Eigen::Lower>());
-  H = MatP(H.selfadjointView<Eigen::Lower>());
+  if (k > 0) flush(k);
+  H.topLeftCorner<kMag, kMag>() += h_mag;
+  H.block(kMag, kMag, na, na) += h_acc;
+  H = MatF(H.selfadjointView<Eigen::Lower>());
 }
 
 Weights weights_for(const Problem& p, const Sums& sums, double c, double floor_rel) {
@@ -156,9 +207,10 @@ Weights weights_for(const Problem& p, const Sums& sums, double c, double floor_r
 
 }  // namespace
 
-CiaJointResult fit_cia_joint(std::span<const Eigen::Vector3d> mag_raw_uT, std::span<const Eigen::Vector3d> accel_raw_mps2,
-                             const CiaJointStart& start, double field_uT, double gravity_mps2,
-                             const CiaJointOptions& options) {
+namespace detail {
+
+CiaJointResult fit_cia_joint(const Vec3View& mag_raw_uT, const Vec3View& accel_raw_mps2, const CiaJointStart& start,
+                             double field_uT, double gravity_mps2, const CiaJointOptions& options) {
   CiaJointResult result;
   result.mag_matrix = start.mag_matrix;
   result.mag_offset_uT = start.mag_offset_uT;
@@ -177,25 +229,22 @@ CiaJointResult fit_cia_joint(std::span<const Eigen::Vector3d> mag_raw_uT, std::s
     result.status = FitStatus::too_few_samples;
     return result;
   }
-  const Problem p{mag_raw_uT, accel_raw_mps2, field_uT, gravity_mps2};
+  Problem p{mag_raw_uT, accel_raw_mps2, field_uT, gravity_mps2, {}};
   const auto n = static_cast<double>(mag_raw_uT.size());
 
   // Free parameters: all of the magnetometer and c; of the accelerometer only what the data
   // excite (an unexcited column of C leaves the matching entries of U and b_a undetermined).
-  std::vector<int> free;
-  for (int k = 0; k < 12; ++k) free.push_back(k);
   const auto& obs = start.accel_columns_observed;
+  Layout& layout = p.layout;
   for (std::size_t j = 0; j < kUpper.size(); ++j) {
     if (obs[static_cast<std::size_t>(kUpper[j].first)] && obs[static_cast<std::size_t>(kUpper[j].second)]) {
-      free.push_back(kU + static_cast<int>(j));
+      layout.upper[static_cast<std::size_t>(layout.upper_count++)] = static_cast<int>(j);
     }
   }
   for (int k = 0; k < 3; ++k) {
-    if (obs[static_cast<std::size_t>(k)]) free.push_back(kBa + k);
+    if (obs[static_cast<std::size_t>(k)]) layout.bias[static_cast<std::size_t>(layout.bias_count++)] = k;
   }
-  free.push_back(kC);
-  const auto nf = static_cast<Eigen::Index>(free.size());
-  result.parameters = static_cast<int>(nf);
+  result.parameters = layout.free();
 
   State s{start.mag_matrix, start.mag_offset_uT, Eigen::Matrix3d(start.accel_matrix.triangularView<Eigen::Upper>()),
           start.accel_offset_mps2, 0.0};
@@ -209,10 +258,9 @@ CiaJointResult fit_cia_joint(std::span<const Eigen::Vector3d> mag_raw_uT, std::s
   Weights w = weights_for(p, sums, s.c, options.min_sigma_rel);
   result.start_cost = sums.weighted(w) / (3.0 * n);
 
-  MatP H;
-  VecP grad;
-  Eigen::MatrixXd hf(nf, nf);
-  Eigen::VectorXd gf(nf);
+  MatF H;
+  VecF grad;
+  MatF damped;
   double cost = sums.weighted(w);
   double mu = 1e-4;
   bool converged = false;
@@ -223,22 +271,16 @@ CiaJointResult fit_cia_joint(std::span<const Eigen::Vector3d> mag_raw_uT, std::s
     converged = false;
     for (; it < options.max_iterations * (pass + 1); ++it) {
       normal_equations(p, s, w, H, grad);
-      for (Eigen::Index r = 0; r < nf; ++r) {
-        gf(r) = grad(free[static_cast<std::size_t>(r)]);
-        for (Eigen::Index c = 0; c < nf; ++c) hf(r, c) = H(free[static_cast<std::size_t>(r)], free[static_cast<std::size_t>(c)]);
-      }
       bool accepted = false;
       while (!accepted && mu < 1e12) {
-        Eigen::MatrixXd damped = hf;
-        damped.diagonal() += mu * hf.diagonal().cwiseMax(1e-300);
-        const Eigen::VectorXd z = damped.ldlt().solve(-gf);
+        damped = H;
+        damped.diagonal() += mu * H.diagonal().cwiseMax(1e-300);
+        const VecF z = damped.ldlt().solve(-grad);
         if (!z.allFinite()) {
           mu *= 10.0;
           continue;
         }
-        VecP step = VecP::Zero();
-        for (Eigen::Index r = 0; r < nf; ++r) step(free[static_cast<std::size_t>(r)]) = z(r);
-        const State trial = stepped(s, step);
+        const State trial = stepped(s, layout, z);
         Sums trial_sums;
         const bool ok = residual_sums(p, trial, trial_sums);
         const double trial_cost = ok ? trial_sums.weighted(w) : std::numeric_limits<double>::max();
@@ -281,6 +323,15 @@ CiaJointResult fit_cia_joint(std::span<const Eigen::Vector3d> mag_raw_uT, std::s
   result.cost = cost / (3.0 * n);
   result.status = FitStatus::ok;
   return result;
+}
+
+}  // namespace detail
+
+CiaJointResult fit_cia_joint(std::span<const Eigen::Vector3d> mag_raw_uT, std::span<const Eigen::Vector3d> accel_raw_mps2,
+                             const CiaJointStart& start, double field_uT, double gravity_mps2,
+                             const CiaJointOptions& options) {
+  return detail::fit_cia_joint(detail::Vec3View(mag_raw_uT), detail::Vec3View(accel_raw_mps2), start, field_uT,
+                               gravity_mps2, options);
 }
 
 }  // namespace compass::calib

@@ -1,5 +1,6 @@
 // Li & Griffiths (2004) ellipsoid-specific least squares (ellipsoid.hpp).
 #include "compass/calib/ellipsoid.hpp"
+#include "fit_internals.hpp"
 
 #include <algorithm>
 #include <cmath>
@@ -49,7 +50,9 @@ Matrix6d constraint() {
 
 }  // namespace
 
-EllipsoidFit fit_ellipsoid(std::span<const Eigen::Vector3d> points, const EllipsoidFitOptions& options) {
+namespace detail {
+
+EllipsoidFit fit_ellipsoid(const Vec3View& points, const EllipsoidFitOptions& options) {
   EllipsoidFit fit;
   fit.count = points.size();
   if (points.size() < 10) {
@@ -58,7 +61,8 @@ EllipsoidFit fit_ellipsoid(std::span<const Eigen::Vector3d> points, const Ellips
   }
   // Pass 1: finiteness and mean.
   Eigen::Vector3d mean = Eigen::Vector3d::Zero();
-  for (const auto& p : points) {
+  for (std::size_t i = 0; i < points.size(); ++i) {
+    const Eigen::Vector3d& p = points[i];
     if (!finite(p)) {
       fit.status = FitStatus::invalid_input;
       return fit;
@@ -70,8 +74,8 @@ EllipsoidFit fit_ellipsoid(std::span<const Eigen::Vector3d> points, const Ellips
   // Pass 2: covariance and the scatter matrix of the centred points (one pass, 10x10).
   Eigen::Matrix3d covariance = Eigen::Matrix3d::Zero();
   Matrix10d scatter = Matrix10d::Zero();
-  for (const auto& p : points) {
-    const Eigen::Vector3d y = p - mean;
+  for (std::size_t i = 0; i < points.size(); ++i) {
+    const Eigen::Vector3d y = points[i] - mean;
     covariance.noalias() += y * y.transpose();
     const Vector10d row = design_row(y);
     scatter.selfadjointView<Eigen::Lower>().rankUpdate(row);
@@ -177,8 +181,8 @@ EllipsoidFit fit_ellipsoid(std::span<const Eigen::Vector3d> points, const Ellips
   // Pass 3: geometric residuals.
   double sum_sq = 0.0;
   double peak = 0.0;
-  for (const auto& p : points) {
-    const Eigen::Vector3d d = p - center;
+  for (std::size_t i = 0; i < points.size(); ++i) {
+    const Eigen::Vector3d d = points[i] - center;
     const double r = std::sqrt(std::max(0.0, d.dot(a * d))) - 1.0;
     sum_sq += r * r;
     peak = std::max(peak, std::abs(r));
@@ -187,6 +191,12 @@ EllipsoidFit fit_ellipsoid(std::span<const Eigen::Vector3d> points, const Ellips
   fit.residual_max = peak;
   fit.status = fit.residual_rms > options.max_residual_rms ? FitStatus::not_positive_definite : FitStatus::ok;
   return fit;
+}
+
+}  // namespace detail
+
+EllipsoidFit fit_ellipsoid(std::span<const Eigen::Vector3d> points, const EllipsoidFitOptions& options) {
+  return detail::fit_ellipsoid(detail::Vec3View(points), options);
 }
 
 Eigen::Matrix3d calibration_matrix_symmetric(const Eigen::Matrix3d& A) {

@@ -1,8 +1,10 @@
 // Reference fit of the magnetometer against encoder truth (see reference_fit.hpp).
 #include "compass/calib/reference_fit.hpp"
+#include "fit_internals.hpp"
 #include "scalar_search.hpp"
 
 #include <algorithm>
+#include <cstdint>
 #include <cmath>
 #include <limits>
 #include <numbers>
@@ -33,7 +35,7 @@ Eigen::Matrix3d rz_passive(double angle_rad) {
 }
 
 struct Problem {
-  std::span<const Eigen::Vector3d> m;
+  detail::Vec3View m;
   std::vector<Eigen::Matrix3d> body_R_ned;  // at the encoder heading (north offset excluded)
   double field = 1.0;
 };
@@ -150,52 +152,97 @@ double weighted_cost(const Problem& p, const std::vector<double>& w, const Param
   return cost;
 }
 
-// Residuals e_i = m_i - M u_i - b (stacked, 3N) and their Jacobian with respect to
-// (M row-major, b, dip, [north offset]).
-void residuals_and_jacobian(const Problem& p, const Params& x, bool with_north, Eigen::VectorXd& e,
-                            Eigen::MatrixXd& jac) {
-  const auto count = static_cast<Eigen::Index>(p.m.size());
-  const int params = kParamsFixedOffset + (with_north ? 1 : 0);
-  e.resize(3 * count);
-  jac.setZero(3 * count, params);
+// Weighted Gauss-Newton system of the residuals e_i = m_i - M u_i - b with respect to
+// (M row-major, b, dip, [north offset]), u_i = body_R_ned_i w. The Jacobian rows of sample i
+// are -(u^T in the columns of row k of M, 1 in column 9 + k, q_k, t_k), q = M body_R_ned_i
+// dw/d(dip) and t the same for the north offset, so J^T W J and J^T W e are fixed combinations
+// of per-sample sums with [u; 1]: one pass, no 3N x 13 Jacobian.
+struct GaussNewton {
+  Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, 0, 14, 14> normal;  // J^T W J
+  Eigen::Matrix<double, Eigen::Dynamic, 1, 0, 14, 1> grad;                  // J^T W e
+  double cost = 0.0;                                                         // sum w |e|^2
+  double plain_cost = 0.0;                                                   // sum |e|^2
+  double weight_sum = 0.0;
+};
+
+GaussNewton gauss_newton(const Problem& p, const std::vector<double>& w, const Params& x, bool with_north) {
   const Eigen::Matrix3d rz = rz_passive(x.north_rad);
-  const Eigen::Vector3d n0 = field_ned(p.field, x.dip_rad);
-  const Eigen::Vector3d w = rz * n0;
+  const Eigen::Vector3d field_dir = rz * field_ned(p.field, x.dip_rad);
   const Eigen::Vector3d dn_ddip = rz * (p.field * Eigen::Vector3d(-std::sin(x.dip_rad), 0.0, std::cos(x.dip_rad)));
-  const Eigen::Vector3d dw_dnorth = -Eigen::Vector3d::UnitZ().cross(w);
-  for (Eigen::Index i = 0; i < count; ++i) {
-    const auto si = static_cast<std::size_t>(i);
-    const Eigen::Vector3d u = p.body_R_ned[si] * w;
-    e.segment<3>(3 * i) = p.m[si] - x.M * u - x.b;
-    for (int k = 0; k < 3; ++k) {
-      for (int j = 0; j < 3; ++j) jac(3 * i + k, 3 * k + j) = -u(j);
-      jac(3 * i + k, 9 + k) = -1.0;
+  const Eigen::Vector3d dw_dnorth = -Eigen::Vector3d::UnitZ().cross(field_dir);
+  Eigen::Matrix4d uu = Eigen::Matrix4d::Zero();
+  Eigen::Matrix<double, 4, 3> uq = Eigen::Matrix<double, 4, 3>::Zero();
+  Eigen::Matrix<double, 4, 3> ut = Eigen::Matrix<double, 4, 3>::Zero();
+  Eigen::Matrix<double, 4, 3> ue = Eigen::Matrix<double, 4, 3>::Zero();
+  double qq = 0.0, qt = 0.0, tt = 0.0, qe = 0.0, te = 0.0;
+  GaussNewton gn;
+  for (std::size_t i = 0; i < p.m.size(); ++i) {
+    const Eigen::Matrix3d& r = p.body_R_ned[i];
+    Eigen::Vector4d u;
+    u.head<3>() = r * field_dir;
+    u(3) = 1.0;
+    const Eigen::Vector3d e = p.m[i] - x.M * u.head<3>() - x.b;
+    const Eigen::Vector3d q = x.M * (r * dn_ddip);
+    const double wi = w[i];
+    const Eigen::Vector4d wu = wi * u;
+    uu.noalias() += wu * u.transpose();
+    uq.noalias() += wu * q.transpose();
+    ue.noalias() += wu * e.transpose();
+    qq += wi * q.squaredNorm();
+    qe += wi * q.dot(e);
+    if (with_north) {
+      const Eigen::Vector3d t = x.M * (r * dw_dnorth);
+      ut.noalias() += wu * t.transpose();
+      qt += wi * q.dot(t);
+      tt += wi * t.squaredNorm();
+      te += wi * t.dot(e);
     }
-    jac.block<3, 1>(3 * i, 12) = -x.M * (p.body_R_ned[si] * dn_ddip);
-    if (with_north) jac.block<3, 1>(3 * i, 13) = -x.M * (p.body_R_ned[si] * dw_dnorth);
+    const double e2 = e.squaredNorm();
+    gn.cost += wi * e2;
+    gn.plain_cost += e2;
+    gn.weight_sum += wi;
   }
+  const int params = kParamsFixedOffset + (with_north ? 1 : 0);
+  gn.normal.setZero(params, params);
+  gn.grad.setZero(params);
+  // Column of parameter j (0..3: u_0..u_2, then the offset) of raw axis k.
+  const auto col = [](int k, int j) { return j < 3 ? 3 * k + j : 9 + k; };
+  for (int k = 0; k < 3; ++k) {
+    for (int j = 0; j < 4; ++j) {
+      for (int l = 0; l < 4; ++l) gn.normal(col(k, j), col(k, l)) = uu(j, l);
+      gn.normal(col(k, j), 12) = gn.normal(12, col(k, j)) = uq(j, k);
+      gn.grad(col(k, j)) = -ue(j, k);
+      if (with_north) gn.normal(col(k, j), 13) = gn.normal(13, col(k, j)) = ut(j, k);
+    }
+  }
+  gn.normal(12, 12) = qq;
+  gn.grad(12) = -qe;
+  if (with_north) {
+    gn.normal(12, 13) = gn.normal(13, 12) = qt;
+    gn.normal(13, 13) = tt;
+    gn.grad(13) = -te;
+  }
+  return gn;
 }
 
-void apply_step(Params& x, const Eigen::VectorXd& step, bool with_north) {
+template <class Step>
+void apply_step(Params& x, const Step& step, bool with_north) {
   for (int k = 0; k < 3; ++k) {
     for (int j = 0; j < 3; ++j) x.M(k, j) += step(3 * k + j);
   }
-  x.b += step.segment<3>(9);
+  x.b += step.template segment<3>(9);
   x.dip_rad += step(12);
   if (with_north) x.north_rad += step(13);
 }
 
 // Huber IRLS weights on the per-sample residual norm; scale from the median norm.
-bool update_weights(const Problem& p, const Params& x, double k, std::vector<double>& w) {
+bool update_weights(const Problem& p, const Params& x, double k, double typical, std::vector<double>& w) {
   const Eigen::Vector3d n = rz_passive(x.north_rad) * field_ned(p.field, x.dip_rad);
   std::vector<double> norms(p.m.size());
   for (std::size_t i = 0; i < p.m.size(); ++i) norms[i] = (p.m[i] - x.M * (p.body_R_ned[i] * n) - x.b).norm();
   std::vector<double> sorted = norms;
   std::nth_element(sorted.begin(), sorted.begin() + static_cast<std::ptrdiff_t>(sorted.size() / 2), sorted.end());
   const double scale = sorted[sorted.size() / 2] / kChi3Median;
-  double typical = 0.0;
-  for (const auto& m : p.m) typical += m.norm();
-  typical /= static_cast<double>(p.m.size());
   bool changed = false;
   for (std::size_t i = 0; i < w.size(); ++i) {
     double wi = 1.0;
@@ -206,7 +253,7 @@ bool update_weights(const Problem& p, const Params& x, double k, std::vector<dou
   return changed;
 }
 
-ReferenceFitResult fit_core(std::span<const Eigen::Vector3d> m, std::span<const Attitude> truth,
+ReferenceFitResult fit_core(const detail::Vec3View& m, std::span<const Attitude> truth,
                             const ReferenceFitOptions& opt) {
   ReferenceFitResult result;
   if (m.size() != truth.size()) return result;  // invalid_input
@@ -237,6 +284,14 @@ ReferenceFitResult fit_core(std::span<const Eigen::Vector3d> m, std::span<const 
   const int params = kParamsFixedOffset + (with_north ? 1 : 0);
 
   std::vector<double> w(m.size(), 1.0);
+  // Mean reading magnitude: the scale below which the residuals are rounding (Huber weights).
+  double typical = 0.0;
+  double signal = 0.0;
+  for (std::size_t i = 0; i < m.size(); ++i) {
+    typical += m[i].norm();
+    signal += m[i].squaredNorm();
+  }
+  typical /= static_cast<double>(m.size());
   Params x;
   x.north_rad = opt.north_offset_deg * kRadPerDeg;
 
@@ -254,38 +309,34 @@ ReferenceFitResult fit_core(std::span<const Eigen::Vector3d> m, std::span<const 
     x.M = lin.M;
     x.b = lin.b;
     if (opt.robust == RobustLoss::huber) {
-      update_weights(p, x, opt.huber_k, w);
+      update_weights(p, x, opt.huber_k, typical, w);
       if (std::all_of(w.begin(), w.end(), [](double v) { return v == 1.0; })) break;  // nothing to redo
     }
   }
 
   // 2. Gauss-Newton on all parameters (IRLS: weights follow the residuals).
-  Eigen::VectorXd e;
-  Eigen::MatrixXd jac;
+  using VecP = Eigen::Matrix<double, Eigen::Dynamic, 1, 0, 14, 1>;
+  using MatP = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, 0, 14, 14>;
   bool converged = false;
   int it = 0;
   for (it = 1; it <= opt.max_iterations; ++it) {
-    if (opt.robust == RobustLoss::huber) update_weights(p, x, opt.huber_k, w);
-    residuals_and_jacobian(p, x, with_north, e, jac);
-    Eigen::VectorXd sw(e.size());
-    for (std::size_t i = 0; i < m.size(); ++i) sw.segment<3>(3 * static_cast<Eigen::Index>(i)).setConstant(std::sqrt(w[i]));
-    const Eigen::MatrixXd wj = sw.asDiagonal() * jac;
-    const Eigen::VectorXd we = sw.cwiseProduct(e);
-    const Eigen::VectorXd col_norm = wj.colwise().norm().transpose();
+    if (opt.robust == RobustLoss::huber) update_weights(p, x, opt.huber_k, typical, w);
+    const GaussNewton gn = gauss_newton(p, w, x, with_north);
+    const VecP col_norm = gn.normal.diagonal().cwiseSqrt();
     if (!(col_norm.minCoeff() > 0.0)) {
       result.status = FitStatus::degenerate_coverage;
       return result;
     }
-    const Eigen::VectorXd scale = col_norm.cwiseInverse();
-    const Eigen::MatrixXd normal = scale.asDiagonal() * (wj.transpose() * wj) * scale.asDiagonal();
-    const Eigen::VectorXd grad = scale.asDiagonal() * (wj.transpose() * we);
-    const Eigen::VectorXd z = normal.ldlt().solve(-grad);
-    Eigen::VectorXd step = scale.asDiagonal() * z;
+    const VecP scale = col_norm.cwiseInverse();
+    const MatP normal = scale.asDiagonal() * gn.normal * scale.asDiagonal();
+    const VecP grad = scale.asDiagonal() * gn.grad;
+    const VecP z = normal.ldlt().solve(-grad);
+    VecP step = scale.asDiagonal() * z;
     if (!step.allFinite()) {
       result.status = FitStatus::degenerate_coverage;
       return result;
     }
-    const double cost0 = we.squaredNorm();
+    const double cost0 = gn.cost;
     Params trial = x;
     apply_step(trial, step, with_north);
     double cost1 = weighted_cost(p, w, trial);
@@ -301,48 +352,36 @@ ReferenceFitResult fit_core(std::span<const Eigen::Vector3d> m, std::span<const 
       break;
     }
     x = trial;
-    const double predicted = (jac * step).cwiseProduct(sw).squaredNorm();
-    double signal = 0.0;
-    for (const auto& mi : m) signal += mi.squaredNorm();
+    // Decrease of the cost predicted by the linear model: |J step|^2 (weighted).
+    const double predicted = step.dot(gn.normal * step);
     if (predicted <= opt.step_tolerance * std::max(cost1, 1e-20 * signal)) {
       converged = true;
       break;
     }
   }
   result.iterations = std::min(it, opt.max_iterations);
-  if (opt.robust == RobustLoss::huber) update_weights(p, x, opt.huber_k, w);
+  if (opt.robust == RobustLoss::huber) update_weights(p, x, opt.huber_k, typical, w);
 
   // 3. Covariance from the weighted Jacobian and the residual variance.
-  residuals_and_jacobian(p, x, with_north, e, jac);
-  Eigen::VectorXd sw(e.size());
-  for (std::size_t i = 0; i < m.size(); ++i) sw.segment<3>(3 * static_cast<Eigen::Index>(i)).setConstant(std::sqrt(w[i]));
-  const Eigen::MatrixXd wj = sw.asDiagonal() * jac;
-  const Eigen::VectorXd col_norm = wj.colwise().norm().transpose();
+  const GaussNewton gn = gauss_newton(p, w, x, with_north);
+  const VecP col_norm = gn.normal.diagonal().cwiseSqrt();
   if (!(col_norm.minCoeff() > 0.0) || !x.M.allFinite() || !x.b.allFinite() || !std::isfinite(x.dip_rad)) {
     result.status = FitStatus::degenerate_coverage;
     return result;
   }
-  const Eigen::VectorXd scale = col_norm.cwiseInverse();
-  const Eigen::MatrixXd normal = scale.asDiagonal() * (wj.transpose() * wj) * scale.asDiagonal();
-  const Eigen::SelfAdjointEigenSolver<Eigen::MatrixXd> eig(normal);
-  const Eigen::VectorXd ev = eig.eigenvalues();
+  const VecP scale = col_norm.cwiseInverse();
+  const MatP normal = scale.asDiagonal() * gn.normal * scale.asDiagonal();
+  const Eigen::SelfAdjointEigenSolver<MatP> eig(normal);
+  const VecP ev = eig.eigenvalues();
   result.condition_number = ev(0) > 0.0 ? std::sqrt(ev(params - 1) / ev(0)) : std::numeric_limits<double>::max();
   if (!(ev(0) > 1e-14 * ev(params - 1)) || std::abs(x.M.determinant()) < 1e-12 * std::pow(x.M.norm(), 3)) {
     result.status = FitStatus::degenerate_coverage;
     return result;
   }
-  const Eigen::MatrixXd normal_inv =
-      eig.eigenvectors() * ev.cwiseInverse().asDiagonal() * eig.eigenvectors().transpose();
-  double weighted_ss = 0.0;
-  double wsum = 0.0;
-  double plain_ss = 0.0;
-  for (std::size_t i = 0; i < m.size(); ++i) {
-    const double r2 = e.segment<3>(3 * static_cast<Eigen::Index>(i)).squaredNorm();
-    weighted_ss += w[i] * r2;
-    plain_ss += r2;
-    wsum += w[i];
-  }
-  const double dof = std::max(1.0, 3.0 * wsum - params);
+  const MatP normal_inv = eig.eigenvectors() * ev.cwiseInverse().asDiagonal() * eig.eigenvectors().transpose();
+  const double weighted_ss = gn.cost;
+  const double plain_ss = gn.plain_cost;
+  const double dof = std::max(1.0, 3.0 * gn.weight_sum - params);
   const double sigma2 = weighted_ss / dof;
   Eigen::MatrixXd cov = sigma2 * (scale.asDiagonal() * normal_inv * scale.asDiagonal());
 
@@ -385,12 +424,13 @@ ReferenceFitResult fit_core(std::span<const Eigen::Vector3d> m, std::span<const 
     const double h2 = u(0) * u(0) + u(1) * u(1);
     const Eigen::RowVector3d dtheta_dmcal(u(1) / h2, -u(0) / h2, 0.0);
     const Eigen::RowVector3d a = -dtheta_dmcal * result.Q;
-    Eigen::RowVectorXd grad = Eigen::RowVectorXd::Zero(params);
+    // Only M and b move the calibration (the dip and north offset columns of grad are zero).
+    Eigen::Matrix<double, 12, 1> grad;
     for (int r = 0; r < 3; ++r) {
       for (int c = 0; c < 3; ++c) grad(3 * r + c) = a(r) * u(c);
       grad(9 + r) = a(r);
     }
-    const double var = (grad * cov * grad.transpose())(0, 0);
+    const double var = grad.dot(cov.topLeftCorner<12, 12>() * grad);
     const double sigma_deg = std::sqrt(std::max(0.0, var)) * kDegPerRad;
     worst = std::max(worst, sigma_deg);
     sum_sq += sigma_deg * sigma_deg;
@@ -413,26 +453,43 @@ ReferenceFitResult fit_core(std::span<const Eigen::Vector3d> m, std::span<const 
 
 ReferenceFitResult fit_reference(std::span<const Eigen::Vector3d> mag_raw_uT, std::span<const Attitude> truth,
                                  const ReferenceFitOptions& options) {
-  return fit_core(mag_raw_uT, truth, options);
+  return fit_core(detail::Vec3View(mag_raw_uT), truth, options);
 }
 
-ReferenceFitResult fit_reference(std::span<const Sample> samples, const ReferenceFitOptions& options) {
-  std::vector<Eigen::Vector3d> mag;
+namespace detail {
+
+ReferenceFitResult fit_reference(const SampleSet& samples, const ReferenceFitOptions& options) {
+  std::vector<std::uint32_t> with_truth;
   std::vector<Attitude> truth;
-  mag.reserve(samples.size());
   truth.reserve(samples.size());
   int without_truth = 0;
-  for (const Sample& s : samples) {
+  for (std::size_t i = 0; i < samples.size(); ++i) {
+    const Sample& s = samples[i];
     if (!s.truth) {
       ++without_truth;
       continue;
     }
-    mag.push_back(s.mag_raw_uT);
     truth.push_back(*s.truth);
+  }
+  Vec3View mag = samples.mag();
+  if (without_truth > 0) {
+    // Only the samples with truth: their indices in the full sample array.
+    with_truth.reserve(truth.size());
+    for (std::size_t i = 0; i < samples.size(); ++i) {
+      if (!samples[i].truth) continue;
+      with_truth.push_back(samples.index().empty() ? static_cast<std::uint32_t>(i) : samples.index()[i]);
+    }
+    mag = with_truth.empty() ? Vec3View() : Vec3View(samples.all(), &Sample::mag_raw_uT, with_truth);
   }
   ReferenceFitResult result = fit_core(mag, truth, options);
   result.samples_without_truth = without_truth;
   return result;
+}
+
+}  // namespace detail
+
+ReferenceFitResult fit_reference(std::span<const Sample> samples, const ReferenceFitOptions& options) {
+  return detail::fit_reference(detail::SampleSet(samples), options);
 }
 
 }  // namespace compass::calib

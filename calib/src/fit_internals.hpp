@@ -1,0 +1,127 @@
+// Internal entry points of the fits (not installed): the public fits, reading their input
+// through views and sums instead of copied arrays.
+//
+// calibrate() reads the caller's samples where they are. At 1e5 samples every copied array is
+// megabytes of fresh memory, and the first touch of fresh pages (page faults) costs more than
+// the fits' arithmetic; so the fits take a view of one member of every sample (optionally
+// through the index list of the kept samples), direction coverage is an accumulator fed on the
+// fly, and the CIA solvers work from fixed-size sums of their residuals (CiaMoments), which
+// also makes each of their iterations independent of the number of samples.
+#pragma once
+
+#include <array>
+#include <cstddef>
+#include <cstdint>
+#include <functional>
+#include <span>
+#include <utility>
+
+#include <Eigen/Core>
+
+#include "compass/calib/accel.hpp"
+#include "compass/calib/cia.hpp"
+#include "compass/calib/cia_joint.hpp"
+#include "compass/calib/ellipsoid.hpp"
+#include "compass/calib/reference_fit.hpp"
+#include "compass/calib/sample.hpp"
+
+namespace compass::calib::detail {
+
+/// Read-only view of 3-vectors: a plain array, or one member of every sample, or of the samples
+/// an index list selects.
+class Vec3View {
+ public:
+  Vec3View() = default;
+  explicit Vec3View(std::span<const Eigen::Vector3d> values) : plain_(values.data()), size_(values.size()) {}
+  Vec3View(std::span<const Sample> samples, Eigen::Vector3d Sample::*member, std::span<const std::uint32_t> index = {})
+      : samples_(samples.data()),
+        member_(member),
+        index_(index.empty() ? nullptr : index.data()),
+        size_(index.empty() ? samples.size() : index.size()) {}
+
+  std::size_t size() const { return size_; }
+  bool empty() const { return size_ == 0; }
+  const Eigen::Vector3d& operator[](std::size_t i) const {
+    if (plain_ != nullptr) return plain_[i];
+    return samples_[index_ != nullptr ? index_[i] : i].*member_;
+  }
+
+ private:
+  const Eigen::Vector3d* plain_ = nullptr;
+  const Sample* samples_ = nullptr;
+  Eigen::Vector3d Sample::*member_ = nullptr;
+  const std::uint32_t* index_ = nullptr;
+  std::size_t size_ = 0;
+};
+
+/// Samples, or the samples an index list selects.
+class SampleSet {
+ public:
+  explicit SampleSet(std::span<const Sample> samples, std::span<const std::uint32_t> index = {})
+      : samples_(samples), index_(index) {}
+  std::size_t size() const { return index_.empty() ? samples_.size() : index_.size(); }
+  const Sample& operator[](std::size_t i) const { return samples_[index_.empty() ? i : index_[i]]; }
+  Vec3View mag() const { return Vec3View(samples_, &Sample::mag_raw_uT, index_); }
+  Vec3View accel() const { return Vec3View(samples_, &Sample::accel_raw_mps2, index_); }
+  std::span<const Sample> all() const { return samples_; }
+  std::span<const std::uint32_t> index() const { return index_; }
+
+ private:
+  std::span<const Sample> samples_;
+  std::span<const std::uint32_t> index_;
+};
+
+/// direction_coverage() fed one vector at a time (zero and non-finite vectors are skipped).
+class CoverageAccumulator {
+ public:
+  void add(const Eigen::Vector3d& v);
+  DirectionCoverage result() const;
+
+ private:
+  Eigen::Matrix3d t_ = Eigen::Matrix3d::Zero();
+  std::size_t count_ = 0;
+  std::array<bool, 26> hit_{};
+};
+
+EllipsoidFit fit_ellipsoid(const Vec3View& points, const EllipsoidFitOptions& options = {});
+AccelFit fit_accel_ellipsoid(const Vec3View& accel_raw_mps2, double gravity_mps2);
+AccelFit fit_accel_against_truth(const SampleSet& samples, double gravity_mps2);
+/// `coverage`: direction_coverage of the same readings.
+AccelFit fit_accel_planar(const Vec3View& accel_raw_mps2, double gravity_mps2, const DirectionCoverage& coverage);
+
+using Matrix9d = Eigen::Matrix<double, 9, 9>;
+using Vector9d = Eigen::Matrix<double, 9, 1>;
+
+/// Sufficient statistics of the CIA residuals g_i^T R h_i - c: with phi_i = kron(g_i, h_i)
+/// (phi[3j + k] = g_j h_k, so g^T R h = phi . x for x = R row-major), every cost, Gauss-Newton
+/// system and design matrix the solvers use is a fixed function of sum phi phi^T, sum phi and
+/// N. h is the vector the solver uses (unit or as given), g a unit vector; the scatters of the
+/// unit directions of both judge their spread.
+struct CiaMoments {
+  Matrix9d S = Matrix9d::Zero();  ///< sum phi phi^T (lower triangle until finish())
+  Vector9d s = Vector9d::Zero();  ///< sum phi
+  double n = 0.0;
+  Eigen::Matrix3d g_scatter = Eigen::Matrix3d::Zero();  ///< sum g g^T
+  Eigen::Matrix3d h_scatter = Eigen::Matrix3d::Zero();  ///< sum (h/|h|) (h/|h|)^T
+
+  void add(const Eigen::Vector3d& h_used, const Eigen::Vector3d& g_unit, const Eigen::Vector3d& h_direction);
+  /// Fills the upper triangle of S.
+  void finish();
+};
+
+/// Exact (mean, RMS about it) of g_i^T R h_i over the samples, when the caller can compute
+/// them sample by sample; without it they come from the moments (relative error ~1e-10).
+using CiaDotStats = std::function<std::pair<double, double>(const Eigen::Matrix3d& R)>;
+
+/// The solvers on finished moments (inputs already checked: finite, nonzero, equal lengths).
+CiaResult solve_cia_linear(const CiaMoments& moments, const CiaLinearOptions& options,
+                           const CiaDotStats& exact_stats = {});
+CiaResult solve_cia_so3(const CiaMoments& moments, const CiaSo3Options& options, const CiaDotStats& exact_stats = {});
+
+CiaJointResult fit_cia_joint(const Vec3View& mag_raw_uT, const Vec3View& accel_raw_mps2, const CiaJointStart& start,
+                             double field_uT, double gravity_mps2, const CiaJointOptions& options);
+
+/// The samples without truth are skipped (counted in samples_without_truth).
+ReferenceFitResult fit_reference(const SampleSet& samples, const ReferenceFitOptions& options);
+
+}  // namespace compass::calib::detail
