@@ -210,10 +210,12 @@ HeadingBound level_heading_bound(const SensorErrorModel& model, const SiteField&
 std::vector<double> peak_draws(const HeadingBound& bound, int draws, std::mt19937_64& rng) {
   std::vector<double> peaks;
   if (bound.status != FitStatus::ok || draws < 1) return peaks;
-  // Square root of P by its eigendecomposition (P may be singular: a noise-free sensor).
+  // The symmetric square root of P (P may be singular: a noise-free sensor). Unlike V sqrt(L)
+  // it does not depend on the choice of eigenvectors, which rounding turns freely when
+  // eigenvalues are close: the same P gives the same draws.
   const Eigen::SelfAdjointEigenSolver<Eigen::MatrixXd> eig(bound.covariance);
-  const Eigen::MatrixXd root =
-      eig.eigenvectors() * eig.eigenvalues().cwiseMax(0.0).cwiseSqrt().asDiagonal();
+  const Eigen::MatrixXd root = eig.eigenvectors() * eig.eigenvalues().cwiseMax(0.0).cwiseSqrt().asDiagonal() *
+                               eig.eigenvectors().transpose();
   const Eigen::MatrixXd map = bound.heading_gradient * root;
   std::normal_distribution<double> normal(0.0, 1.0);
   Eigen::VectorXd z(map.cols());
