@@ -75,18 +75,24 @@ Ellipse2 fit_ellipse_2d(const PlaneView& points) {
   Eigen::Vector2d mean = Eigen::Vector2d::Zero();
   for (std::size_t i = 0; i < points.size(); ++i) mean += points[i];
   mean /= static_cast<double>(points.size());
-  double spread = 0.0;
-  for (std::size_t i = 0; i < points.size(); ++i) spread += (points[i] - mean).squaredNorm();
-  const double s = std::sqrt(spread / static_cast<double>(points.size()));
-  if (!(s > 0.0)) return out;
+  // Scatter of the centred points and their spread in one pass; then scaled to unit RMS
+  // distance (the design's columns scale by s^-2 / s^-1 / 1).
   using Vector6d = Eigen::Matrix<double, 6, 1>;
   Eigen::Matrix<double, 6, 6> scatter = Eigen::Matrix<double, 6, 6>::Zero();
+  double spread = 0.0;
   for (std::size_t i = 0; i < points.size(); ++i) {
-    const Eigen::Vector2d y = (points[i] - mean) / s;
+    const Eigen::Vector2d y = points[i] - mean;
+    spread += y.squaredNorm();
     Vector6d row;
     row << y.x() * y.x(), y.y() * y.y(), 2.0 * y.x() * y.y(), 2.0 * y.x(), 2.0 * y.y(), 1.0;
-    scatter.noalias() += row * row.transpose();
+    detail::add_outer_lower<6>(scatter, row);
   }
+  const double s = std::sqrt(spread / static_cast<double>(points.size()));
+  if (!(s > 0.0)) return out;
+  Vector6d scaling;
+  scaling << 1.0 / (s * s), 1.0 / (s * s), 1.0 / (s * s), 1.0 / s, 1.0 / s, 1.0;
+  scatter = scaling.asDiagonal() * Eigen::Matrix<double, 6, 6>(scatter.selfadjointView<Eigen::Lower>()) *
+            scaling.asDiagonal();
   const Eigen::Matrix3d s11 = scatter.topLeftCorner<3, 3>();
   const Eigen::Matrix3d s12 = scatter.topRightCorner<3, 3>();
   const Eigen::Matrix3d s22 = scatter.bottomRightCorner<3, 3>();
@@ -170,7 +176,9 @@ DirectionCoverage CoverageAccumulator::result() const {
   DirectionCoverage coverage;
   if (count_ == 0) return coverage;
   const Eigen::Matrix3d t = t_ / static_cast<double>(count_);
-  const Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> eig(t);
+  // Closed form (a trace-normalised 3x3 with eigenvalues in [0, 1]: absolute accuracy ~1e-15).
+  Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> eig;
+  eig.computeDirect(t);
   coverage.isotropy = std::clamp(3.0 * eig.eigenvalues()(0), 0.0, 1.0);
   coverage.weakest_direction = eig.eigenvectors().col(0);
   coverage.axis_excitation = 3.0 * t.diagonal();
@@ -202,7 +210,7 @@ AccelFit fit_accel_ellipsoid(const Vec3View& accel_raw_mps2, double gravity_mps2
   return out;
 }
 
-AccelFit fit_accel_against_truth(const SampleSet& samples, double gravity_mps2) {
+AccelFit fit_accel_against_truth(const SampleSet& samples, double gravity_mps2, SampleRotations rotations) {
   AccelFit out;
   if (!(gravity_mps2 > 0.0) || !std::isfinite(gravity_mps2)) return out;
   if (samples.size() < kMinAccelSamples) {
@@ -210,7 +218,11 @@ AccelFit fit_accel_against_truth(const SampleSet& samples, double gravity_mps2) 
     return out;
   }
   const std::size_t n = samples.size();
-  const auto true_force = [&](const Sample& s) { return Eigen::Vector3d(body_R_ned(*s.truth) * Eigen::Vector3d(0.0, 0.0, -gravity_mps2)); };
+  const Eigen::Vector3d force_ned(0.0, 0.0, -gravity_mps2);
+  const auto true_force = [&](std::size_t i) -> Eigen::Vector3d {
+    if (!rotations.empty()) return rotations[samples.source(i)] * force_ned;
+    return body_R_ned(*samples[i].truth) * force_ned;
+  };
   // One pass: coverage of the true specific force t and the sums every row's normal equations
   // are made of (each row's design [t(cols) 1] is a sub-block of [t 1]).
   CoverageAccumulator coverage_sum;
@@ -222,7 +234,7 @@ AccelFit fit_accel_against_truth(const SampleSet& samples, double gravity_mps2) 
         !std::isfinite(s.truth->pitch_deg) || !std::isfinite(s.truth->roll_deg)) {
       return out;  // invalid_input
     }
-    const Eigen::Vector3d t = true_force(s);
+    const Eigen::Vector3d t = true_force(i);
     coverage_sum.add(t);
     const Eigen::Vector4d row(t.x(), t.y(), t.z(), 1.0);
     for (int c = 0; c < 4; ++c) {
@@ -279,7 +291,7 @@ AccelFit fit_accel_against_truth(const SampleSet& samples, double gravity_mps2) 
   double sum_sq = 0.0;
   for (std::size_t i = 0; i < n; ++i) {
     const Sample& s = samples[i];
-    sum_sq += (out.matrix * (s.accel_raw_mps2 - out.offset_mps2) - true_force(s)).squaredNorm();
+    sum_sq += (out.matrix * (s.accel_raw_mps2 - out.offset_mps2) - true_force(i)).squaredNorm();
   }
   out.residual_rms = std::sqrt(sum_sq / static_cast<double>(n)) / gravity_mps2;
   out.condition_number = worst_condition;
@@ -287,14 +299,15 @@ AccelFit fit_accel_against_truth(const SampleSet& samples, double gravity_mps2) 
   return out;
 }
 
-AccelFit fit_accel_planar(const Vec3View& accel_raw_mps2, double gravity_mps2, const DirectionCoverage& coverage) {
+AccelFit fit_accel_planar(const Vec3View& accel_raw_mps2, double gravity_mps2, const DirectionCoverage& coverage,
+                          bool check_finite) {
   AccelFit out;
   if (!(gravity_mps2 > 0.0) || !std::isfinite(gravity_mps2)) return out;
   if (accel_raw_mps2.size() < kMinAccelSamples) {
     out.status = FitStatus::too_few_samples;
     return out;
   }
-  if (!all_finite(accel_raw_mps2)) return out;
+  if (check_finite && !all_finite(accel_raw_mps2)) return out;
   int unexcited = 0;
   coverage.axis_excitation.minCoeff(&unexcited);
   std::array<int, 2> e{};

@@ -193,8 +193,10 @@ FitAttempt joint_from(const SampleSet& samples, const FitAttempt& cia, const Cal
   return attempt;
 }
 
-// One fit of the chosen method on the given samples (no outlier handling).
-FitAttempt fit_once(const SampleSet& samples, Method method, const CalibrationOptions& options) {
+// One fit of the chosen method on the given samples (no outlier handling). `rotations`: body_R_ned
+// of every sample's truth (reference method), indexed as samples.all().
+FitAttempt fit_once(const SampleSet& samples, Method method, const CalibrationOptions& options,
+                    detail::SampleRotations rotations = {}) {
   const std::size_t n = samples.size();
   const double g = options.gravity_mps2;
   const Vec3View mag = samples.mag();
@@ -225,13 +227,13 @@ FitAttempt fit_once(const SampleSet& samples, Method method, const CalibrationOp
   q.accel_coverage_bins = accel_cov.bin_fraction;
   AccelFit accel;
   if (method == Method::reference) {
-    accel = detail::fit_accel_against_truth(samples, g);
+    accel = detail::fit_accel_against_truth(samples, g, rotations);
     q.accel_route = "truth";
   } else if (accel_cov.isotropy >= options.accel_min_isotropy && accel_cov.bin_fraction >= options.accel_min_bins) {
     accel = detail::fit_accel_ellipsoid(acc, g);
     q.accel_route = "ellipsoid";
   } else {
-    accel = detail::fit_accel_planar(acc, g, accel_cov);
+    accel = detail::fit_accel_planar(acc, g, accel_cov, false);  // calibrate() checked every reading
     q.accel_route = "planar";
   }
   if (accel.status != FitStatus::ok) {
@@ -302,7 +304,7 @@ FitAttempt fit_once(const SampleSet& samples, Method method, const CalibrationOp
       ReferenceFitOptions ro = options.reference;
       ro.north_offset_deg = options.north_offset_deg;
       if (options.field_magnitude_uT) ro.field_magnitude_uT = *options.field_magnitude_uT;
-      const ReferenceFitResult r = detail::fit_reference(samples, ro);
+      const ReferenceFitResult r = detail::fit_reference(samples, ro, rotations);
       if (r.status != FitStatus::ok) {
         return failure(r.status, std::string("reference fit against encoder truth failed: ") + to_string(r.status));
       }
@@ -353,18 +355,23 @@ constexpr int kMaxChannels = 5;
 // Hilferty 1931), so the same k-sigma rule applies to it.
 double gaussianised_norm(double norm) { return std::cbrt(norm * norm); }
 
+// Channel 2 is evaluated as the sine of the dip (asin is the costliest operation of a score);
+// outlier_scores turns it into the angle where the angle matters.
+constexpr std::size_t kDipSine = 2;
+
 class Channels {
  public:
-  Channels(const FitAttempt& fit, Method method, const CalibrationOptions& options)
-      : cal_(fit.calibration),
-        reference_(method == Method::reference),
-        gravity_(options.gravity_mps2),
-        north_offset_deg_(options.north_offset_deg) {
+  // rotations: body_R_ned of each sample's truth at the encoder heading (reference method).
+  Channels(const FitAttempt& fit, Method method, const CalibrationOptions& options, detail::SampleRotations rotations)
+      : cal_(fit.calibration), reference_(method == Method::reference), gravity_(options.gravity_mps2), rotations_(rotations) {
     field_mean_ = cal_.quality.field_magnitude_mean_uT > 0.0 ? cal_.quality.field_magnitude_mean_uT : 1.0;
     gravity_mean_ = cal_.quality.gravity_mean_mps2 > 0.0 ? cal_.quality.gravity_mean_mps2 : 1.0;
     field_ref_ = fit.reference_field_uT > 0.0 ? fit.reference_field_uT : field_mean_;
-    m_ned_ = field_ref_ * Eigen::Vector3d(std::cos(fit.reference_dip_deg * kRadPerDeg), 0.0,
-                                          std::sin(fit.reference_dip_deg * kRadPerDeg));
+    // The field seen from the encoder's heading zero: body_R_ned(heading + offset) =
+    // body_R_ned(heading) * body_R_ned(offset, 0, 0).
+    m_ned_ = body_R_ned(Attitude{options.north_offset_deg, 0.0, 0.0}) *
+             (field_ref_ * Eigen::Vector3d(std::cos(fit.reference_dip_deg * kRadPerDeg), 0.0,
+                                           std::sin(fit.reference_dip_deg * kRadPerDeg)));
     floors_ = {options.outliers.min_sigma_rel, options.outliers.min_sigma_rel, options.outliers.min_sigma_deg, 0.0, 0.0};
     if (reference_) {
       // Floor carried through the transform so that, as in the other channels, a distance of
@@ -377,18 +384,16 @@ class Channels {
   }
   int count() const { return reference_ ? 5 : 3; }
   double floor(int c) const { return floors_[static_cast<std::size_t>(c)]; }
-  void evaluate(const Sample& s, std::array<double, kMaxChannels>& out) const {
+  void evaluate(const Sample& s, std::size_t i, std::array<double, kMaxChannels>& out) const {
     const Eigen::Vector3d m = apply(cal_.mag, s.mag_raw_uT);
     const Eigen::Vector3d a = apply(cal_.accel, s.accel_raw_mps2);
     const double fm = m.norm();
     const double am = a.norm();
     out[0] = fm / field_mean_ - 1.0;
     out[1] = am / gravity_mean_ - 1.0;
-    out[2] = dip_deg_of(m, fm, a, am);
+    out[2] = fm > 0.0 && am > 0.0 ? std::clamp(-m.dot(a) / (fm * am), -1.0, 1.0) : 0.0;  // sin(dip): see kDipSine
     if (!reference_) return;
-    Attitude t = *s.truth;
-    t.heading_deg += north_offset_deg_;
-    const Eigen::Matrix3d r = body_R_ned(t);
+    const Eigen::Matrix3d r = rotations_.empty() ? body_R_ned(*s.truth) : rotations_[i];
     out[3] = gaussianised_norm((m - r * m_ned_).norm() / field_ref_);
     out[4] = gaussianised_norm((a - r * Eigen::Vector3d(0.0, 0.0, -gravity_)).norm() / gravity_);
   }
@@ -397,7 +402,7 @@ class Channels {
   const Calibration& cal_;
   bool reference_;
   double gravity_;
-  double north_offset_deg_;
+  detail::SampleRotations rotations_;
   double field_mean_ = 1.0;
   double gravity_mean_ = 1.0;
   double field_ref_ = 1.0;
@@ -428,10 +433,12 @@ Scores outlier_scores(const Channels& channels, std::span<const Sample> samples,
   std::array<std::vector<double>, kMaxChannels> values;
   for (int c = 0; c < nc; ++c) values[static_cast<std::size_t>(c)].reserve(kept_count / stride + 1);
   std::array<double, kMaxChannels> r{};
+  const auto dip_deg = [](double sine) { return std::asin(sine) * kDegPerRad; };
   std::size_t k = 0;
   for (std::size_t i = 0; i < n; ++i) {
     if (!kept[i] || k++ % stride != 0) continue;
-    channels.evaluate(samples[i], r);
+    channels.evaluate(samples[i], i, r);
+    r[kDipSine] = dip_deg(r[kDipSine]);
     for (int c = 0; c < nc; ++c) values[static_cast<std::size_t>(c)].push_back(r[static_cast<std::size_t>(c)]);
   }
   std::array<double, kMaxChannels> median{};
@@ -444,13 +451,22 @@ Scores outlier_scores(const Channels& channels, std::span<const Sample> samples,
     median[static_cast<std::size_t>(c)] = med;
     inv_width[static_cast<std::size_t>(c)] = 1.0 / (k_sigma * sigma);
   }
+  // Dip angles within the threshold of the median: sines within [sin(lo), sin(hi)] (asin is
+  // increasing). Only the others, and every sample when all scores are wanted, need the angle.
+  const double dip_width = 1.0 / inv_width[kDipSine];
+  const double sine_lo = std::sin(std::max(-90.0, median[kDipSine] - dip_width) / kDegPerRad);
+  const double sine_hi = std::sin(std::min(90.0, median[kDipSine] + dip_width) / kDegPerRad);
   Scores scores;
   if (want_all) scores.all.resize(n);
   for (std::size_t i = 0; i < n; ++i) {
-    channels.evaluate(samples[i], r);
+    channels.evaluate(samples[i], i, r);
     double score = 0.0;
     for (int c = 0; c < nc; ++c) {
       const auto cc = static_cast<std::size_t>(c);
+      if (cc == kDipSine) {
+        if (!want_all && r[cc] > sine_lo && r[cc] < sine_hi) continue;  // at most 1
+        r[cc] = dip_deg(r[cc]);
+      }
       score = std::max(score, std::abs(r[cc] - median[cc]) * inv_width[cc]);
       if (std::isnan(r[cc])) score = std::numeric_limits<double>::infinity();
     }
@@ -659,9 +675,18 @@ Procedure run_procedure(std::span<const Sample> samples, Method method, const Ca
     }
     return SampleSet(samples, index);
   };
-  const auto fit_kept = [&](const std::vector<bool>& which) { return fit_once(subset_of(which), method, options); };
+  // The reference method reads every sample's encoder attitude in each fit and round: once.
+  std::vector<Eigen::Matrix3d> rotations;
+  if (method == Method::reference) {
+    rotations.reserve(n);
+    for (const Sample& s : samples) rotations.push_back(body_R_ned(*s.truth));
+  }
+  const auto fit_kept = [&](const std::vector<bool>& which) {
+    return fit_once(subset_of(which), method, options, rotations);
+  };
   const auto scores_of = [&](const FitAttempt& fit, const std::vector<bool>& which, bool want_all) {
-    return outlier_scores(Channels(fit, method, options), samples, which, options.outliers.k_sigma, want_all);
+    return outlier_scores(Channels(fit, method, options, rotations), samples, which, options.outliers.k_sigma,
+                          want_all);
   };
   for (int round = 0;; ++round) {
     FitAttempt attempt =

@@ -70,7 +70,8 @@ FitStatus moments_of(std::span<const Eigen::Vector3d> h, std::span<const Eigen::
 // otherwise the rotation about that common direction is unobservable.
 bool spread_enough(const CiaMoments& m) {
   auto second_smallest = [&](const Eigen::Matrix3d& scatter) {
-    const Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> eig(scatter / m.n, Eigen::EigenvaluesOnly);
+    Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> eig;
+    eig.computeDirect(scatter / m.n, Eigen::EigenvaluesOnly);
     return eig.eigenvalues()(1);  // ~0 when all directions are parallel
   };
   return second_smallest(m.g_scatter) > 1e-8 && second_smallest(m.h_scatter) > 1e-8;

@@ -275,8 +275,9 @@ CiaJointResult fit_cia_joint(const Vec3View& mag_raw_uT, const Vec3View& accel_r
       while (!accepted && mu < 1e12) {
         damped = H;
         damped.diagonal() += mu * H.diagonal().cwiseMax(1e-300);
-        const VecF z = damped.ldlt().solve(-grad);
-        if (!z.allFinite()) {
+        const Eigen::LLT<MatF> llt(damped);  // H + mu diag(H) is positive definite unless H degenerates
+        const VecF z = llt.solve(-grad);
+        if (llt.info() != Eigen::Success || !z.allFinite()) {
           mu *= 10.0;
           continue;
         }

@@ -77,8 +77,7 @@ EllipsoidFit fit_ellipsoid(const Vec3View& points, const EllipsoidFitOptions& op
   for (std::size_t i = 0; i < points.size(); ++i) {
     const Eigen::Vector3d y = points[i] - mean;
     covariance.noalias() += y * y.transpose();
-    const Vector10d row = design_row(y);
-    scatter.selfadjointView<Eigen::Lower>().rankUpdate(row);
+    detail::add_outer_lower<10>(scatter, design_row(y));
   }
   scatter = scatter.selfadjointView<Eigen::Lower>();
   covariance /= n;
@@ -86,7 +85,8 @@ EllipsoidFit fit_ellipsoid(const Vec3View& points, const EllipsoidFitOptions& op
     fit.status = FitStatus::invalid_input;
     return fit;
   }
-  const Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> cov_eig(covariance);
+  Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> cov_eig;
+  cov_eig.computeDirect(covariance, Eigen::EigenvaluesOnly);
   const Eigen::Vector3d spread = cov_eig.eigenvalues();
   if (!(spread(2) > 0.0) || spread(0) < options.min_thickness_ratio * spread(2)) {
     fit.status = FitStatus::degenerate_coverage;

@@ -27,6 +27,15 @@
 
 namespace compass::calib::detail {
 
+/// m += v v^T on the lower triangle: the products and their order of Eigen's rankUpdate, without
+/// its run-time loop over columns.
+template <int N>
+inline void add_outer_lower(Eigen::Matrix<double, N, N>& m, const Eigen::Matrix<double, N, 1>& v) {
+  for (int c = 0; c < N; ++c) {
+    for (int r = c; r < N; ++r) m(r, c) += v(c) * v(r);
+  }
+}
+
 /// Read-only view of 3-vectors: a plain array, or one member of every sample, or of the samples
 /// an index list selects.
 class Vec3View {
@@ -64,6 +73,8 @@ class SampleSet {
   Vec3View mag() const { return Vec3View(samples_, &Sample::mag_raw_uT, index_); }
   Vec3View accel() const { return Vec3View(samples_, &Sample::accel_raw_mps2, index_); }
   std::span<const Sample> all() const { return samples_; }
+  /// Index of sample i in all().
+  std::size_t source(std::size_t i) const { return index_.empty() ? i : index_[i]; }
   std::span<const std::uint32_t> index() const { return index_; }
 
  private:
@@ -85,9 +96,15 @@ class CoverageAccumulator {
 
 EllipsoidFit fit_ellipsoid(const Vec3View& points, const EllipsoidFitOptions& options = {});
 AccelFit fit_accel_ellipsoid(const Vec3View& accel_raw_mps2, double gravity_mps2);
-AccelFit fit_accel_against_truth(const SampleSet& samples, double gravity_mps2);
-/// `coverage`: direction_coverage of the same readings.
-AccelFit fit_accel_planar(const Vec3View& accel_raw_mps2, double gravity_mps2, const DirectionCoverage& coverage);
+/// body_R_ned of the truth of every sample of a SampleSet's full array (encoder heading, north
+/// offset excluded), computed once per calibration; empty: the fits compute their own.
+using SampleRotations = std::span<const Eigen::Matrix3d>;
+
+AccelFit fit_accel_against_truth(const SampleSet& samples, double gravity_mps2, SampleRotations rotations = {});
+/// `coverage`: direction_coverage of the same readings; check_finite false when the caller has
+/// checked every reading already.
+AccelFit fit_accel_planar(const Vec3View& accel_raw_mps2, double gravity_mps2, const DirectionCoverage& coverage,
+                          bool check_finite = true);
 
 using Matrix9d = Eigen::Matrix<double, 9, 9>;
 using Vector9d = Eigen::Matrix<double, 9, 1>;
@@ -121,7 +138,14 @@ CiaResult solve_cia_so3(const CiaMoments& moments, const CiaSo3Options& options,
 CiaJointResult fit_cia_joint(const Vec3View& mag_raw_uT, const Vec3View& accel_raw_mps2, const CiaJointStart& start,
                              double field_uT, double gravity_mps2, const CiaJointOptions& options);
 
+/// Rotations of the samples a fit reads: data[index[i]] (or data[i] without an index).
+struct RotationSource {
+  const Eigen::Matrix3d* data = nullptr;
+  std::span<const std::uint32_t> index;
+};
+
 /// The samples without truth are skipped (counted in samples_without_truth).
-ReferenceFitResult fit_reference(const SampleSet& samples, const ReferenceFitOptions& options);
+ReferenceFitResult fit_reference(const SampleSet& samples, const ReferenceFitOptions& options,
+                                 SampleRotations rotations = {});
 
 }  // namespace compass::calib::detail

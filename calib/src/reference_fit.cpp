@@ -8,6 +8,7 @@
 #include <cmath>
 #include <limits>
 #include <numbers>
+#include <utility>
 #include <vector>
 
 #include <Eigen/Dense>
@@ -34,10 +35,35 @@ Eigen::Matrix3d rz_passive(double angle_rad) {
   return Eigen::AngleAxisd(-angle_rad, Eigen::Vector3d::UnitZ()).toRotationMatrix();
 }
 
+// body_R_ned of every sample at the encoder heading (north offset excluded): the caller's, or
+// computed here.
+class Rotations {
+ public:
+  Rotations(const detail::RotationSource& source, std::span<const Attitude> truth) {
+    if (source.data != nullptr) {
+      data_ = source.data;
+      index_ = source.index.empty() ? nullptr : source.index.data();
+      return;
+    }
+    own_.reserve(truth.size());
+    for (const Attitude& a : truth) own_.push_back(body_R_ned(a));
+    data_ = own_.data();
+  }
+  Rotations(const Rotations&) = delete;
+  Rotations& operator=(const Rotations&) = delete;
+  const Eigen::Matrix3d& operator[](std::size_t i) const { return data_[index_ != nullptr ? index_[i] : i]; }
+
+ private:
+  std::vector<Eigen::Matrix3d> own_;
+  const Eigen::Matrix3d* data_ = nullptr;
+  const std::uint32_t* index_ = nullptr;
+};
+
 struct Problem {
   detail::Vec3View m;
-  std::vector<Eigen::Matrix3d> body_R_ned;  // at the encoder heading (north offset excluded)
+  const Rotations* rotations = nullptr;
   double field = 1.0;
+  const Eigen::Matrix3d& body_R_ned(std::size_t i) const { return (*rotations)[i]; }
 };
 
 struct LinearFit {
@@ -70,8 +96,8 @@ DipMoments dip_moments(const Problem& p, const std::vector<double>& w, double no
   const Eigen::Vector3d north = rz * field_ned(p.field, 0.0);
   const Eigen::Vector3d down = rz * (p.field * Eigen::Vector3d::UnitZ());
   for (std::size_t i = 0; i < p.m.size(); ++i) {
-    const Eigen::Vector3d a = p.body_R_ned[i] * north;
-    const Eigen::Vector3d c = p.body_R_ned[i] * down;
+    const Eigen::Vector3d a = p.body_R_ned(i) * north;
+    const Eigen::Vector3d c = p.body_R_ned(i) * down;
     const Eigen::Vector3d wa = w[i] * a;
     const Eigen::Vector3d wc = w[i] * c;
     mo.aa.noalias() += wa * a.transpose();
@@ -124,12 +150,44 @@ LinearFit fit_at_dip(const DipMoments& mo, double dip_rad, bool check_conditioni
   return fit;
 }
 
+// The variable-projection cost alone, for the search: sum w |m|^2 - |L^-1 rhs|^2 with the
+// Cholesky factor L of the 4x4 normal matrix (unscaled: the search only compares costs).
+double cost_at_dip(const DipMoments& mo, double dip_rad) {
+  const double cs = std::cos(dip_rad);
+  const double sn = std::sin(dip_rad);
+  Eigen::Matrix4d n;
+  n.topLeftCorner<3, 3>() = cs * cs * mo.aa + cs * sn * (mo.ac + mo.ac.transpose()) + sn * sn * mo.cc;
+  n.topRightCorner<3, 1>() = cs * mo.a1 + sn * mo.c1;
+  n(3, 3) = mo.w1;
+  Eigen::Matrix<double, 4, 3> y;
+  y.topRows<3>() = cs * mo.am + sn * mo.cm;
+  y.row(3) = mo.m1.transpose();
+  // In place: lower triangle of n becomes L (n(r, c) for r >= c; the upper triangle holds the
+  // matrix), y becomes L^-1 rhs.
+  for (int c = 0; c < 4; ++c) {
+    double d = n(c, c);
+    for (int k = 0; k < c; ++k) d -= n(c, k) * n(c, k);
+    if (!(d > 0.0)) return std::numeric_limits<double>::max();
+    const double l = std::sqrt(d);
+    n(c, c) = l;
+    for (int r = c + 1; r < 4; ++r) {
+      double v = n(c, r);
+      for (int k = 0; k < c; ++k) v -= n(r, k) * n(c, k);
+      n(r, c) = v / l;
+    }
+    for (int j = 0; j < 3; ++j) {
+      double v = y(c, j);
+      for (int k = 0; k < c; ++k) v -= n(c, k) * y(k, j);
+      y(c, j) = v / l;
+    }
+  }
+  const double cost = mo.m_sq - y.squaredNorm();
+  return std::isfinite(cost) ? std::max(0.0, cost) : std::numeric_limits<double>::max();
+}
+
 // Variable projection over the dip: coarse grid, then golden section around the best node.
 double search_dip(const DipMoments& mo, double lo_deg, double hi_deg) {
-  auto cost = [&](double dip_deg) {
-    const LinearFit f = fit_at_dip(mo, dip_deg * kRadPerDeg, false);
-    return f.ok ? f.cost : std::numeric_limits<double>::max();
-  };
+  auto cost = [&](double dip_deg) { return cost_at_dip(mo, dip_deg * kRadPerDeg); };
   constexpr double kGridStepDeg = 3.0;
   const int nodes = std::max(2, static_cast<int>(std::ceil((hi_deg - lo_deg) / kGridStepDeg)) + 1);
   // 30 golden steps shrink the bracket below 1e-5 deg; Gauss-Newton refines the dip anyway.
@@ -147,7 +205,7 @@ double weighted_cost(const Problem& p, const std::vector<double>& w, const Param
   const Eigen::Vector3d n = rz_passive(x.north_rad) * field_ned(p.field, x.dip_rad);
   double cost = 0.0;
   for (std::size_t i = 0; i < p.m.size(); ++i) {
-    cost += w[i] * (p.m[i] - x.M * (p.body_R_ned[i] * n) - x.b).squaredNorm();
+    cost += w[i] * (p.m[i] - x.M * (p.body_R_ned(i) * n) - x.b).squaredNorm();
   }
   return cost;
 }
@@ -177,7 +235,7 @@ GaussNewton gauss_newton(const Problem& p, const std::vector<double>& w, const P
   double qq = 0.0, qt = 0.0, tt = 0.0, qe = 0.0, te = 0.0;
   GaussNewton gn;
   for (std::size_t i = 0; i < p.m.size(); ++i) {
-    const Eigen::Matrix3d& r = p.body_R_ned[i];
+    const Eigen::Matrix3d& r = p.body_R_ned(i);
     Eigen::Vector4d u;
     u.head<3>() = r * field_dir;
     u(3) = 1.0;
@@ -239,7 +297,7 @@ void apply_step(Params& x, const Step& step, bool with_north) {
 bool update_weights(const Problem& p, const Params& x, double k, double typical, std::vector<double>& w) {
   const Eigen::Vector3d n = rz_passive(x.north_rad) * field_ned(p.field, x.dip_rad);
   std::vector<double> norms(p.m.size());
-  for (std::size_t i = 0; i < p.m.size(); ++i) norms[i] = (p.m[i] - x.M * (p.body_R_ned[i] * n) - x.b).norm();
+  for (std::size_t i = 0; i < p.m.size(); ++i) norms[i] = (p.m[i] - x.M * (p.body_R_ned(i) * n) - x.b).norm();
   std::vector<double> sorted = norms;
   std::nth_element(sorted.begin(), sorted.begin() + static_cast<std::ptrdiff_t>(sorted.size() / 2), sorted.end());
   const double scale = sorted[sorted.size() / 2] / kChi3Median;
@@ -253,8 +311,43 @@ bool update_weights(const Problem& p, const Params& x, double k, double typical,
   return changed;
 }
 
+// The smallest and largest eigenvalue of the column-scaled normal matrix. Its (M, b) part is
+// three equal 4x4 blocks A (one per raw axis: the design [u 1] is shared), bordered by the dip
+// column. In the eigenbasis of A every eigenvalue of A stays an eigenvalue for the two
+// combinations of the three copies the border does not touch; the rest is the 5x5 arrow
+// matrix [diag(eig A), gamma; gamma^T, d], gamma_j the length of the border over the copies of
+// eigenvector j. With the north offset (two border columns) the full solver is used.
+template <class Mat>
+std::pair<double, double> extreme_eigenvalues(const Mat& s, bool with_north) {
+  if (with_north) {
+    const Eigen::SelfAdjointEigenSolver<Mat> eig(s, Eigen::EigenvaluesOnly);
+    return {eig.eigenvalues().minCoeff(), eig.eigenvalues().maxCoeff()};
+  }
+  const auto col = [](int k, int j) { return j < 3 ? 3 * k + j : 9 + k; };
+  Eigen::Matrix4d a;
+  for (int j = 0; j < 4; ++j) {
+    for (int l = 0; l < 4; ++l) a(j, l) = s(col(0, j), col(0, l));
+  }
+  const Eigen::SelfAdjointEigenSolver<Eigen::Matrix4d> eig(a);
+  Eigen::Matrix<double, 5, 5> arrow = Eigen::Matrix<double, 5, 5>::Zero();
+  for (int j = 0; j < 4; ++j) {
+    arrow(j, j) = eig.eigenvalues()(j);
+    double gamma_sq = 0.0;
+    for (int k = 0; k < 3; ++k) {
+      double c = 0.0;
+      for (int l = 0; l < 4; ++l) c += eig.eigenvectors()(l, j) * s(col(k, l), 12);
+      gamma_sq += c * c;
+    }
+    arrow(4, j) = arrow(j, 4) = std::sqrt(gamma_sq);
+  }
+  arrow(4, 4) = s(12, 12);
+  const Eigen::SelfAdjointEigenSolver<Eigen::Matrix<double, 5, 5>> arrow_eig(arrow, Eigen::EigenvaluesOnly);
+  return {std::min(arrow_eig.eigenvalues()(0), eig.eigenvalues()(0)),
+          std::max(arrow_eig.eigenvalues()(4), eig.eigenvalues()(3))};
+}
+
 ReferenceFitResult fit_core(const detail::Vec3View& m, std::span<const Attitude> truth,
-                            const ReferenceFitOptions& opt) {
+                            const detail::RotationSource& rotation_source, const ReferenceFitOptions& opt) {
   ReferenceFitResult result;
   if (m.size() != truth.size()) return result;  // invalid_input
   if (!std::isfinite(opt.north_offset_deg) || !std::isfinite(opt.field_magnitude_uT) ||
@@ -274,10 +367,10 @@ ReferenceFitResult fit_core(const detail::Vec3View& m, std::span<const Attitude>
     return result;
   }
 
+  const Rotations rotations(rotation_source, truth);
   Problem p;
   p.m = m;
-  p.body_R_ned.reserve(m.size());
-  for (const Attitude& a : truth) p.body_R_ned.push_back(body_R_ned(a));
+  p.rotations = &rotations;
   const bool fixed_field = opt.field_magnitude_uT > 0.0;
   p.field = fixed_field ? opt.field_magnitude_uT : 1.0;
   const bool with_north = opt.estimate_north_offset;
@@ -371,14 +464,18 @@ ReferenceFitResult fit_core(const detail::Vec3View& m, std::span<const Attitude>
   }
   const VecP scale = col_norm.cwiseInverse();
   const MatP normal = scale.asDiagonal() * gn.normal * scale.asDiagonal();
-  const Eigen::SelfAdjointEigenSolver<MatP> eig(normal);
-  const VecP ev = eig.eigenvalues();
-  result.condition_number = ev(0) > 0.0 ? std::sqrt(ev(params - 1) / ev(0)) : std::numeric_limits<double>::max();
-  if (!(ev(0) > 1e-14 * ev(params - 1)) || std::abs(x.M.determinant()) < 1e-12 * std::pow(x.M.norm(), 3)) {
+  const auto [ev_min, ev_max] = extreme_eigenvalues(normal, with_north);
+  result.condition_number = ev_min > 0.0 ? std::sqrt(ev_max / ev_min) : std::numeric_limits<double>::max();
+  if (!(ev_min > 1e-14 * ev_max) || std::abs(x.M.determinant()) < 1e-12 * std::pow(x.M.norm(), 3)) {
     result.status = FitStatus::degenerate_coverage;
     return result;
   }
-  const MatP normal_inv = eig.eigenvectors() * ev.cwiseInverse().asDiagonal() * eig.eigenvectors().transpose();
+  const Eigen::LLT<MatP> llt(normal);
+  if (llt.info() != Eigen::Success) {
+    result.status = FitStatus::degenerate_coverage;
+    return result;
+  }
+  const MatP normal_inv = llt.solve(MatP::Identity(params, params));
   const double weighted_ss = gn.cost;
   const double plain_ss = gn.plain_cost;
   const double dof = std::max(1.0, 3.0 * gn.weight_sum - params);
@@ -419,8 +516,11 @@ ReferenceFitResult fit_core(const detail::Vec3View& m, std::span<const Attitude>
   double sum_sq = 0.0;
   const Eigen::Vector3d n = field_ned(field, x.dip_rad);
   for (int k = 0; k < headings; ++k) {
-    const Attitude level{360.0 * k / headings, 0.0, 0.0};
-    const Eigen::Vector3d u = body_R_ned(level) * n;
+    // body_R_ned at level heading psi: a rotation of the frame about down.
+    const double psi = 2.0 * std::numbers::pi * k / headings;
+    const double c = std::cos(psi);
+    const double s = std::sin(psi);
+    const Eigen::Vector3d u(c * n.x() + s * n.y(), -s * n.x() + c * n.y(), n.z());
     const double h2 = u(0) * u(0) + u(1) * u(1);
     const Eigen::RowVector3d dtheta_dmcal(u(1) / h2, -u(0) / h2, 0.0);
     const Eigen::RowVector3d a = -dtheta_dmcal * result.Q;
@@ -453,12 +553,13 @@ ReferenceFitResult fit_core(const detail::Vec3View& m, std::span<const Attitude>
 
 ReferenceFitResult fit_reference(std::span<const Eigen::Vector3d> mag_raw_uT, std::span<const Attitude> truth,
                                  const ReferenceFitOptions& options) {
-  return fit_core(detail::Vec3View(mag_raw_uT), truth, options);
+  return fit_core(detail::Vec3View(mag_raw_uT), truth, {}, options);
 }
 
 namespace detail {
 
-ReferenceFitResult fit_reference(const SampleSet& samples, const ReferenceFitOptions& options) {
+ReferenceFitResult fit_reference(const SampleSet& samples, const ReferenceFitOptions& options,
+                                 std::span<const Eigen::Matrix3d> rotations) {
   std::vector<std::uint32_t> with_truth;
   std::vector<Attitude> truth;
   truth.reserve(samples.size());
@@ -481,7 +582,9 @@ ReferenceFitResult fit_reference(const SampleSet& samples, const ReferenceFitOpt
     }
     mag = with_truth.empty() ? Vec3View() : Vec3View(samples.all(), &Sample::mag_raw_uT, with_truth);
   }
-  ReferenceFitResult result = fit_core(mag, truth, options);
+  RotationSource source;
+  if (without_truth == 0 && !rotations.empty()) source = {rotations.data(), samples.index()};
+  ReferenceFitResult result = fit_core(mag, truth, source, options);
   result.samples_without_truth = without_truth;
   return result;
 }
