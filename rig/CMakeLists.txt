@@ -27,6 +27,7 @@ add_library(compass_station
   src/station/run_ledger.cpp
   src/station/position_runner.cpp
   src/station/certification.cpp
+  src/station/certificate_signing.cpp
   src/station/unit_serial.cpp
   src/station/run_summary.cpp
   src/station/engine.cpp
@@ -43,6 +44,7 @@ add_library(compass_station
   src/calibration_io.cpp
   src/records.cpp
   src/report.cpp
+  src/certificate_check.cpp
   ${COMPASS_GIT_REVISION_CPP}
 )
 add_library(compass::station ALIAS compass_station)
@@ -69,6 +71,7 @@ add_library(compass_rig
   src/cli/export_command.cpp
   src/cli/verify_command.cpp
   src/cli/report_command.cpp
+  src/cli/keygen_command.cpp
 )
 add_library(compass::rig ALIAS compass_rig)
 target_include_directories(compass_rig

@@ -29,7 +29,8 @@ compass_add_test(test_db
     db/crash_test.cpp
     db/record_writer_test.cpp
     db/read_only_test.cpp
-  LIBS compass::db SQLite::SQLite3)
+    db/signing_test.cpp
+  LIBS compass::db SQLite::SQLite3 nlohmann_json::nlohmann_json)
 # The migration tests make stores of earlier versions with the store's own (private) migrations.
 target_include_directories(test_db PRIVATE ${PROJECT_SOURCE_DIR}/db/src)
 # The crash test SIGKILLs this writer process at random moments.
@@ -68,6 +69,7 @@ compass_add_test(test_rig_cli
     rig/verify_cli_test.cpp
     rig/output_target_test.cpp
     rig/stored_text_test.cpp
+    rig/signing_cli_test.cpp
   LIBS compass::rig nlohmann_json::nlohmann_json fmt::fmt SQLite::SQLite3)
 target_include_directories(test_rig_cli PRIVATE ${PROJECT_SOURCE_DIR}/rig/src ${PROJECT_SOURCE_DIR}/tests)
 add_dependencies(test_rig_cli compass-rig)
@@ -93,6 +95,7 @@ compass_add_test(test_rig
     rig/config_paths_test.cpp
     rig/example_config_test.cpp
     rig/station_engine_test.cpp
+    rig/signed_run_test.cpp
   LIBS compass::rig compass::drivers compass::db fmt::fmt nlohmann_json::nlohmann_json SQLite::SQLite3
        PkgConfig::libmodbus)
 target_include_directories(test_rig PRIVATE ${PROJECT_SOURCE_DIR}/rig/src ${PROJECT_SOURCE_DIR}/tests/rig
@@ -109,3 +112,7 @@ if(COMPASS_STATIC_DEPS AND NOT COMPASS_SANITIZE)
            COMMAND bash ${PROJECT_SOURCE_DIR}/scripts/check-runtime-deps.sh $<TARGET_FILE:compass-rig>)
   set_tests_properties(runtime_packages_provide_every_shared_library PROPERTIES SKIP_RETURN_CODE 77 TIMEOUT 60)
 endif()
+
+# The fuzz targets over their seed corpus (tests/fuzz; the libFuzzer build is scripts/fuzz.sh).
+add_subdirectory(fuzz)
+

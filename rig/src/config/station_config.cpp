@@ -61,7 +61,7 @@ void read_schedule(TomlSection& s, ScheduleConfig& schedule, const std::string& 
         if (!names.empty()) names += ", ";
         names += config::toml_quote(n);
       }
-      s.fail("preset", fmt::format("expected one of {}, got {}", names, config::toml_quote(schedule.preset)));
+      s.fail("preset", fmt::format("expected one of {}, got \"{}\"", names, config::message_text(schedule.preset)));
     }
   }
   schedule.samples_per_position =
@@ -116,8 +116,16 @@ bool same_position(const drivers::AxisAngles& a, const drivers::AxisAngles& b) {
 }  // namespace
 
 std::vector<drivers::AxisAngles> read_positions_csv(const std::filesystem::path& path) {
+  const std::string where = config::message_text(path.string(), 300);  // a path may hold anything
+  // Only a regular file: a directory reads as empty, a FIFO or /dev/zero never ends.
+  std::error_code ec;
+  const auto status = std::filesystem::status(path, ec);
+  if (std::filesystem::is_directory(status))
+    throw ConfigError(fmt::format("{}: is a directory, not a positions file", where));
+  if (std::filesystem::exists(status) && !std::filesystem::is_regular_file(status))
+    throw ConfigError(fmt::format("{}: not a regular file, not a positions file", where));
   std::ifstream in(path);
-  if (!in) throw ConfigError(fmt::format("{}: cannot open the positions file", path.string()));
+  if (!in) throw ConfigError(fmt::format("{}: cannot open the positions file", where));
   std::string line;
   int line_no = 0;
   int col_h = -1, col_p = -1, col_r = -1;
@@ -137,14 +145,14 @@ std::vector<drivers::AxisAngles> read_positions_csv(const std::filesystem::path&
       }
       if (col_h < 0 || col_p < 0) {
         throw ConfigError(fmt::format("{}:{}: expected a header with heading_deg,pitch_deg[,roll_deg], got \"{}\"",
-                                      path.string(), line_no, t));
+                                      where, line_no, config::message_text(t)));
       }
       header = true;
       continue;
     }
     auto number = [&](int col, const char* name) {
       if (col >= static_cast<int>(fields.size()) || fields[col].empty()) {
-        throw ConfigError(fmt::format("{}:{}: missing {}", path.string(), line_no, name));
+        throw ConfigError(fmt::format("{}:{}: missing {}", where, line_no, name));
       }
       const std::string& f = fields[col];
       std::size_t used = 0;
@@ -155,7 +163,8 @@ std::vector<drivers::AxisAngles> read_positions_csv(const std::filesystem::path&
         used = 0;
       }
       if (used != f.size() || !std::isfinite(v)) {
-        throw ConfigError(fmt::format("{}:{}: {}: expected a number, got \"{}\"", path.string(), line_no, name, f));
+        throw ConfigError(fmt::format("{}:{}: {}: expected a number, got \"{}\"", where, line_no, name,
+                                      config::message_text(f)));
       }
       return v;
     };
@@ -165,8 +174,8 @@ std::vector<drivers::AxisAngles> read_positions_csv(const std::filesystem::path&
     p.roll_deg = col_r >= 0 ? number(col_r, "roll_deg") : 0.0;
     out.push_back(p);
   }
-  if (!header) throw ConfigError(fmt::format("{}: empty positions file (expected heading_deg,pitch_deg,roll_deg)", path.string()));
-  if (out.empty()) throw ConfigError(fmt::format("{}: no positions after the header", path.string()));
+  if (!header) throw ConfigError(fmt::format("{}: empty positions file (expected heading_deg,pitch_deg,roll_deg)", where));
+  if (out.empty()) throw ConfigError(fmt::format("{}: no positions after the header", where));
   return out;
 }
 
@@ -221,6 +230,13 @@ StationConfig parse_station_config(std::string_view text, const std::string& sou
     if (c.station_id.empty()) s.fail("id", "expected a station name, got \"\"");
     c.station_description = s.get_string("description", c.station_description);
     c.operator_name = s.get_string("operator", c.operator_name);
+    if (s.has("signing_key")) {
+      const std::string key = s.get_string("signing_key", "");
+      if (key.empty()) s.fail("signing_key", "expected the path of the station's private key (compass-rig keygen), got \"\"");
+      // Relative to the file's directory, as every path of the file (docs/configuration.md, "Paths").
+      const std::filesystem::path p = key;
+      c.signing_key = p.is_relative() && !base_dir.empty() ? base_dir / p : p;
+    }
     s.check_unknown();
   }
   {
@@ -378,6 +394,7 @@ std::string to_toml(const StationConfig& c) {
   out << "[station]\nid = " << config::toml_quote(c.station_id) << "\n";
   out << "description = " << config::toml_quote(c.station_description) << "\n";
   out << "operator = " << config::toml_quote(c.operator_name) << "\n";
+  if (!c.signing_key.empty()) out << "signing_key = " << config::toml_quote(c.signing_key.string()) << "\n";
   out << "\n[turntable]\n";
   write_link(out, c.turntable.link);
   const TurntableConfig& t = c.turntable;
