@@ -323,8 +323,9 @@ void normal_equations(const CiaMoments& m, const Eigen::Matrix3d& r, double c, E
     lever(2, 0 + k) = -r(1, k);
   }
   const Vector9d x = row_major(r);
-  const Eigen::Matrix<double, 3, 9> ls = lever * m.S;
-  hess.topLeftCorner<3, 3>() = ls * lever.transpose();
+  // Coefficient-wise products: these sizes are below what the blocked product pays off for.
+  const Eigen::Matrix<double, 3, 9> ls = lever.lazyProduct(m.S);
+  hess.topLeftCorner<3, 3>() = ls.lazyProduct(lever.transpose());
   const Eigen::Vector3d cross = -(lever * m.s);
   hess.topRightCorner<3, 1>() = cross;
   hess.bottomLeftCorner<1, 3>() = cross.transpose();
@@ -526,7 +527,9 @@ CiaResult solve_cia_so3(const CiaMoments& moments, const CiaSo3Options& options,
     Eigen::Matrix4d hess;
     Eigen::Vector4d grad;
     normal_equations(moments, start, moment_dot_stats(moments, start).first, hess, grad);
-    const Eigen::VectorXd s = spectrum_of(hess).s;
+    const Eigen::SelfAdjointEigenSolver<Eigen::Matrix4d> eig(hess, Eigen::EigenvaluesOnly);
+    Eigen::Vector4d s;
+    for (int i = 0; i < 4; ++i) s(i) = std::sqrt(std::max(0.0, eig.eigenvalues()(3 - i)));
     if (!(s(3) > options.degeneracy_tolerance * s(0))) {
       result.singular_values = s;
       result.condition_number = condition_of(s);

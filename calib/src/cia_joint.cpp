@@ -263,13 +263,19 @@ CiaJointResult fit_cia_joint(const Vec3View& mag_raw_uT, const Vec3View& accel_r
   MatF damped;
   double cost = sums.weighted(w);
   double mu = 1e-4;
-  bool converged = false;
   int it = 0;
-  // Two passes: the noise estimates behind the weights are refreshed once from the fitted
-  // residuals (the start's residuals carry the start's errors).
-  for (int pass = 0; pass < 2; ++pass) {
-    converged = false;
-    for (; it < options.max_iterations * (pass + 1); ++it) {
+  // Levenberg-Marquardt under fixed weights, until the relative decrease of the cost is below
+  // cost_tolerance. A Gauss-Newton step whose decrease is below the square root of that and
+  // matches the linear model's prediction ends it as well: near the minimum each step gains
+  // about the square of the previous one's relative decrease (the residuals are noise), so the
+  // step that would follow is below the tolerance and its normal equations are not needed.
+  const double early = std::sqrt(options.cost_tolerance);
+  enum class Stop { converged, one_step, limit };
+  // one_step: return after the first accepted step that the linear model predicted (its
+  // decrease within 10 % of the prediction: from there the rest of the way gains about the
+  // square of that relative decrease).
+  const auto minimise = [&](int limit, bool one_step) {
+    for (; it < limit; ++it) {
       normal_equations(p, s, w, H, grad);
       bool accepted = false;
       while (!accepted && mu < 1e12) {
@@ -287,27 +293,49 @@ CiaJointResult fit_cia_joint(const Vec3View& mag_raw_uT, const Vec3View& accel_r
         const double trial_cost = ok ? trial_sums.weighted(w) : std::numeric_limits<double>::max();
         if (trial_cost <= cost) {
           const double decrease = cost - trial_cost;
+          // cost(z) = cost + 2 grad . z + z^T H z for the linearised residuals.
+          const double predicted = -2.0 * grad.dot(z) - z.dot(H * z);
           s = trial;
           sums = trial_sums;
           cost = trial_cost;
           mu = std::max(mu / 10.0, 1e-12);
           accepted = true;
-          if (decrease <= options.cost_tolerance * std::max(cost, 1e-300)) converged = true;
+          const double scale = std::max(cost, 1e-300);
+          const bool as_predicted = std::abs(decrease - predicted) <= 0.1 * predicted;
+          if (decrease <= options.cost_tolerance * scale || (decrease <= early * scale && as_predicted)) {
+            ++it;
+            return Stop::converged;
+          }
+          if (one_step && as_predicted) {
+            ++it;
+            return Stop::one_step;
+          }
         } else {
           mu *= 10.0;
         }
       }
-      if (!accepted) converged = true;  // no descent left: at the minimum to rounding
-      if (converged) break;
+      if (!accepted) return Stop::converged;  // no descent left: at the minimum to rounding
     }
-    if (pass == 0) {
-      const Weights refreshed = weights_for(p, sums, s.c, options.min_sigma_rel);
-      const double change = std::abs(std::log(refreshed.mag / w.mag)) + std::abs(std::log(refreshed.accel / w.accel));
-      w = refreshed;
-      cost = sums.weighted(w);
-      if (change < 0.02) break;
-    }
+    return Stop::limit;
+  };
+  // Two passes: the noise estimates behind the weights are refreshed once from the fitted
+  // residuals (the start's residuals carry the start's errors). Those of the first Gauss-Newton
+  // step from the start are as good for that as those of the converged fit (they differ by the
+  // square of that step's relative decrease).
+  Stop stop = minimise(options.max_iterations, true);
+  Weights refreshed = weights_for(p, sums, s.c, options.min_sigma_rel);
+  const double change = std::abs(std::log(refreshed.mag / w.mag)) + std::abs(std::log(refreshed.accel / w.accel));
+  if (change >= 0.02) {
+    w = refreshed;
+    cost = sums.weighted(w);
+    stop = minimise(2 * options.max_iterations, false);
+  } else {
+    // The weights stay: the first pass's fit is the result.
+    if (stop == Stop::one_step) stop = minimise(options.max_iterations, false);
+    w = weights_for(p, sums, s.c, options.min_sigma_rel);
+    cost = sums.weighted(w);
   }
+  const bool converged = stop == Stop::converged;
   result.iterations = it;
   if (!converged || !s.Q.allFinite() || !s.b.allFinite() || !s.U.allFinite() || !s.ba.allFinite() || !std::isfinite(s.c)) {
     result.status = FitStatus::did_not_converge;

@@ -48,6 +48,40 @@ Matrix6d constraint() {
   return c;
 }
 
+// The eigenvector of C1^-1 M with the positive eigenvalue (M = S11 - S12 S22^-1 S21, positive
+// definite with noisy data), by inverse iteration v <- M^-1 C1 v from the sphere's quadric.
+// C1 has one positive eigenvalue, so C1^-1 M has exactly one (Sylvester's law of inertia), and
+// for data on an ellipsoid it is the smallest in magnitude (about the noise): the iteration
+// converges to it within a few steps, at a fraction of the general eigensolver's cost. False
+// when M is not positive definite, the iteration does not settle or lands on a negative
+// eigenvalue: the caller then uses the general eigensolver.
+bool positive_eigenvector(const Matrix6d& m, const Matrix6d& c1, Eigen::Matrix<double, 6, 1>& out) {
+  const Eigen::LLT<Matrix6d> llt(m);
+  if (llt.info() != Eigen::Success) return false;
+  Eigen::Matrix<double, 6, 1> v;
+  v << 1.0, 1.0, 1.0, 0.0, 0.0, 0.0;
+  v.normalize();
+  for (int it = 0; it < 40; ++it) {
+    Eigen::Matrix<double, 6, 1> w = llt.solve(c1 * v);
+    const double norm = w.norm();
+    if (!(norm > 0.0) || !std::isfinite(norm)) return false;
+    w /= norm;
+    if (w.dot(v) < 0.0) w = -w;
+    const double change = (w - v).norm();
+    v = w;
+    if (change <= 1e-14) break;
+    if (it == 39) return false;
+  }
+  const double constraint = v.dot(c1 * v);
+  if (!(constraint > 0.0)) return false;
+  // Residual of M v = lambda C1 v at the Rayleigh quotient.
+  const Eigen::Matrix<double, 6, 1> mv = m * v;
+  const double lambda = v.dot(mv) / constraint;
+  if (!(lambda >= 0.0) || (mv - lambda * (c1 * v)).norm() > 1e-10 * mv.norm() + 1e-300) return false;
+  out = v;
+  return true;
+}
+
 }  // namespace
 
 namespace detail {
@@ -108,35 +142,39 @@ EllipsoidFit fit_ellipsoid(const Vec3View& points, const EllipsoidFitOptions& op
   }
   const Eigen::Matrix<double, 4, 6> s22_inv_s21 = s22_lu.solve(s12.transpose());
   const Matrix6d reduced = s11 - s12 * s22_inv_s21;
-  const Matrix6d m = constraint_inverse() * reduced;
-  const Eigen::EigenSolver<Matrix6d> eig(m);
-  if (eig.info() != Eigen::Success) {
-    fit.status = FitStatus::not_positive_definite;
-    return fit;
-  }
-  // The solution is the eigenvector on which the constraint is positive (Li & Griffiths: the
-  // single positive eigenvalue; with exact data that eigenvalue is zero up to rounding).
   const Matrix6d c1 = constraint();
-  int best = -1;
-  double best_constraint = 0.0;
-  for (int i = 0; i < 6; ++i) {
-    if (std::abs(eig.eigenvalues()(i).imag()) > 1e-9 * (1.0 + std::abs(eig.eigenvalues()(i).real()))) continue;
-    Eigen::Matrix<double, 6, 1> v = eig.eigenvectors().col(i).real();
-    const double norm = v.norm();
-    if (!(norm > 0.0)) continue;
-    v /= norm;
-    const double value = v.dot(c1 * v);
-    if (value > best_constraint) {
-      best_constraint = value;
-      best = i;
+  Eigen::Matrix<double, 6, 1> solution;
+  if (!positive_eigenvector(reduced, c1, solution)) {
+    const Matrix6d m = constraint_inverse() * reduced;
+    const Eigen::EigenSolver<Matrix6d> eig(m);
+    if (eig.info() != Eigen::Success) {
+      fit.status = FitStatus::not_positive_definite;
+      return fit;
     }
-  }
-  if (best < 0) {
-    fit.status = FitStatus::not_positive_definite;
-    return fit;
+    // The solution is the eigenvector on which the constraint is positive (Li & Griffiths: the
+    // single positive eigenvalue; with exact data that eigenvalue is zero up to rounding).
+    int best = -1;
+    double best_constraint = 0.0;
+    for (int i = 0; i < 6; ++i) {
+      if (std::abs(eig.eigenvalues()(i).imag()) > 1e-9 * (1.0 + std::abs(eig.eigenvalues()(i).real()))) continue;
+      Eigen::Matrix<double, 6, 1> v = eig.eigenvectors().col(i).real();
+      const double norm = v.norm();
+      if (!(norm > 0.0)) continue;
+      v /= norm;
+      const double value = v.dot(c1 * v);
+      if (value > best_constraint) {
+        best_constraint = value;
+        best = i;
+      }
+    }
+    if (best < 0) {
+      fit.status = FitStatus::not_positive_definite;
+      return fit;
+    }
+    solution = eig.eigenvectors().col(best).real();
   }
   Vector10d v;
-  v.head<6>() = eig.eigenvectors().col(best).real();
+  v.head<6>() = solution;
   v.tail<4>() = -s22_inv_s21 * v.head<6>();
 
   // Centre and normalised shape in the scaled frame, then back to input units.
