@@ -92,7 +92,14 @@ double percentile(std::vector<double> v, double p) {
   return v[std::min(k, v.size() - 1)];
 }
 
-double median_time_us(const std::function<void()>& f, int repeats) {
+struct Timing {
+  double median_us = 0.0;
+  double min_us = 0.0;
+};
+
+// Wall-clock time of f over `repeats` runs: median and minimum (on a shared machine the minimum
+// is the figure least disturbed by other work).
+Timing time_us(const std::function<void()>& f, int repeats) {
   std::vector<double> t;
   t.reserve(static_cast<std::size_t>(repeats));
   for (int i = 0; i < repeats; ++i) {
@@ -101,8 +108,10 @@ double median_time_us(const std::function<void()>& f, int repeats) {
     const auto stop = std::chrono::steady_clock::now();
     t.push_back(std::chrono::duration<double, std::micro>(stop - start).count());
   }
-  return percentile(t, 0.5);
+  return {percentile(t, 0.5), *std::min_element(t.begin(), t.end())};
 }
+
+double median_time_us(const std::function<void()>& f, int repeats) { return time_us(f, repeats).median_us; }
 
 // Samples cycling through the schedule: `count` samples, noise from rng.
 std::vector<Sample> sample_cycling(const Unit& u, const std::vector<Attitude>& schedule, std::size_t count,
@@ -227,10 +236,14 @@ int main(int argc, char** argv) {
               "level error and for the RMS level error (root mean square over seeds and headings).\n\n");
   for (const Scenario& sc : scenarios) {
     // The bound per seed: the same unit, schedule and noise; its median peak from draws of
-    // N(0, P), pooled over seeds; its RMS exact.
+    // N(0, P), pooled over seeds; its RMS exact. On a two-axis table (roll 0 everywhere) the
+    // reference-free methods know every roll: their bound is the one with the roll known.
+    const bool two_axis = std::all_of(sc.schedule.begin(), sc.schedule.end(), [](const Attitude& a) { return a.roll_deg == 0.0; });
     std::vector<double> bound_peaks;
     std::vector<double> free_peaks;
+    std::vector<double> roll_peaks;
     double free_ms = 0.0;
+    double roll_ms = 0.0;
     double bound_ms = 0.0;
     double bound_mag_ms = 0.0;
     double bound_acc_ms = 0.0;
@@ -251,6 +264,16 @@ int main(int argc, char** argv) {
       const std::vector<double> fpeaks = peak_draws(fb, bound_draws, draw_rng);
       free_peaks.insert(free_peaks.end(), fpeaks.begin(), fpeaks.end());
       free_ms += fb.rms_deg * fb.rms_deg;
+      if (two_axis) {
+        HeadingBoundOptions ro = fo;
+        ro.roll_known = true;
+        const HeadingBound rb = level_heading_bound(unit.model, unit.site, sc.schedule, ro);
+        // Its own draws, so that the other bounds' figures do not depend on this one.
+        std::mt19937_64 roll_rng(seed ^ 0x27d4eb2fULL);
+        const std::vector<double> rpeaks = peak_draws(rb, bound_draws, roll_rng);
+        roll_peaks.insert(roll_peaks.end(), rpeaks.begin(), rpeaks.end());
+        roll_ms += rb.rms_deg * rb.rms_deg;
+      }
       bound_mag_ms += b.mag_rms_deg * b.mag_rms_deg;
       bound_acc_ms += b.accel_rms_deg * b.accel_rms_deg;
     }
@@ -258,10 +281,16 @@ int main(int argc, char** argv) {
     const double bound_rms = std::sqrt(bound_ms / seeds);
     const double free_median = percentile(free_peaks, 0.5);
     const double free_rms = std::sqrt(free_ms / seeds);
+    const double roll_median = percentile(roll_peaks, 0.5);
+    const double roll_rms = std::sqrt(roll_ms / seeds);
+    // The reference-free methods' own bound.
+    const double ref_free_median = two_axis ? roll_median : free_median;
+    const double ref_free_rms = two_axis ? roll_rms : free_rms;
     std::printf("### %s\n\n", sc.name.c_str());
     std::printf("| method | level median | level p90 | tilted +-30 median | tilted p90 | failed | level RMS | "
-                "efficiency (median) | efficiency (RMS) | vs reference-free bound (RMS) |\n");
-    std::printf("|---|---|---|---|---|---|---|---|---|---|\n");
+                "efficiency (median) | efficiency (RMS) | reference-free efficiency (median) | "
+                "reference-free efficiency (RMS) |\n");
+    std::printf("|---|---|---|---|---|---|---|---|---|---|---|\n");
     for (const Variant& v : variants) {
       std::vector<double> level_peak;
       std::vector<double> tilted_peak;
@@ -289,15 +318,28 @@ int main(int argc, char** argv) {
       }
       const double median = percentile(level_peak, 0.5);
       const double rms = level_peak.empty() ? 0.0 : std::sqrt(level_ms / static_cast<double>(level_peak.size()));
-      std::printf("| %s | %.3f | %.3f | %.3f | %.3f | %d | %.3f | %.2f | %.2f | %s |\n", v.name.c_str(), median,
+      const bool free_method = v.method != Method::reference && rms > 0.0;
+      char free_median_eff[32] = "-";
+      char free_rms_eff[32] = "-";
+      if (free_method) {
+        std::snprintf(free_median_eff, sizeof free_median_eff, "%.2f", ref_free_median / median);
+        std::snprintf(free_rms_eff, sizeof free_rms_eff, "%.2f", ref_free_rms / rms);
+      }
+      std::printf("| %s | %.3f | %.3f | %.3f | %.3f | %d | %.3f | %.2f | %.2f | %s | %s |\n", v.name.c_str(), median,
                   percentile(level_peak, 0.9), percentile(tilted_peak, 0.5), percentile(tilted_peak, 0.9), failed, rms,
-                  median > 0.0 ? bound_median / median : 0.0, rms > 0.0 ? bound_rms / rms : 0.0,
-                  v.method == Method::reference || !(rms > 0.0) ? "-" : std::to_string(free_rms / rms).substr(0, 4).c_str());
+                  median > 0.0 ? bound_median / median : 0.0, rms > 0.0 ? bound_rms / rms : 0.0, free_median_eff,
+                  free_rms_eff);
     }
-    std::printf("| Cramer-Rao bound, attitudes known | %.3f | %.3f | | | | %.3f | 1 | 1 | |\n", bound_median,
+    std::printf("| Cramer-Rao bound, attitudes known | %.3f | %.3f | | | | %.3f | 1 | 1 | | |\n", bound_median,
                 percentile(bound_peaks, 0.9), bound_rms);
-    std::printf("| Cramer-Rao bound, attitudes unknown | %.3f | %.3f | | | | %.3f | | | 1 |\n\n", free_median,
-                percentile(free_peaks, 0.9), free_rms);
+    std::printf("| Cramer-Rao bound, attitudes unknown%s | %.3f | %.3f | | | | %.3f | | | %s | %s |\n",
+                two_axis ? " (roll too)" : "", free_median, percentile(free_peaks, 0.9), free_rms, two_axis ? "" : "1",
+                two_axis ? "" : "1");
+    if (two_axis) {
+      std::printf("| Cramer-Rao bound, attitudes unknown, roll known | %.3f | %.3f | | | | %.3f | | | 1 | 1 |\n",
+                  roll_median, percentile(roll_peaks, 0.9), roll_rms);
+    }
+    std::printf("\n");
     std::printf("Bound RMS level error %.4f deg: magnetometer %.4f, accelerometer %.4f (as RMS).\n\n", bound_rms,
                 std::sqrt(bound_mag_ms / seeds), std::sqrt(bound_acc_ms / seeds));
   }
@@ -412,8 +454,8 @@ int main(int argc, char** argv) {
   const Unit unit = random_unit(kSeedBase, 0.002);
   std::mt19937_64 noise(kSeedBase);
   const std::vector<Sample> cal = sample_schedule(unit, paper46_schedule(), &noise);
-  std::printf("## Compute time, 46 samples (median of %d runs, microseconds)\n\n", repeats);
-  std::printf("| method | calibrate() total | rotation step alone |\n|---|---|---|\n");
+  std::printf("## Compute time, 46 samples (%d runs, microseconds)\n\n", repeats);
+  std::printf("| method | calibrate() median | calibrate() min | rotation step alone (median) |\n|---|---|---|---|\n");
   const CalibrationOutcome ell = calibrate(cal, Method::ellipsoid);
   std::vector<Eigen::Vector3d> h;
   std::vector<Eigen::Vector3d> g;
@@ -425,8 +467,8 @@ int main(int argc, char** argv) {
   for (const Variant& v : variants) {
     if (v.name.find('(') != std::string::npos) continue;
     CalibrationOptions options;
-    const double total = median_time_us(
-        [&] { sink = sink + calibrate(cal, v.method, options).calibration.mag.matrix(0, 0); }, repeats);
+    const Timing total =
+        time_us([&] { sink = sink + calibrate(cal, v.method, options).calibration.mag.matrix(0, 0); }, repeats);
     double step = 0.0;
     if (v.method == Method::cia_linear) {
       step = median_time_us([&] { sink = sink + solve_cia_linear(h, g).R(0, 0); }, repeats);
@@ -456,7 +498,7 @@ int main(int argc, char** argv) {
     } else if (v.method == Method::reference) {
       step = median_time_us([&] { sink = sink + fit_reference(cal).Q(0, 0); }, repeats);
     }
-    std::printf("| %s | %.1f | %s |\n", v.name.c_str(), total,
+    std::printf("| %s | %.1f | %.1f | %s |\n", v.name.c_str(), total.median_us, total.min_us,
                 v.method == Method::ellipsoid ? "-" : std::to_string(static_cast<int>(step + 0.5)).c_str());
   }
 
@@ -464,12 +506,13 @@ int main(int argc, char** argv) {
   {
     std::mt19937_64 big_rng(kSeedBase + 7);
     const std::vector<Sample> big = sample_cycling(unit, paper46_schedule(), static_cast<std::size_t>(large_samples), big_rng);
-    std::printf("\n## Compute time, %d samples (median of 11 runs, milliseconds)\n\n| method | calibrate() total |\n|---|---|\n",
+    std::printf("\n## Compute time, %d samples (11 runs, milliseconds)\n\n| method | calibrate() median | calibrate() min |\n"
+                "|---|---|---|\n",
                 large_samples);
     for (const Variant& v : variants) {
       if (v.name.find('(') != std::string::npos) continue;
-      const double us = median_time_us([&] { sink = sink + calibrate(big, v.method).calibration.mag.matrix(0, 0); }, 11);
-      std::printf("| %s | %.1f |\n", v.name.c_str(), us / 1000.0);
+      const Timing t = time_us([&] { sink = sink + calibrate(big, v.method).calibration.mag.matrix(0, 0); }, 11);
+      std::printf("| %s | %.1f | %.1f |\n", v.name.c_str(), t.median_us / 1000.0, t.min_us / 1000.0);
     }
   }
 

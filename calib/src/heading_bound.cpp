@@ -48,17 +48,19 @@ HeadingBound level_heading_bound(const SensorErrorModel& model, const SiteField&
     excitation += t.cwiseAbs2();
   }
   excitation *= 3.0 / static_cast<double>(schedule.size());
-  // Free entries (row, column) of C and free biases. With the attitudes unknown and a column
-  // unexcited (two-axis rig), the silent axis's row is taken as known as well: the unknown
-  // roll of each sample would otherwise absorb it (cia-joint keeps it from its regression).
-  // Taking parameters as known can only lower the bound, so it stays a lower bound.
+  // Free entries (row, column) of C and free biases. With the attitudes unknown, their roll
+  // too, and a column unexcited (two-axis rig), the silent axis's row is taken as known as
+  // well: the unknown roll of each sample would otherwise absorb it. Taking parameters as known
+  // can only lower the bound, so it stays a lower bound. With the roll known that row is
+  // observed (the silent axis reads gravity's other components through it).
   std::vector<std::pair<int, int>> c_entries;
   std::vector<int> b_entries;
   int silent = -1;
   for (int j = 0; j < 3; ++j) {
     if (excitation(j) < 0.02) silent = j;
   }
-  const bool drop_silent_row = options.attitudes_unknown && silent >= 0;
+  const bool roll_known = options.attitudes_unknown && options.roll_known;
+  const bool drop_silent_row = options.attitudes_unknown && !roll_known && silent >= 0;
   for (int j = 0; j < 3; ++j) {
     if (j == silent) continue;
     for (int k = 0; k <= j; ++k) {
@@ -82,6 +84,8 @@ HeadingBound level_heading_bound(const SensorErrorModel& model, const SiteField&
   if (options.attitudes_unknown) {
     // Joint information of (theta, phi_i), phi_i a small body-side rotation of attitude i:
     // u = Exp(phi) R m_ned, du/dphi = -[u]x (likewise for gravity). Schur complement over phi.
+    // With the roll known phi spans only the heading and pitch axes: a heading change turns the
+    // body about the image of NED down, R z, a pitch change about Rx(roll) y.
     if (!(wm > 0.0) || !(wa > 0.0)) return bound;  // both sensors must be noisy: invalid_input
     Eigen::MatrixXd info = Eigen::MatrixXd::Zero(pm + pa, pm + pa);
     for (const Attitude& a : schedule) {
@@ -98,18 +102,25 @@ HeadingBound level_heading_bound(const SensorErrorModel& model, const SiteField&
         j_theta(3 + c_entries[e].first, pm + static_cast<int>(e)) = t(c_entries[e].second);
       }
       for (int k = 0; k < nb; ++k) j_theta(3 + b_entries[static_cast<std::size_t>(k)], pm + pa - nb + k) = 1.0;
-      Eigen::Matrix<double, 6, 3> j_phi;
+      Eigen::Matrix<double, 6, 3> j_rot;
       Eigen::Matrix3d ux;
       ux << 0.0, -u.z(), u.y(), u.z(), 0.0, -u.x(), -u.y(), u.x(), 0.0;
       Eigen::Matrix3d tx;
       tx << 0.0, -t.z(), t.y(), t.z(), 0.0, -t.x(), -t.y(), t.x(), 0.0;
-      j_phi.topRows<3>() = -M * ux;
-      j_phi.bottomRows<3>() = -C * tx;
+      j_rot.topRows<3>() = -M * ux;
+      j_rot.bottomRows<3>() = -C * tx;
+      Eigen::MatrixXd j_phi = j_rot;
+      if (roll_known) {
+        Eigen::Matrix<double, 3, 2> axes;
+        axes.col(0) = r * Eigen::Vector3d::UnitZ();
+        axes.col(1) = body_R_ned(Attitude{0.0, 0.0, a.roll_deg}) * Eigen::Vector3d::UnitY();
+        j_phi = j_rot * axes;
+      }
       Eigen::Matrix<double, 6, 1> w;
       w << wm, wm, wm, wa, wa, wa;
       const Eigen::MatrixXd a_tt = j_theta.transpose() * w.asDiagonal() * j_theta;
       const Eigen::MatrixXd b_tp = j_theta.transpose() * w.asDiagonal() * j_phi;
-      const Eigen::Matrix3d c_pp = j_phi.transpose() * w.asDiagonal() * j_phi;
+      const Eigen::MatrixXd c_pp = j_phi.transpose() * w.asDiagonal() * j_phi;
       info += spp * (a_tt - b_tp * c_pp.ldlt().solve(b_tp.transpose()));
     }
     bool ok = true;

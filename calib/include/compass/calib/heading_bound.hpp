@@ -20,7 +20,9 @@
 // The field magnitude is taken as known: heading does not depend on the scale of M.
 // A sensor with zero noise contributes no error (its block of P is zero).
 // The reference-free methods know less (the attitudes are unknown), so the bound holds for
-// them too; an unbiased estimator reaches it only asymptotically.
+// them too; an unbiased estimator reaches it only asymptotically. Their own bound takes the
+// attitudes as nuisance parameters (attitudes_unknown): three angles per sample, or two when
+// the roll is known (roll_known: a two-axis table, where those methods rely on roll 0).
 //
 // Pure functions, thread-safe.
 #pragma once
@@ -46,6 +48,11 @@ struct HeadingBoundOptions {
   /// the Schur complement of the Fisher information), as for the ellipsoid and CIA methods.
   /// The two sensors then share information (the attitude), so P is no longer block diagonal.
   bool attitudes_unknown = false;
+  /// With attitudes_unknown: the roll of every sample is known (the schedule's), so only its
+  /// heading and pitch are nuisance angles. This is what a reference-free method knows on a
+  /// two-axis table (roll 0 everywhere, gravity in the body x-z plane), and what the planar
+  /// accelerometer route and cia-joint use there; the silent axis's row of C is then observed.
+  bool roll_known = false;
 };
 
 struct HeadingBound {
