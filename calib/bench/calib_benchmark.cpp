@@ -23,6 +23,7 @@
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
+#include <ctime>
 #include <functional>
 #include <cmath>
 #include <random>
@@ -95,20 +96,32 @@ double percentile(std::vector<double> v, double p) {
 struct Timing {
   double median_us = 0.0;
   double min_us = 0.0;
+  double cpu_median_us = 0.0;
 };
 
+// CPU time of the calling thread (us): what other processes on a shared machine hardly change.
+double thread_cpu_us() {
+  timespec t{};
+  clock_gettime(CLOCK_THREAD_CPUTIME_ID, &t);
+  return static_cast<double>(t.tv_sec) * 1e6 + static_cast<double>(t.tv_nsec) / 1e3;
+}
+
 // Wall-clock time of f over `repeats` runs: median and minimum (on a shared machine the minimum
-// is the figure least disturbed by other work).
+// is the figure least disturbed by other work), and the median thread CPU time.
 Timing time_us(const std::function<void()>& f, int repeats) {
   std::vector<double> t;
+  std::vector<double> cpu;
   t.reserve(static_cast<std::size_t>(repeats));
+  cpu.reserve(static_cast<std::size_t>(repeats));
   for (int i = 0; i < repeats; ++i) {
+    const double cpu_start = thread_cpu_us();
     const auto start = std::chrono::steady_clock::now();
     f();
     const auto stop = std::chrono::steady_clock::now();
+    cpu.push_back(thread_cpu_us() - cpu_start);
     t.push_back(std::chrono::duration<double, std::micro>(stop - start).count());
   }
-  return {percentile(t, 0.5), *std::min_element(t.begin(), t.end())};
+  return {percentile(t, 0.5), *std::min_element(t.begin(), t.end()), percentile(cpu, 0.5)};
 }
 
 double median_time_us(const std::function<void()>& f, int repeats) { return time_us(f, repeats).median_us; }
@@ -455,7 +468,8 @@ int main(int argc, char** argv) {
   std::mt19937_64 noise(kSeedBase);
   const std::vector<Sample> cal = sample_schedule(unit, paper46_schedule(), &noise);
   std::printf("## Compute time, 46 samples (%d runs, microseconds)\n\n", repeats);
-  std::printf("| method | calibrate() median | calibrate() min | rotation step alone (median) |\n|---|---|---|---|\n");
+  std::printf("| method | calibrate() median | calibrate() min | calibrate() CPU median | rotation step alone (median) |\n"
+              "|---|---|---|---|---|\n");
   const CalibrationOutcome ell = calibrate(cal, Method::ellipsoid);
   std::vector<Eigen::Vector3d> h;
   std::vector<Eigen::Vector3d> g;
@@ -498,7 +512,7 @@ int main(int argc, char** argv) {
     } else if (v.method == Method::reference) {
       step = median_time_us([&] { sink = sink + fit_reference(cal).Q(0, 0); }, repeats);
     }
-    std::printf("| %s | %.1f | %.1f | %s |\n", v.name.c_str(), total.median_us, total.min_us,
+    std::printf("| %s | %.1f | %.1f | %.1f | %s |\n", v.name.c_str(), total.median_us, total.min_us, total.cpu_median_us,
                 v.method == Method::ellipsoid ? "-" : std::to_string(static_cast<int>(step + 0.5)).c_str());
   }
 
@@ -506,13 +520,14 @@ int main(int argc, char** argv) {
   {
     std::mt19937_64 big_rng(kSeedBase + 7);
     const std::vector<Sample> big = sample_cycling(unit, paper46_schedule(), static_cast<std::size_t>(large_samples), big_rng);
-    std::printf("\n## Compute time, %d samples (11 runs, milliseconds)\n\n| method | calibrate() median | calibrate() min |\n"
-                "|---|---|---|\n",
+    std::printf("\n## Compute time, %d samples (11 runs, milliseconds)\n\n| method | calibrate() median | calibrate() min | "
+                "calibrate() CPU median |\n|---|---|---|---|\n",
                 large_samples);
     for (const Variant& v : variants) {
       if (v.name.find('(') != std::string::npos) continue;
       const Timing t = time_us([&] { sink = sink + calibrate(big, v.method).calibration.mag.matrix(0, 0); }, 11);
-      std::printf("| %s | %.1f | %.1f |\n", v.name.c_str(), t.median_us / 1000.0, t.min_us / 1000.0);
+      std::printf("| %s | %.1f | %.1f | %.1f |\n", v.name.c_str(), t.median_us / 1000.0, t.min_us / 1000.0,
+                  t.cpu_median_us / 1000.0);
     }
   }
 
