@@ -5,3 +5,8 @@ target_link_libraries(replay_benchmark PRIVATE compass::rig compass_db_generated
 # store of signed certificates.
 add_executable(verify_benchmark verify_benchmark.cpp)
 target_link_libraries(verify_benchmark PRIVATE compass::rig compass_db_generated_store compass_warnings)
+# Benchmark program (prints figures; not a test): whole runs on the simulated table against
+# their stop-and-go lower bound, in the listed and the optimised visiting order.
+add_executable(cycle_time_benchmark cycle_time_benchmark.cpp)
+target_link_libraries(cycle_time_benchmark PRIVATE compass::station nlohmann_json::nlohmann_json fmt::fmt compass_warnings)
+target_compile_options(cycle_time_benchmark PRIVATE -Wno-mismatched-new-delete)

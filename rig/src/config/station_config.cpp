@@ -66,6 +66,7 @@ void read_schedule(TomlSection& s, ScheduleConfig& schedule, const std::string& 
   }
   schedule.samples_per_position =
       static_cast<int>(s.get_int("samples_per_position", schedule.samples_per_position, 1, 10'000));
+  schedule.order = s.get_choice("order", schedule.order, {"optimised", "as-listed"});
 }
 
 std::string trim(std::string_view text) {
@@ -256,6 +257,27 @@ StationConfig parse_station_config(std::string_view text, const std::string& sou
                                          t.travel.roll_max_deg));
     }
     t.max_rate_deg_per_s = s.get_double("max_rate_deg_per_s", t.max_rate_deg_per_s, 0.1, 6553.5);
+    // The axes' own limits, for the visiting order; an axis's rate defaults to the table's.
+    const auto read_axis = [&](const char* axis, AxisMotion& m) {
+      m.rate_deg_per_s = s.get_double(fmt::format("{}_rate_deg_per_s", axis), t.max_rate_deg_per_s, 0.1, 6553.5);
+      m.accel_deg_per_s2 = s.get_double(fmt::format("{}_accel_deg_per_s2", axis), m.accel_deg_per_s2, 0.1, 100'000.0);
+    };
+    read_axis("heading", t.heading_motion);
+    read_axis("pitch", t.pitch_motion);
+    read_axis("roll", t.roll_motion);
+    if (s.has("heading_min_deg") != s.has("heading_max_deg")) {
+      s.fail(s.has("heading_min_deg") ? "heading_max_deg" : "heading_min_deg",
+             "a cable-wrapped heading axis needs both heading_min_deg and heading_max_deg");
+    }
+    if (s.has("heading_min_deg")) {
+      t.heading_min_deg = s.get_double("heading_min_deg", 0.0, -3600.0, 0.0);
+      t.heading_max_deg = s.get_double("heading_max_deg", 0.0, 0.0, 3600.0);
+      if (*t.heading_max_deg - *t.heading_min_deg < 360.0) {
+        s.fail("heading_max_deg", fmt::format("the heading travel {:g}..{:g} must span at least 360 deg, or every "
+                                              "heading is not reachable",
+                                              *t.heading_min_deg, *t.heading_max_deg));
+      }
+    }
     t.in_position_window_deg = s.get_double("in_position_window_deg", t.in_position_window_deg, 0.0001, 10.0);
     t.settle_time_ms = static_cast<int>(s.get_int("settle_time_ms", t.settle_time_ms, 0, kMaxTimeoutMs));
     t.settle_timeout_ms = static_cast<int>(s.get_int("settle_timeout_ms", t.settle_timeout_ms, 100, kMaxTimeoutMs));
@@ -384,6 +406,7 @@ void write_schedule(std::ostringstream& out, const ScheduleConfig& s) {
     out << "file = " << config::toml_quote(s.file.string()) << "\n";
   }
   out << "samples_per_position = " << s.samples_per_position << "\n";
+  out << "order = " << config::toml_quote(s.order) << "\n";
 }
 
 }  // namespace
@@ -401,6 +424,15 @@ std::string to_toml(const StationConfig& c) {
   out << "pitch_min_deg = " << num(t.travel.pitch_min_deg) << "\npitch_max_deg = " << num(t.travel.pitch_max_deg) << "\n";
   out << "roll_min_deg = " << num(t.travel.roll_min_deg) << "\nroll_max_deg = " << num(t.travel.roll_max_deg) << "\n";
   out << "max_rate_deg_per_s = " << num(t.max_rate_deg_per_s) << "\n";
+  out << "heading_rate_deg_per_s = " << num(t.heading_motion.rate_deg_per_s)
+      << "\nheading_accel_deg_per_s2 = " << num(t.heading_motion.accel_deg_per_s2) << "\n";
+  out << "pitch_rate_deg_per_s = " << num(t.pitch_motion.rate_deg_per_s)
+      << "\npitch_accel_deg_per_s2 = " << num(t.pitch_motion.accel_deg_per_s2) << "\n";
+  out << "roll_rate_deg_per_s = " << num(t.roll_motion.rate_deg_per_s)
+      << "\nroll_accel_deg_per_s2 = " << num(t.roll_motion.accel_deg_per_s2) << "\n";
+  if (t.heading_min_deg && t.heading_max_deg) {
+    out << "heading_min_deg = " << num(*t.heading_min_deg) << "\nheading_max_deg = " << num(*t.heading_max_deg) << "\n";
+  }
   out << "in_position_window_deg = " << num(t.in_position_window_deg) << "\n";
   out << "settle_time_ms = " << t.settle_time_ms << "\nsettle_timeout_ms = " << t.settle_timeout_ms << "\n";
   out << "home_timeout_ms = " << t.home_timeout_ms << "\npoll_period_ms = " << t.poll_period_ms << "\n";

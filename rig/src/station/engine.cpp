@@ -95,10 +95,9 @@ asio::awaitable<RunResult> StationEngine::run_unit(const UnitRequest& request) {
     }
     co_await run.table.prepare();
     co_await run.unit.start_streaming();
-    co_await run.runner.run_phase(db::Phase::calibration, config_.schedule.positions,
-                                  config_.schedule.samples_per_position);
+    co_await run.runner.run_phase(db::Phase::calibration, config_.schedule);
     co_await calibrate_and_write(run);
-    co_await run.runner.run_phase(db::Phase::verification, config_.verify.positions, config_.verify.samples_per_position);
+    co_await run.runner.run_phase(db::Phase::verification, config_.verify);
     co_await certify_and_finish(run);
   } catch (...) {
     failure = std::current_exception();

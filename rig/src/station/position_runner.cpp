@@ -9,6 +9,7 @@
 #include "compass/calib/attitude.hpp"
 #include "compass/calib/heading.hpp"
 #include "compass/rig/station/run_errors.hpp"
+#include "compass/rig/station/visit_order.hpp"
 #include "records.hpp"
 
 namespace compass::rig {
@@ -33,8 +34,33 @@ AxisAngles mean_angles(const AxisAngles& a, const AxisAngles& b) {
 
 }  // namespace
 
-asio::awaitable<void> PositionRunner::run_phase(db::Phase phase, const std::vector<AxisAngles>& positions,
-                                                int samples_per_position) {
+std::vector<int> PositionRunner::visiting_order(db::Phase phase, const ScheduleConfig& schedule) {
+  const int count = static_cast<int>(schedule.positions.size());
+  if (const auto& recorded = ledger_.order(phase); recorded && is_permutation_of(*recorded, count)) return *recorded;
+  const MotionLimits limits = motion_limits(config_.turntable);
+  // From the home pose, and verification from where the calibration order ends: the order is
+  // a function of the configuration alone.
+  TablePose start;
+  if (phase == db::Phase::verification) {
+    const auto& cal = ledger_.order(db::Phase::calibration);
+    const std::vector<int> cal_order = cal ? *cal : listed_order(static_cast<int>(config_.schedule.positions.size()));
+    for (int k : cal_order) start = table_move(start, config_.schedule.positions.at(static_cast<std::size_t>(k)), limits).end;
+  }
+  const std::vector<int> listed = listed_order(count);
+  const bool optimise = schedule.order != "as-listed";
+  std::vector<int> order = optimise ? optimised_order(start, schedule.positions, limits) : listed;
+  const double listed_s = order_move_time_s(start, schedule.positions, listed, limits);
+  const double planned_s = order_move_time_s(start, schedule.positions, order, limits);
+  log_.event(db::EventLevel::info, kVisitOrderEvent,
+             fmt::format("{} order {}: move time {:.1f} s (as listed {:.1f} s): {}", db::to_string(phase),
+                         optimise ? "optimised" : "as-listed", planned_s, listed_s, format_order(order)));
+  ledger_.set_order(phase, order);
+  return order;
+}
+
+asio::awaitable<void> PositionRunner::run_phase(db::Phase phase, const ScheduleConfig& schedule) {
+  const std::vector<AxisAngles>& positions = schedule.positions;
+  const int samples_per_position = schedule.samples_per_position;
   const std::string name = db::to_string(phase);
   const int count = static_cast<int>(positions.size());
   const int done = static_cast<int>(ledger_.committed(phase).size());
@@ -42,7 +68,7 @@ asio::awaitable<void> PositionRunner::run_phase(db::Phase phase, const std::vect
   if (done > 0 && done < count) {
     log_.event(db::EventLevel::info, "resume", fmt::format("{}: {} of {} positions already recorded; continuing", name, done, count));
   }
-  for (int k = 0; k < count; ++k) {
+  for (int k : visiting_order(phase, schedule)) {
     if (ledger_.is_committed(phase, k)) continue;
     co_await take_position(phase, k, positions[static_cast<std::size_t>(k)], samples_per_position);
   }

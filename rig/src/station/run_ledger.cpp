@@ -9,6 +9,7 @@
 #include <fmt/format.h>
 
 #include "compass/calib/attitude.hpp"
+#include "compass/rig/station/visit_order.hpp"
 #include "compass/rig/version.hpp"
 
 namespace compass::rig {
@@ -26,6 +27,7 @@ struct Opened {
   db::ResumePoint resume;
   std::string schedule_mismatch;              ///< resuming: why the schedule is not the run's
   std::optional<db::RunId> superseded;        ///< an unfinished run marked aborted
+  std::vector<db::Event> order_events;        ///< resuming: the run's visit_order events
 };
 
 bool same_setpoint(const drivers::AxisAngles& a, const db::Position& p) {
@@ -34,6 +36,18 @@ bool same_setpoint(const drivers::AxisAngles& a, const db::Position& p) {
 }
 
 }  // namespace
+
+RecordedOrder parse_visit_order_event(std::string_view detail) {
+  RecordedOrder r;
+  for (db::Phase phase : {db::Phase::calibration, db::Phase::verification}) {
+    const std::string prefix = std::string(db::to_string(phase)) + " order ";
+    if (detail.substr(0, prefix.size()) == prefix) r.phase = phase;
+  }
+  const std::size_t colon = detail.rfind(": ");
+  if (!r.phase || colon == std::string_view::npos) return {};
+  r.order_text = std::string(detail.substr(colon + 2));
+  return r;
+}
 
 asio::awaitable<void> RunLedger::begin(const drivers::UnitIdentity& identity, const UnitRequest& request) {
   const StationConfig& config = config_;
@@ -62,6 +76,9 @@ asio::awaitable<void> RunLedger::begin(const drivers::UnitIdentity& identity, co
               p.commanded_pitch_deg);
           return out;
         }
+      }
+      for (db::Event& e : store.events(out.run_id)) {
+        if (e.kind == kVisitOrderEvent) out.order_events.push_back(std::move(e));
       }
       if (unfinished->state != db::RunState::running) store.set_run_state(out.run_id, db::RunState::running);
       return out;
@@ -93,6 +110,18 @@ asio::awaitable<void> RunLedger::begin(const drivers::UnitIdentity& identity, co
   if (o.resumed) {
     log_.set_run(run_id_);
     if (!o.schedule_mismatch.empty()) throw std::invalid_argument(o.schedule_mismatch);
+    for (const db::Event& e : o.order_events) {
+      const RecordedOrder r = parse_visit_order_event(e.detail);
+      if (!r.phase) continue;
+      const auto& list = *r.phase == db::Phase::calibration ? config_.schedule.positions : config_.verify.positions;
+      if (auto order = parse_order(r.order_text, static_cast<int>(list.size()))) {
+        set_order(*r.phase, std::move(*order));
+      } else {
+        log_.event(db::EventLevel::warning, "visit_order",
+                   fmt::format("the recorded {} order does not fit the schedule; the rest is planned again",
+                               db::to_string(*r.phase)));
+      }
+    }
     log_.event(db::EventLevel::info, "resume",
                fmt::format("resuming run {} ({} calibration and {} verification positions recorded)", run_id_,
                            resume_.calibration_indices.size(), resume_.verification_indices.size()));

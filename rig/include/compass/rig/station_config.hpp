@@ -41,10 +41,22 @@ struct ModbusLinkConfig {
   int backoff_max_ms = 1000;     ///< ... up to this
 };
 
+/// One axis's motion limits, as the visiting order plans with them (station/visit_order.hpp).
+struct AxisMotion {
+  double rate_deg_per_s = 20.0;    ///< the axis's own limit; max_rate_deg_per_s caps it
+  double accel_deg_per_s2 = 40.0;
+};
+
 struct TurntableConfig {
   ModbusLinkConfig link;
   drivers::Travel travel;                 ///< setpoints outside it are never sent
   double max_rate_deg_per_s = 20.0;
+  AxisMotion heading_motion;              ///< [turntable] heading_rate_deg_per_s, heading_accel_deg_per_s2
+  AxisMotion pitch_motion;
+  AxisMotion roll_motion;
+  /// A cable-wrapped heading axis: its travel as unwrapped angles (both or neither).
+  std::optional<double> heading_min_deg;
+  std::optional<double> heading_max_deg;
   double in_position_window_deg = 0.05;   ///< encoder vs setpoint, every axis
   int settle_time_ms = 300;               ///< inside the window for this long = settled
   int settle_timeout_ms = 60000;          ///< from the move command; exceeded = fault
@@ -80,6 +92,9 @@ struct ScheduleConfig {
   std::string preset;                 ///< empty when `file` is used
   std::filesystem::path file;         ///< resolved relative to the configuration file
   int samples_per_position = 10;
+  /// "optimised": the positions in the order of least move time (station/visit_order.hpp);
+  /// "as-listed": in the schedule's own order.
+  std::string order = "optimised";
   std::vector<drivers::AxisAngles> positions;  ///< resolved (load_station_config fills it)
 };
 

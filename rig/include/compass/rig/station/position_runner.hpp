@@ -1,5 +1,9 @@
 // One phase of a run: every scheduled position not yet committed, each moved to, settled,
-// sampled and committed with its encoder truth.
+// sampled and committed with its encoder truth, in the phase's visiting order.
+//
+// The order: the one recorded with the run when it is resumed, else planned (visit_order.hpp;
+// `[schedule] order`, from the home pose for calibration and from the last calibration position
+// for verification) and recorded as a `visit_order` event before the phase's first position.
 //
 // A position: move and settle (TableLink), read the encoder, collect the samples (UnitLink),
 // check the table and read the encoder again; a table that moved beyond the in-position window
@@ -47,10 +51,11 @@ class PositionRunner {
   /// The calibration the verification positions' errors are shown with.
   void set_calibration(const calib::Calibration& calibration) { calibration_ = calibration; }
 
-  boost::asio::awaitable<void> run_phase(db::Phase phase, const std::vector<drivers::AxisAngles>& positions,
-                                         int samples_per_position);
+  boost::asio::awaitable<void> run_phase(db::Phase phase, const ScheduleConfig& schedule);
 
  private:
+  /// The phase's order: recorded, or planned now and recorded.
+  std::vector<int> visiting_order(db::Phase phase, const ScheduleConfig& schedule);
   boost::asio::awaitable<void> take_position(db::Phase phase, int index, const drivers::AxisAngles& setpoint, int count);
 
   const StationConfig& config_;

@@ -5,14 +5,17 @@
 // limit and committed positions, after checking that the configured schedule is the one it was
 // started with) or marks it `aborted` (superseded) and begins a new run with the effective
 // configuration. The ledger then knows which positions of each phase are committed, so the
-// runner skips them and the progress counts what is left. finish()/end_unfinished() set the
+// runner skips them and the progress counts what is left, and the visiting order each phase was
+// recorded with (a `visit_order` event), which a resumed run keeps. finish()/end_unfinished() set the
 // run's final state. Every store call is a Recorder query, off the I/O thread.
 //
 // Thread safety: none; used by one run on the engine's executor.
 #pragma once
 
 #include <cstdint>
+#include <optional>
 #include <string>
+#include <string_view>
 #include <vector>
 
 #include <utility>  // before asio awaitable (Boost 1.74, g++ 12)
@@ -37,6 +40,16 @@ struct UnitRequest {
   bool can_resume = true;
 };
 
+/// The event a phase's visiting order is recorded with: "<phase> order <how>: ...: 3,1,2"
+/// (1-based schedule indices after the last ": ").
+inline constexpr const char* kVisitOrderEvent = "visit_order";
+
+struct RecordedOrder {
+  std::optional<db::Phase> phase;  ///< none: not a visiting order's event
+  std::string order_text;
+};
+RecordedOrder parse_visit_order_event(std::string_view detail);
+
 class RunLedger {
  public:
   RunLedger(const StationConfig& config, Recorder& recorder, RunLog& log) : config_(config), recorder_(recorder), log_(log) {}
@@ -56,6 +69,15 @@ class RunLedger {
     return phase == db::Phase::calibration ? resume_.calibration_indices : resume_.verification_indices;
   }
   bool is_committed(db::Phase phase, int index) const;
+
+  /// The visiting order of a phase: the one recorded with the run (a resumed run keeps it), or
+  /// the one set_order() was given; none before either.
+  const std::optional<std::vector<int>>& order(db::Phase phase) const {
+    return phase == db::Phase::calibration ? calibration_order_ : verification_order_;
+  }
+  void set_order(db::Phase phase, std::vector<int> order) {
+    (phase == db::Phase::calibration ? calibration_order_ : verification_order_) = std::move(order);
+  }
   void mark_committed(db::Phase phase, int index);
   /// Positions of both phases not yet committed.
   int remaining() const;
@@ -68,6 +90,8 @@ class RunLedger {
   double north_offset_deg_ = 0.0;
   double limit_deg_ = 0.5;
   db::ResumePoint resume_;
+  std::optional<std::vector<int>> calibration_order_;
+  std::optional<std::vector<int>> verification_order_;
   bool completed_ = false;
 };
 
