@@ -11,6 +11,7 @@
 
 #include "compass/calib/schedule.hpp"
 #include "compass/rig/station/run_ledger.hpp"
+#include "config/toml_reader.hpp"
 #include "compass/rig/station/visit_order.hpp"
 #include "rig_test_support.hpp"
 
@@ -190,6 +191,41 @@ TEST(VisitOrder, OrderTextRoundTripsAndRejectsWhatIsNotAPermutation) {
   EXPECT_EQ(*r.phase, db::Phase::verification);
   EXPECT_EQ(r.order_text, "2,1");
   EXPECT_FALSE(parse_visit_order_event("something else: 1,2").phase);
+}
+
+std::string config_error(const std::string& text) {
+  try {
+    (void)parse_station_config(text, "station.toml");
+  } catch (const compass::rig::config::ConfigError& e) {
+    return e.what();
+  }
+  return "(no error)";
+}
+
+TEST(VisitOrderConfig, KeysAreReadCheckedAndWrittenBack) {
+  const StationConfig c = parse_station_config(
+      "[turntable]\nmax_rate_deg_per_s = 15\nheading_accel_deg_per_s2 = 12.5\npitch_rate_deg_per_s = 8\n"
+      "heading_min_deg = -270\nheading_max_deg = 270\n[schedule]\norder = \"as-listed\"\n",
+      "station.toml");
+  EXPECT_EQ(c.schedule.order, "as-listed");
+  EXPECT_EQ(c.verify.order, "optimised");
+  EXPECT_DOUBLE_EQ(c.turntable.heading_motion.rate_deg_per_s, 15.0);  // the table's rate by default
+  EXPECT_DOUBLE_EQ(c.turntable.heading_motion.accel_deg_per_s2, 12.5);
+  EXPECT_DOUBLE_EQ(c.turntable.pitch_motion.rate_deg_per_s, 8.0);
+  const MotionLimits m = motion_limits(c.turntable);
+  EXPECT_TRUE(m.heading_wrapped());
+  EXPECT_DOUBLE_EQ(*m.heading_min_deg, -270.0);
+  // The effective configuration reads back the same.
+  const StationConfig again = parse_station_config(to_toml(c), "again.toml");
+  EXPECT_EQ(again.schedule.order, "as-listed");
+  EXPECT_DOUBLE_EQ(again.turntable.heading_motion.accel_deg_per_s2, 12.5);
+  EXPECT_DOUBLE_EQ(again.turntable.heading_max_deg.value_or(0.0), 270.0);
+
+  EXPECT_NE(config_error("[schedule]\norder = \"random\"\n").find("[schedule] order"), std::string::npos);
+  EXPECT_NE(config_error("[turntable]\nheading_min_deg = -180\n").find("heading_max_deg"), std::string::npos);
+  EXPECT_NE(config_error("[turntable]\nheading_min_deg = -90\nheading_max_deg = 90\n").find("at least 360"),
+            std::string::npos);
+  EXPECT_NE(config_error("[turntable]\npitch_accel_deg_per_s2 = 0\n").find("pitch_accel_deg_per_s2"), std::string::npos);
 }
 
 /// The orders a run recorded, and the orders its positions were committed in.
