@@ -415,7 +415,7 @@ std::string unit_holds_stored_calibration(Cell& c) {
 
 /// The fault's trace in the store: each event kind a clean run does not have, with its count.
 std::string fault_events(const StationConfig& config) {
-  static const std::set<std::string> kRoutine = {"run", "calibration", "calibration_write", "certificate", "resume", "unsigned"};
+  static const std::set<std::string> kRoutine = {"run", "calibration", "calibration_write", "certificate", "resume", "unsigned", "visit_order"};
   std::map<std::string, int> kinds;
   db::RunStore store = db::RunStore::open(config.db_path, db::RunStore::Mode::read_only);
   for (const db::Event& e : store.events()) {
