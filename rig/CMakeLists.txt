@@ -37,6 +37,10 @@ add_library(compass_station
   src/station_lock.cpp
   src/demo.cpp
   src/run_output.cpp
+  # --- the line service: N stations, the HTTP API and the operator panel ---
+  src/serve/line_config.cpp
+  src/serve/line_service.cpp
+  src/serve/panel.cpp
   # --- configuration ---
   src/config/toml_reader.cpp
   src/config/station_config.cpp
@@ -72,6 +76,7 @@ add_library(compass_rig
   src/cli/verify_command.cpp
   src/cli/report_command.cpp
   src/cli/keygen_command.cpp
+  src/cli/serve_command.cpp
 )
 add_library(compass::rig ALIAS compass_rig)
 target_include_directories(compass_rig

@@ -209,6 +209,7 @@ int run_cli(int argc, char** argv) {
   cli::add_verify_command(app, exit_code);
   cli::add_report_command(app, exit_code);
   cli::add_keygen_command(app, exit_code);
+  cli::add_serve_command(app, exit_code);
 
   try {
     app.parse(argc, argv);

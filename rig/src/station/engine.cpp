@@ -88,6 +88,7 @@ asio::awaitable<RunResult> StationEngine::run_unit(const UnitRequest& request) {
     run.heartbeat.start();
     co_await run.ledger.begin(run.unit.identity(), request);
     run.result.run_id = run.ledger.run_id();
+    observer_.run_begun(run.result.run_id);
     if (!key_) {
       run.log.event(db::EventLevel::warning, "unsigned",
                     "no [station] signing_key is configured: the certificate of this run will be unsigned "

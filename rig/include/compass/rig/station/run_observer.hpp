@@ -52,6 +52,8 @@ class RunObserver {
   virtual void progress(const ProgressState& state) = 0;
   virtual void position(const PositionReport& position) = 0;
   virtual void summary(const RunSummary& summary) = 0;
+  /// The run has its id in the store (new or resumed); a line service answers its start with it.
+  virtual void run_begun(db::RunId /*run_id*/) {}
 };
 
 }  // namespace compass::rig
