@@ -104,6 +104,14 @@ add_dependencies(test_rig compass-rig)
 target_compile_definitions(test_rig PRIVATE COMPASS_RIG_BINARY="$<TARGET_FILE:compass-rig>"
                            COMPASS_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 
+# The line service (serve): its HTTP API against simulated stations, through a real client.
+compass_add_test(test_line_service
+  SOURCES rig/line_service_test.cpp
+  LIBS compass::rig compass::drivers compass::db fmt::fmt nlohmann_json::nlohmann_json SQLite::SQLite3
+       PkgConfig::libmodbus)
+target_include_directories(test_line_service PRIVATE ${PROJECT_SOURCE_DIR}/rig/src ${PROJECT_SOURCE_DIR}/tests/rig
+                           ${PROJECT_SOURCE_DIR}/tests)
+
 # The station image installs setup.sh's runtime list only: every shared library the binary
 # loads must come from it (skipped without dpkg). The sanitizer and the fully dynamic builds
 # load more, by design.
