@@ -15,6 +15,7 @@
 
 #include "compass/db/signing.hpp"
 #include "compass/rig/cli.hpp"
+#include "db/recorded_unit.hpp"
 #include "rig_test_support.hpp"
 
 #ifndef COMPASS_RIG_BINARY
@@ -24,30 +25,14 @@
 namespace compass::rig::test {
 namespace {
 
-struct Result {
-  int code = -1;
-  std::string out;
-  std::string err;
-};
+using Result = db::CliResult;  // compass-rig in this process, output captured: db::cli()
+using db::cli;
 
 std::string slurp(const std::filesystem::path& p) {
   std::ifstream in(p, std::ios::binary);
   std::stringstream s;
   s << in.rdbuf();
   return s.str();
-}
-
-Result cli(std::vector<std::string> args) {
-  args.insert(args.begin(), "compass-rig");
-  std::vector<char*> argv;
-  for (auto& a : args) argv.push_back(a.data());
-  std::ostringstream out, err;
-  auto* old_out = std::cout.rdbuf(out.rdbuf());
-  auto* old_err = std::cerr.rdbuf(err.rdbuf());
-  const int rc = run_cli(static_cast<int>(argv.size()), argv.data());
-  std::cout.rdbuf(old_out);
-  std::cerr.rdbuf(old_err);
-  return {rc, out.str(), err.str()};
 }
 
 /// The compass-rig binary with `args` (a shell word each, no quoting needed), from `cwd`; its
@@ -111,7 +96,7 @@ TEST(SignedRun, TheCertificateOfASignedSimulatedRunVerifiesWithTheStationKey) {
     EXPECT_NEAR(held->numbers[k], payload["calibration"]["mag"]["matrix"][k / 3][k % 3].get<double>(), 1e-6);
 
   const Result v = cli({"verify", "--db", t.config.db_path.string(), "--trust", keys.public_file.string()});
-  EXPECT_EQ(v.code, 0) << v.out << v.err;
+  EXPECT_EQ(v.exit_code, 0) << v.out << v.err;
   EXPECT_EQ(v.out.rfind("OK ", 0), 0u) << v.out;
 }
 
@@ -143,7 +128,7 @@ TEST(SignedRun, RunRefusesAKeyItCannotUseBeforeTouchingAnything) {
     const auto db_path = t.dir.path / "refused.db";
     // From another directory: the relative key is resolved beside the configuration file.
     const Result r = binary("run --config " + config.string() + " --unit SIM-0001 --db " + db_path.string() + " --plain", "/", t.dir.path);
-    EXPECT_EQ(r.code, 1) << key_line;
+    EXPECT_EQ(r.exit_code, 1) << key_line;
     EXPECT_EQ(std::count(r.err.begin(), r.err.end(), '\n'), 1) << r.err;
     EXPECT_NE(r.err.find(config.string() + ": [station] signing_key: "), std::string::npos) << r.err;
     EXPECT_NE(r.err.find(expected), std::string::npos) << r.err;
@@ -156,13 +141,13 @@ TEST(SignedRun, TheSignedDemoVerifiesWithTheKeyItWasGiven) {
   TempDir dir;
   const KeyPair keys(dir.path);
   const Result demo = binary("demo --db demo.db --signing-key st1.key --time-scale 200 --plain", dir.path);
-  ASSERT_EQ(demo.code, 0) << demo.out << demo.err;
+  ASSERT_EQ(demo.exit_code, 0) << demo.out << demo.err;
   EXPECT_NE(demo.out.find("station key " + keys.key.fingerprint()), std::string::npos) << demo.out;
   const Result v = binary("verify --db demo.db --trust st1.pub", dir.path);
-  EXPECT_EQ(v.code, 0) << v.out << v.err;
+  EXPECT_EQ(v.exit_code, 0) << v.out << v.err;
   EXPECT_NE(v.out.find("1 certificate(s) checked: 1 OK"), std::string::npos) << v.out;
   const Result refused = binary("demo --db demo2.db --signing-key st1.pub --plain", dir.path);
-  EXPECT_EQ(refused.code, 1);
+  EXPECT_EQ(refused.exit_code, 1);
   EXPECT_NE(refused.err.find("--signing-key: st1.pub: not an unencrypted PEM private key"), std::string::npos) << refused.err;
   EXPECT_EQ(refused.out, "") << "refused before the simulators start";
 }

@@ -37,25 +37,8 @@ namespace fs = std::filesystem;
 using db::test::raw_exec;
 using db::test::read_bytes;
 
-struct Result {
-  int code = -1;
-  std::string out;
-  std::string err;
-};
-
-/// `compass-rig ARGS` in this process, stdout and stderr captured.
-Result cli(std::vector<std::string> args) {
-  args.insert(args.begin(), "compass-rig");
-  std::vector<char*> argv;
-  for (auto& a : args) argv.push_back(a.data());
-  std::ostringstream out, err;
-  auto* old_out = std::cout.rdbuf(out.rdbuf());
-  auto* old_err = std::cerr.rdbuf(err.rdbuf());
-  const int rc = run_cli(static_cast<int>(argv.size()), argv.data());
-  std::cout.rdbuf(old_out);
-  std::cerr.rdbuf(old_err);
-  return {rc, out.str(), err.str()};
-}
+using Result = db::CliResult;  // compass-rig in this process, output captured: db::cli()
+using db::cli;
 
 /// `/bin/sh -c COMMAND` as a child process, stdout and stderr captured through files in `dir`.
 Result sh(const std::string& command, const fs::path& dir) {
@@ -68,7 +51,7 @@ Result sh(const std::string& command, const fs::path& dir) {
   return r;
 }
 
-bool have_openssl(const fs::path& dir) { return sh("command -v openssl", dir).code == 0; }
+bool have_openssl(const fs::path& dir) { return sh("command -v openssl", dir).exit_code == 0; }
 
 int lines(const std::string& text) { return static_cast<int>(std::count(text.begin(), text.end(), '\n')); }
 
@@ -150,14 +133,14 @@ class SignedCertificates : public ::testing::Test {
 TEST_F(SignedCertificates, ASignedCertificateVerifiesWithItsStationKey) {
   const std::string before = read_bytes(store_.path);
   const Result r = verify_trusting_the_station();
-  EXPECT_EQ(r.code, 0) << r.out << r.err;
+  EXPECT_EQ(r.exit_code, 0) << r.out << r.err;
   const std::string line = line_of(r.out, store_.certificate);
   EXPECT_EQ(status_of(line), "OK") << line;
   EXPECT_NE(line.find("key " + station_.key.fingerprint().substr(0, 16)), std::string::npos) << line;
   EXPECT_NE(r.out.find("1 certificate(s) checked: 1 OK; signatures checked against 1 trusted key(s)"), std::string::npos)
       << r.out;
   const Result without = verify();
-  EXPECT_EQ(without.code, 0) << without.out;
+  EXPECT_EQ(without.exit_code, 0) << without.out;
   EXPECT_NE(without.out.find("signatures not checked (no --trust)"), std::string::npos) << without.out;
   EXPECT_EQ(read_bytes(store_.path), before) << "verify must not modify the store";
 }
@@ -184,14 +167,14 @@ TEST_F(SignedCertificates, AForgedSecondCertificateIsADuplicate) {
            "SELECT run_id, calibration_id, 'pass', limit_deg, 0.1, 0.05, 0.0, samples_sha256, detail_json, 'run', "
            "created_utc_ms, payload, signature, key_fingerprint FROM certificates;");
   const Result r = verify_trusting_the_station();
-  EXPECT_EQ(r.code, 3) << r.out;
+  EXPECT_EQ(r.exit_code, 3) << r.out;
   EXPECT_EQ(status_of(line_of(r.out, store_.certificate)), "OK") << r.out;
   const std::string forged = line_of(r.out, store_.certificate + 1);
   EXPECT_EQ(status_of(forged), "DUPLICATE") << r.out;
   EXPECT_NE(forged.find("already has its own certificate " + std::to_string(store_.certificate)), std::string::npos);
   // Every reader keeps showing the run's own certificate.
   const Result exported = cli({"export", "--db", store_.path.string(), "--unit", "U-0001", "--format", "json"});
-  ASSERT_EQ(exported.code, 0) << exported.err;
+  ASSERT_EQ(exported.exit_code, 0) << exported.err;
   const auto j = nlohmann::json::parse(exported.out);
   EXPECT_EQ(j["certificate"]["id"], store_.certificate);
   EXPECT_EQ(j["certificate"]["verdict"], "fail");
@@ -200,7 +183,7 @@ TEST_F(SignedCertificates, AForgedSecondCertificateIsADuplicate) {
 TEST_F(SignedCertificates, AVerdictFlippedWithTheTriggersDroppedIsASignatureThatNoLongerCoversTheRow) {
   raw_exec(store_.path, "DROP TRIGGER certificates_no_update; UPDATE certificates SET verdict = 'pass';");
   for (const Result& r : {verify_trusting_the_station(), verify()}) {
-    EXPECT_EQ(r.code, 3) << r.out;
+    EXPECT_EQ(r.exit_code, 3) << r.out;
     const std::string line = line_of(r.out, store_.certificate);
     EXPECT_EQ(status_of(line), "SIGNATURE INVALID") << line;
     EXPECT_NE(line.find("the stored rows differ from the signed payload: certificate.verdict"), std::string::npos) << line;
@@ -217,7 +200,7 @@ TEST_F(SignedCertificates, AChangedSampleIsDetectedEvenWithTheDocumentedHashReco
   const db::SamplesDigests now = db::RunStore::open_read_only(store_.path).samples_digests(store_.run);
   raw_exec(store_.path, "UPDATE certificates SET samples_sha256 = '" + now.all + "';");
   Result r = verify_trusting_the_station();
-  EXPECT_EQ(r.code, 3) << r.out;
+  EXPECT_EQ(r.exit_code, 3) << r.out;
   std::string line = line_of(r.out, store_.certificate);
   EXPECT_EQ(status_of(line), "SAMPLES CHANGED") << line;
   EXPECT_NE(line.find("the signed payload names samples sha256"), std::string::npos) << line;
@@ -232,7 +215,7 @@ TEST_F(SignedCertificates, AChangedSampleIsDetectedEvenWithTheDocumentedHashReco
   ASSERT_NE(rewritten, c.payload.value());
   raw_exec(store_.path, "UPDATE certificates SET payload = '" + rewritten + "';");
   r = verify_trusting_the_station();
-  EXPECT_EQ(r.code, 3) << r.out;
+  EXPECT_EQ(r.exit_code, 3) << r.out;
   line = line_of(r.out, store_.certificate);
   EXPECT_EQ(status_of(line), "SIGNATURE INVALID") << line;
   EXPECT_NE(line.find("the signature does not verify"), std::string::npos) << line;
@@ -241,7 +224,7 @@ TEST_F(SignedCertificates, AChangedSampleIsDetectedEvenWithTheDocumentedHashReco
 TEST_F(SignedCertificates, AChangedCoefficientIsDetected) {
   raw_exec(store_.path, "DROP TRIGGER calibrations_no_update; UPDATE calibrations SET mag_m11 = mag_m11 + 1e-9;");
   const Result r = verify_trusting_the_station();
-  EXPECT_EQ(r.code, 3) << r.out;
+  EXPECT_EQ(r.exit_code, 3) << r.out;
   const std::string line = line_of(r.out, store_.certificate);
   EXPECT_EQ(status_of(line), "SIGNATURE INVALID") << line;
   EXPECT_NE(line.find("calibration.mag.matrix[1][1]"), std::string::npos) << line;
@@ -251,19 +234,19 @@ TEST_F(SignedCertificates, ACertificateSignedByAnotherStationsKeyIsUntrusted) {
   const KeyFiles other(dir_.path(), "st2");
   const SignedStore elsewhere = make_store(dir_ / "st2.db", &other.key);
   const Result r = cli({"verify", "--db", elsewhere.path.string(), "--trust", station_.public_file.string()});
-  EXPECT_EQ(r.code, 3) << r.out;
+  EXPECT_EQ(r.exit_code, 3) << r.out;
   const std::string line = line_of(r.out, elsewhere.certificate);
   EXPECT_EQ(status_of(line), "UNTRUSTED KEY") << line;
   EXPECT_NE(line.find("signed by key " + other.key.fingerprint().substr(0, 16)), std::string::npos) << line;
   // Trusting both stations accepts it.
   const Result both = cli({"verify", "--db", elsewhere.path.string(), "--trust", station_.public_file.string(),
                            other.public_file.string()});
-  EXPECT_EQ(both.code, 0) << both.out;
+  EXPECT_EQ(both.exit_code, 0) << both.out;
   // A key that claims a trusted fingerprint does not make the signature valid.
   raw_exec(elsewhere.path, "DROP TRIGGER certificates_no_update; UPDATE certificates SET key_fingerprint = '" +
                                station_.key.fingerprint() + "';");
   const Result claimed = cli({"verify", "--db", elsewhere.path.string(), "--trust", station_.public_file.string()});
-  EXPECT_EQ(claimed.code, 3) << claimed.out;
+  EXPECT_EQ(claimed.exit_code, 3) << claimed.out;
   EXPECT_EQ(status_of(line_of(claimed.out, elsewhere.certificate)), "SIGNATURE INVALID") << claimed.out;
 }
 
@@ -273,7 +256,7 @@ TEST_F(SignedCertificates, ATruncatedSignatureIsInvalid) {
            "PRAGMA ignore_check_constraints = 1; DROP TRIGGER certificates_no_update;"
            "UPDATE certificates SET signature = substr(signature, 1, 63);");
   for (const Result& r : {verify_trusting_the_station(), verify()}) {
-    EXPECT_EQ(r.code, 3) << r.out;
+    EXPECT_EQ(r.exit_code, 3) << r.out;
     const std::string line = line_of(r.out, store_.certificate);
     EXPECT_EQ(status_of(line), "SIGNATURE INVALID") << line;
     EXPECT_NE(line.find("the signature is 63 bytes, not 64"), std::string::npos) << line;
@@ -289,22 +272,22 @@ TEST_F(SignedCertificates, ATruncatedSignatureIsInvalid) {
     raw_exec(fresh.path, "DROP TRIGGER certificates_no_update; UPDATE certificates SET signature = x'" + hex + "';");
   }
   const Result flipped = cli({"verify", "--db", fresh.path.string(), "--trust", station_.public_file.string()});
-  EXPECT_EQ(flipped.code, 3) << flipped.out;
+  EXPECT_EQ(flipped.exit_code, 3) << flipped.out;
   EXPECT_NE(line_of(flipped.out, fresh.certificate).find("SIGNATURE INVALID"), std::string::npos) << flipped.out;
 }
 
 TEST_F(SignedCertificates, UnsignedCertificatesFailOnlyWhereSignaturesAreAskedFor) {
   const SignedStore plain = make_store(dir_ / "unsigned.db", nullptr);
   const Result r = cli({"verify", "--db", plain.path.string()});
-  EXPECT_EQ(r.code, 0) << r.out;
+  EXPECT_EQ(r.exit_code, 0) << r.out;
   EXPECT_EQ(status_of(line_of(r.out, plain.certificate)), "UNSIGNED") << r.out;
   EXPECT_NE(line_of(r.out, plain.certificate).find("  unsigned"), std::string::npos) << r.out;
   const Result trusted = cli({"verify", "--db", plain.path.string(), "--trust", station_.public_file.string()});
-  EXPECT_EQ(trusted.code, 3) << trusted.out;
+  EXPECT_EQ(trusted.exit_code, 3) << trusted.out;
   EXPECT_EQ(status_of(line_of(trusted.out, plain.certificate)), "UNSIGNED") << trusted.out;
   // A signature stripped from a signed certificate leaves an unsigned one: it fails under --trust.
   raw_exec(store_.path, "DROP TRIGGER certificates_no_update; UPDATE certificates SET signature = NULL, key_fingerprint = NULL;");
-  EXPECT_EQ(verify_trusting_the_station().code, 3);
+  EXPECT_EQ(verify_trusting_the_station().exit_code, 3);
 }
 
 TEST_F(SignedCertificates, ReplaysAreSeparateRowsThatASigningReplaySigns) {
@@ -317,11 +300,11 @@ TEST_F(SignedCertificates, ReplaysAreSeparateRowsThatASigningReplaySigns) {
   }
   const db::CertificateId own = db::RunStore::open_read_only(path).run_certificate(run)->id;
   const Result unsigned_replay = cli({"replay", "--db", path.string()});
-  ASSERT_EQ(unsigned_replay.code, 0) << unsigned_replay.out << unsigned_replay.err;
+  ASSERT_EQ(unsigned_replay.exit_code, 0) << unsigned_replay.out << unsigned_replay.err;
   const Result signed_replay = cli({"replay", "--db", path.string(), "--signing-key", station_.private_file.string()});
-  ASSERT_EQ(signed_replay.code, 0) << signed_replay.out << signed_replay.err;
+  ASSERT_EQ(signed_replay.exit_code, 0) << signed_replay.out << signed_replay.err;
   const Result r = cli({"verify", "--db", path.string(), "--trust", station_.public_file.string()});
-  EXPECT_EQ(r.code, 3) << r.out;  // the original and the first replay are unsigned
+  EXPECT_EQ(r.exit_code, 3) << r.out;  // the original and the first replay are unsigned
   EXPECT_EQ(status_of(line_of(r.out, own)), "UNSIGNED") << r.out;
   EXPECT_EQ(status_of(line_of(r.out, own + 1)), "UNSIGNED") << r.out;
   const std::string signed_line = line_of(r.out, own + 2);
@@ -337,7 +320,7 @@ TEST_F(SignedCertificates, ReplaysAreSeparateRowsThatASigningReplaySigns) {
   EXPECT_EQ(j["certificate"]["verdict"], "fail");
   // A key that cannot sign is refused before anything is replayed.
   const Result bad = cli({"replay", "--db", path.string(), "--signing-key", station_.public_file.string()});
-  EXPECT_EQ(bad.code, 1);
+  EXPECT_EQ(bad.exit_code, 1);
   EXPECT_NE(bad.err.find("--signing-key: " + station_.public_file.string() + ": not an unencrypted PEM private key"),
             std::string::npos)
       << bad.err;
@@ -348,7 +331,7 @@ TEST_F(SignedCertificates, TrustedKeysThatCannotBeReadAreBadInput) {
   db::test::write_bytes(dir_ / "notes.txt", "not a key\n");
   for (const fs::path& bad : {dir_ / "notes.txt", dir_ / "missing.pub", station_.private_file}) {
     const Result r = verify({"--trust", bad.string()});
-    EXPECT_EQ(r.code, 1) << bad;
+    EXPECT_EQ(r.exit_code, 1) << bad;
     EXPECT_EQ(lines(r.err), 1) << r.err;
     EXPECT_NE(r.err.find("--trust " + bad.string()), std::string::npos) << r.err;
     EXPECT_EQ(r.out, "");
@@ -360,7 +343,7 @@ TEST_F(SignedCertificates, TheExportedPayloadVerifiesWithTheOpensslCommandLine) 
   const fs::path exported = dir_ / "cert.json";
   ASSERT_EQ(cli({"export", "--db", store_.path.string(), "--unit", "U-0001", "--format", "json", "--output",
                  exported.string()})
-                .code,
+                .exit_code,
             0);
   const auto j = nlohmann::json::parse(read_bytes(exported));
   const auto& cert = j.at("certificate");
@@ -375,9 +358,9 @@ TEST_F(SignedCertificates, TheExportedPayloadVerifiesWithTheOpensslCommandLine) 
   const std::string d = dir_.path().string();
   const std::string check = "openssl pkeyutl -verify -pubin -inkey " + station_.public_file.string() + " -rawin -in " + d +
                             "/cert.payload -sigfile " + d + "/cert.sig";
-  ASSERT_EQ(sh("openssl base64 -d -A -in " + d + "/cert.sig.b64 -out " + d + "/cert.sig", dir_.path()).code, 0);
+  ASSERT_EQ(sh("openssl base64 -d -A -in " + d + "/cert.sig.b64 -out " + d + "/cert.sig", dir_.path()).exit_code, 0);
   const Result ok = sh(check, dir_.path());
-  EXPECT_EQ(ok.code, 0) << ok.out << ok.err;
+  EXPECT_EQ(ok.exit_code, 0) << ok.out << ok.err;
   EXPECT_NE(ok.out.find("Signature Verified Successfully"), std::string::npos) << ok.out;
   // The fingerprint of the customer's copy of the public key, as documented.
   const Result fp = sh("openssl pkey -pubin -in " + station_.public_file.string() + " -outform DER | tail -c 32 | sha256sum",
@@ -390,18 +373,18 @@ TEST_F(SignedCertificates, TheExportedPayloadVerifiesWithTheOpensslCommandLine) 
   forged.replace(at, 16, "\"verdict\":\"pass\"");
   db::test::write_bytes(dir_ / "cert.payload", forged);
   const Result refused = sh(check, dir_.path());
-  EXPECT_NE(refused.code, 0) << refused.out;
+  EXPECT_NE(refused.exit_code, 0) << refused.out;
   EXPECT_NE(refused.out.find("Signature Verification Failure"), std::string::npos) << refused.out << refused.err;
 }
 
 TEST_F(SignedCertificates, TheCHeaderAndTheReportNameTheKeyOrSayUnsigned) {
   const Result header = cli({"export", "--db", store_.path.string(), "--unit", "U-0001", "--format", "c-header"});
-  ASSERT_EQ(header.code, 0) << header.err;
+  ASSERT_EQ(header.exit_code, 0) << header.err;
   EXPECT_NE(header.out.find(" * Certificate signed (Ed25519) by station key " + station_.key.fingerprint() + ";"),
             std::string::npos)
       << header.out;
   const fs::path html = dir_ / "r.html";
-  ASSERT_EQ(cli({"report", "--db", store_.path.string(), "--unit", "U-0001", "--output", html.string()}).code, 0);
+  ASSERT_EQ(cli({"report", "--db", store_.path.string(), "--unit", "U-0001", "--output", html.string()}).exit_code, 0);
   const std::string page = read_bytes(html);
   EXPECT_NE(page.find("<code>" + station_.key.fingerprint() + "</code>"), std::string::npos);
   EXPECT_NE(page.find(db::base64_encode(db::RunStore::open_read_only(store_.path).run_certificate(store_.run)->signature.value())),
@@ -414,9 +397,9 @@ TEST_F(SignedCertificates, TheCHeaderAndTheReportNameTheKeyOrSayUnsigned) {
   EXPECT_EQ(j["certificate"]["signing"], "unsigned");
   EXPECT_TRUE(j["certificate"]["payload"].is_null());
   EXPECT_TRUE(j["certificate"]["signature"].is_null());
-  ASSERT_EQ(cli({"report", "--db", plain.path.string(), "--unit", "U-0001", "--output", html.string()}).code, 0);
+  ASSERT_EQ(cli({"report", "--db", plain.path.string(), "--unit", "U-0001", "--output", html.string()}).exit_code, 0);
   EXPECT_NE(read_bytes(html).find("<span class=\"bad\">UNSIGNED</span>"), std::string::npos);
-  ASSERT_EQ(cli({"report", "--db", plain.path.string(), "--output", html.string()}).code, 0);
+  ASSERT_EQ(cli({"report", "--db", plain.path.string(), "--output", html.string()}).exit_code, 0);
   EXPECT_NE(read_bytes(html).find("<tr><th>unsigned certificates</th><td><span class=\"bad\">1</span></td></tr>"),
             std::string::npos);
 }
@@ -433,7 +416,7 @@ class Keygen : public ::testing::Test {
 
 TEST_F(Keygen, WritesAPrivateKeyOnlyItsOwnerCanReadAndThePublicKeyWithItsFingerprint) {
   const Result r = keygen((dir_ / "st1").string(), "000");
-  ASSERT_EQ(r.code, 0) << r.err;
+  ASSERT_EQ(r.exit_code, 0) << r.err;
   struct stat key_st {}, pub_st {};
   ASSERT_EQ(::stat((dir_ / "st1.key").c_str(), &key_st), 0);
   ASSERT_EQ(::stat((dir_ / "st1.pub").c_str(), &pub_st), 0);
@@ -460,10 +443,10 @@ TEST_F(Keygen, WritesAPrivateKeyOnlyItsOwnerCanReadAndThePublicKeyWithItsFingerp
 }
 
 TEST_F(Keygen, NeverOverwritesAKeyAndLeavesNothingHalfWritten) {
-  ASSERT_EQ(keygen((dir_ / "st1").string()).code, 0);
+  ASSERT_EQ(keygen((dir_ / "st1").string()).exit_code, 0);
   const std::string key = read_bytes(dir_ / "st1.key"), pub = read_bytes(dir_ / "st1.pub");
   const Result again = keygen((dir_ / "st1").string());
-  EXPECT_EQ(again.code, 1);
+  EXPECT_EQ(again.exit_code, 1);
   EXPECT_EQ(lines(again.err), 1) << again.err;
   EXPECT_NE(again.err.find("st1.key exists: keygen never overwrites a key"), std::string::npos) << again.err;
   EXPECT_EQ(read_bytes(dir_ / "st1.key"), key);
@@ -471,16 +454,16 @@ TEST_F(Keygen, NeverOverwritesAKeyAndLeavesNothingHalfWritten) {
   // Only the public half there: refused, and no private key appears beside it.
   db::test::write_bytes(dir_ / "st2.pub", pub);
   const Result half = keygen((dir_ / "st2").string());
-  EXPECT_EQ(half.code, 1);
+  EXPECT_EQ(half.exit_code, 1);
   EXPECT_NE(half.err.find("st2.pub exists"), std::string::npos) << half.err;
   EXPECT_FALSE(fs::exists(dir_ / "st2.key"));
   // A dangling symbolic link is a name taken too.
   fs::create_symlink(dir_ / "nowhere", dir_ / "st3.key");
-  EXPECT_EQ(keygen((dir_ / "st3").string()).code, 1);
+  EXPECT_EQ(keygen((dir_ / "st3").string()).exit_code, 1);
   EXPECT_FALSE(fs::exists(dir_ / "nowhere"));
   for (const std::string& bad : {(dir_ / "no" / "such" / "st4").string(), (dir_ / "st5.key").string(), dir_.path().string() + "/"}) {
     const Result r = keygen(bad);
-    EXPECT_EQ(r.code, 1) << bad;
+    EXPECT_EQ(r.exit_code, 1) << bad;
     EXPECT_EQ(lines(r.err), 1) << r.err;
   }
   std::size_t files = 0;
