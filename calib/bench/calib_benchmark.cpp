@@ -15,8 +15,10 @@
 // number of samples.
 //
 // Usage: calib_benchmark [--seeds N] [--timing-repeats N] [--max-ellipsoid-samples N]
-//                        [--clean-runs N] [--bound-draws N] [--large-samples N] [--only SECTION]
-// SECTION: accuracy, outliers, clean, timing. Seeds start at a fixed base, so runs are
+//                        [--clean-runs N] [--bound-draws N] [--large-samples N] [--method M]
+//                        [--only SECTION]
+// SECTION: accuracy, outliers, clean, timing; --method times one method only (ellipsoid, cia-linear,
+// cia, cia-joint, reference). Seeds start at a fixed base, so runs are
 // reproducible.
 #include <algorithm>
 #include <chrono>
@@ -186,6 +188,7 @@ int main(int argc, char** argv) {
   int bound_draws = 20;
   int large_samples = 100000;
   std::string only;
+  std::string timing_method;  // empty: every method
   for (int i = 1; i < argc; ++i) {
     const char* next = i + 1 < argc ? argv[i + 1] : nullptr;
     if (std::strcmp(argv[i], "--seeds") == 0) {
@@ -206,13 +209,17 @@ int main(int argc, char** argv) {
     } else if (std::strcmp(argv[i], "--large-samples") == 0) {
       large_samples = parse_int(argv[i], next);
       ++i;
+    } else if (std::strcmp(argv[i], "--method") == 0 && next != nullptr) {
+      timing_method = next;
+      ++i;
     } else if (std::strcmp(argv[i], "--only") == 0 && next != nullptr) {
       only = next;
       ++i;
     } else {
       std::fprintf(stderr,
                    "usage: calib_benchmark [--seeds N] [--timing-repeats N] [--max-ellipsoid-samples N] "
-                   "[--clean-runs N] [--bound-draws N] [--large-samples N] [--only accuracy|outliers|clean|timing]\n");
+                   "[--clean-runs N] [--bound-draws N] [--large-samples N] [--method M] "
+                   "[--only accuracy|outliers|clean|timing]\n");
       return 2;
     }
   }
@@ -478,8 +485,11 @@ int main(int argc, char** argv) {
     g.push_back(-apply(ell.calibration.accel, s.accel_raw_mps2).normalized());
   }
   volatile double sink = 0.0;
+  const auto timed = [&](const Variant& v) {
+    return v.name.find('(') == std::string::npos && (timing_method.empty() || v.name == timing_method);
+  };
   for (const Variant& v : variants) {
-    if (v.name.find('(') != std::string::npos) continue;
+    if (!timed(v)) continue;
     CalibrationOptions options;
     const Timing total =
         time_us([&] { sink = sink + calibrate(cal, v.method, options).calibration.mag.matrix(0, 0); }, repeats);
@@ -524,7 +534,7 @@ int main(int argc, char** argv) {
                 "calibrate() CPU median |\n|---|---|---|---|\n",
                 large_samples);
     for (const Variant& v : variants) {
-      if (v.name.find('(') != std::string::npos) continue;
+      if (!timed(v)) continue;
       const Timing t = time_us([&] { sink = sink + calibrate(big, v.method).calibration.mag.matrix(0, 0); }, 11);
       std::printf("| %s | %.1f | %.1f | %.1f |\n", v.name.c_str(), t.median_us / 1000.0, t.min_us / 1000.0,
                   t.cpu_median_us / 1000.0);

@@ -78,21 +78,21 @@ Ellipse2 fit_ellipse_2d(const PlaneView& points) {
   // Scatter of the centred points and their spread in one pass; then scaled to unit RMS
   // distance (the design's columns scale by s^-2 / s^-1 / 1).
   using Vector6d = Eigen::Matrix<double, 6, 1>;
-  Eigen::Matrix<double, 6, 6> scatter = Eigen::Matrix<double, 6, 6>::Zero();
+  detail::OuterSum<6> design_scatter;
   double spread = 0.0;
   for (std::size_t i = 0; i < points.size(); ++i) {
     const Eigen::Vector2d y = points[i] - mean;
     spread += y.squaredNorm();
     Vector6d row;
     row << y.x() * y.x(), y.y() * y.y(), 2.0 * y.x() * y.y(), 2.0 * y.x(), 2.0 * y.y(), 1.0;
-    detail::add_outer_lower<6>(scatter, row);
+    design_scatter.add(row);
   }
+  Eigen::Matrix<double, 6, 6> scatter = design_scatter.sum();
   const double s = std::sqrt(spread / static_cast<double>(points.size()));
   if (!(s > 0.0)) return out;
   Vector6d scaling;
   scaling << 1.0 / (s * s), 1.0 / (s * s), 1.0 / (s * s), 1.0 / s, 1.0 / s, 1.0;
-  scatter = scaling.asDiagonal() * Eigen::Matrix<double, 6, 6>(scatter.selfadjointView<Eigen::Lower>()) *
-            scaling.asDiagonal();
+  scatter = scaling.asDiagonal() * scatter * scaling.asDiagonal();
   const Eigen::Matrix3d s11 = scatter.topLeftCorner<3, 3>();
   const Eigen::Matrix3d s12 = scatter.topRightCorner<3, 3>();
   const Eigen::Matrix3d s22 = scatter.bottomRightCorner<3, 3>();

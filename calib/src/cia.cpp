@@ -19,19 +19,15 @@ namespace compass::calib {
 
 namespace detail {
 
-void CiaMoments::add(const Eigen::Vector3d& h_used, const Eigen::Vector3d& g_unit, const Eigen::Vector3d& h_direction) {
-  Vector9d phi;
-  for (int j = 0; j < 3; ++j) phi.segment<3>(3 * j) = g_unit(j) * h_used;
-  for (int c = 0; c < 9; ++c) {
-    for (int r = c; r < 9; ++r) S(r, c) += phi(c) * phi(r);
-  }
-  s += phi;
-  n += 1.0;
-  g_scatter.noalias() += g_unit * g_unit.transpose();
-  h_scatter.noalias() += h_direction * h_direction.transpose();
+void CiaMoments::finish() {
+  const Eigen::Matrix<double, 10, 10> phi = phi_.sum();
+  S = phi.topLeftCorner<9, 9>();
+  s = phi.col(9).head<9>();
+  n = phi(9, 9);
+  const Eigen::Matrix<double, 6, 6> directions = directions_.sum();
+  g_scatter = directions.topLeftCorner<3, 3>();
+  h_scatter = directions.bottomRightCorner<3, 3>();
 }
-
-void CiaMoments::finish() { S = Matrix9d(S.selfadjointView<Eigen::Lower>()); }
 
 }  // namespace detail
 

@@ -105,16 +105,15 @@ EllipsoidFit fit_ellipsoid(const Vec3View& points, const EllipsoidFitOptions& op
   }
   const double n = static_cast<double>(points.size());
   mean /= n;
-  // Pass 2: covariance and the scatter matrix of the centred points (one pass, 10x10).
-  Eigen::Matrix3d covariance = Eigen::Matrix3d::Zero();
-  Matrix10d scatter = Matrix10d::Zero();
+  // Pass 2: the scatter matrix of the centred points (10x10), which holds their covariance.
+  detail::OuterSum<10> design_scatter;
   for (std::size_t i = 0; i < points.size(); ++i) {
     const Eigen::Vector3d y = points[i] - mean;
-    covariance.noalias() += y * y.transpose();
-    detail::add_outer_lower<10>(scatter, design_row(y));
+    design_scatter.add(design_row(y));
   }
-  scatter = scatter.selfadjointView<Eigen::Lower>();
-  covariance /= n;
+  Matrix10d scatter = design_scatter.sum();
+  // The covariance of the centred points is in the scatter: D's columns 6..8 are 2y, its last 1.
+  const Eigen::Matrix3d covariance = (0.25 / n) * scatter.block<3, 3>(6, 6);
   if (!covariance.allFinite() || !scatter.allFinite()) {
     fit.status = FitStatus::invalid_input;
     return fit;

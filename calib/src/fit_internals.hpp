@@ -27,14 +27,34 @@
 
 namespace compass::calib::detail {
 
-/// m += v v^T on the lower triangle: the products and their order of Eigen's rankUpdate, without
-/// its run-time loop over columns.
+/// Sum of v v^T over a stream of N-vectors (the scatter matrix of a design, the CIA moments).
+/// The vectors are gathered kBlock at a time and added by Eigen's symmetric rank-k update, whose
+/// vectorised kernel costs a fraction of one scalar rank-1 update per vector: at 1e5 samples
+/// the scatters were the largest arithmetic in a fit.
 template <int N>
-inline void add_outer_lower(Eigen::Matrix<double, N, N>& m, const Eigen::Matrix<double, N, 1>& v) {
-  for (int c = 0; c < N; ++c) {
-    for (int r = c; r < N; ++r) m(r, c) += v(c) * v(r);
+class OuterSum {
+ public:
+  static constexpr int kBlock = 64;
+  void add(const Eigen::Matrix<double, N, 1>& v) {
+    block_.col(used_++) = v;
+    if (used_ == kBlock) flush();
   }
-}
+  /// The symmetric sum of everything added so far.
+  Eigen::Matrix<double, N, N> sum() {
+    flush();
+    return Eigen::Matrix<double, N, N>(lower_.template selfadjointView<Eigen::Lower>());
+  }
+
+ private:
+  void flush() {
+    if (used_ == 0) return;
+    lower_.template selfadjointView<Eigen::Lower>().rankUpdate(block_.leftCols(used_));
+    used_ = 0;
+  }
+  Eigen::Matrix<double, N, N> lower_ = Eigen::Matrix<double, N, N>::Zero();
+  Eigen::Matrix<double, N, kBlock> block_;
+  int used_ = 0;
+};
 
 /// Read-only view of 3-vectors: a plain array, or one member of every sample, or of the samples
 /// an index list selects.
@@ -115,15 +135,28 @@ using Vector9d = Eigen::Matrix<double, 9, 1>;
 /// N. h is the vector the solver uses (unit or as given), g a unit vector; the scatters of the
 /// unit directions of both judge their spread.
 struct CiaMoments {
-  Matrix9d S = Matrix9d::Zero();  ///< sum phi phi^T (lower triangle until finish())
+  // Valid after finish().
+  Matrix9d S = Matrix9d::Zero();  ///< sum phi phi^T
   Vector9d s = Vector9d::Zero();  ///< sum phi
   double n = 0.0;
   Eigen::Matrix3d g_scatter = Eigen::Matrix3d::Zero();  ///< sum g g^T
   Eigen::Matrix3d h_scatter = Eigen::Matrix3d::Zero();  ///< sum (h/|h|) (h/|h|)^T
 
-  void add(const Eigen::Vector3d& h_used, const Eigen::Vector3d& g_unit, const Eigen::Vector3d& h_direction);
-  /// Fills the upper triangle of S.
+  void add(const Eigen::Vector3d& h_used, const Eigen::Vector3d& g_unit, const Eigen::Vector3d& h_direction) {
+    Eigen::Matrix<double, 10, 1> phi_1;
+    for (int j = 0; j < 3; ++j) phi_1.segment<3>(3 * j) = g_unit(j) * h_used;
+    phi_1(9) = 1.0;
+    phi_.add(phi_1);
+    Eigen::Matrix<double, 6, 1> directions;
+    directions << g_unit, h_direction;
+    directions_.add(directions);
+  }
+  /// Fills S, s, n and the scatters from what was added.
   void finish();
+
+ private:
+  OuterSum<10> phi_;        ///< of [phi; 1]: sum phi phi^T, sum phi and N in one sum
+  OuterSum<6> directions_;  ///< of [g; h/|h|]
 };
 
 /// Exact (mean, RMS about it) of g_i^T R h_i over the samples, when the caller can compute
