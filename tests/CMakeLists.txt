@@ -114,6 +114,16 @@ compass_add_test(test_line_service
 target_include_directories(test_line_service PRIVATE ${PROJECT_SOURCE_DIR}/rig/src ${PROJECT_SOURCE_DIR}/tests/rig
                            ${PROJECT_SOURCE_DIR}/tests)
 
+# The operator panel in a real browser: Debian's chromium headless, driven over the DevTools
+# protocol by a small Beast websocket client (tests/rig/devtools_client.hpp); skipped, saying
+# why, without chromium. COMPASS_PANEL_SCREENSHOTS=<dir> also writes the docs' screenshots.
+compass_add_test(test_panel_browser
+  SOURCES rig/panel_browser_test.cpp
+  LIBS compass::rig compass::drivers compass::db fmt::fmt nlohmann_json::nlohmann_json SQLite::SQLite3
+       PkgConfig::libmodbus)
+target_include_directories(test_panel_browser PRIVATE ${PROJECT_SOURCE_DIR}/rig/src ${PROJECT_SOURCE_DIR}/tests/rig
+                           ${PROJECT_SOURCE_DIR}/tests)
+
 # The station image installs setup.sh's runtime list only: every shared library the binary
 # loads must come from it (skipped without dpkg). The sanitizer and the fully dynamic builds
 # load more, by design.

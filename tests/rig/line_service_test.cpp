@@ -18,6 +18,7 @@
 
 #include "compass/rig/line_service.hpp"
 #include "config/toml_reader.hpp"
+#include "line_test_support.hpp"
 #include "rig_test_support.hpp"
 
 namespace compass::rig::test {
@@ -29,49 +30,6 @@ namespace http = beast::http;
 using tcp = asio::ip::tcp;
 using Json = nlohmann::json;
 using namespace std::chrono_literals;
-
-constexpr auto kRunDeadline = 240s;  // a whole run on a busy machine
-
-struct Reply {
-  int status = 0;
-  std::string body;
-  std::string allow;
-  Json json() const { return Json::parse(body, nullptr, false); }
-};
-
-Reply request(int port, http::verb verb, const std::string& target, const std::string& body = "",
-              const std::string& token = "") {
-  asio::io_context io;
-  tcp::socket socket(io);
-  socket.connect(tcp::endpoint(asio::ip::make_address("127.0.0.1"), static_cast<unsigned short>(port)));
-  http::request<http::string_body> req{verb, target, 11};
-  req.set(http::field::host, "127.0.0.1");
-  if (!token.empty()) req.set(http::field::authorization, "Bearer " + token);
-  if (verb == http::verb::post) {
-    req.set(http::field::content_type, "application/json");
-    req.body() = body;
-  }
-  req.prepare_payload();
-  http::write(socket, req);
-  beast::flat_buffer buffer;
-  http::response<http::string_body> res;
-  http::read(socket, buffer, res);
-  Reply r;
-  r.status = static_cast<int>(res.result_int());
-  r.body = res.body();
-  r.allow = std::string(res[http::field::allow]);
-  return r;
-}
-
-Json stations(int port) { return request(port, http::verb::get, "/api/stations").json(); }
-
-Json station(int port, const std::string& id) {
-  const Json all = stations(port);  // kept: a range-for over a temporary's member would dangle
-  for (const Json& s : all["stations"]) {
-    if (s["id"] == id) return s;
-  }
-  return Json();
-}
 
 /// GET /api/events on a thread of its own: every record, in order.
 class EventReader {
@@ -125,46 +83,6 @@ class EventReader {
   mutable std::mutex mutex_;
   std::vector<Json> records_;
   std::string head_;
-};
-
-/// A line of simulated stations served on a free loopback port.
-struct TestLine {
-  TempDir dir;
-  std::vector<std::unique_ptr<TestRig>> rigs;
-  std::unique_ptr<LineService> service;
-  std::thread thread;
-  int port = 0;
-  std::string token;
-
-  explicit TestLine(int stations, const std::string& token_text = "") : token(token_text) {
-    std::string line = "[serve]\nlisten = \"127.0.0.1:0\"\n";
-    if (!token.empty()) {
-      dir.write("line.token", token + "\n");
-      line += "token_file = \"line.token\"\n";
-    }
-    for (int i = 0; i < stations; ++i) {
-      auto rig = std::make_unique<TestRig>(fmt::format("SIM-000{}", i + 1));
-      rig->config.station_id = fmt::format("line1-st{}", i + 1);
-      dir.write(fmt::format("st{}.toml", i + 1), to_toml(rig->config));
-      line += fmt::format("[[station]]\nconfig = \"st{}.toml\"\n", i + 1);
-      rigs.push_back(std::move(rig));
-    }
-    const auto path = dir.write("line.toml", line);
-    service = std::make_unique<LineService>(load_line_config(path));
-    port = service->port();
-    thread = std::thread([this] { service->run(); });
-  }
-  ~TestLine() {
-    service->stop();
-    thread.join();
-  }
-  Reply start(const std::string& id, const std::string& unit, bool resume = false) const {
-    return request(port, http::verb::post, "/api/stations/" + id + "/start",
-                   Json{{"unit", unit}, {"resume", resume}}.dump(), token);
-  }
-  bool wait_state(const std::string& id, const std::string& state, std::chrono::seconds timeout = kRunDeadline) const {
-    return wait_until([&] { return station(port, id)["state"] == state; }, timeout);
-  }
 };
 
 TEST(LineService, TwoStationsRunAtOnceAndBothPassWithProgressAndEventsOfEach) {
