@@ -7,7 +7,8 @@
 # (the lock directory mounted from the host: runs in other containers, or on the host, then
 # see each other's claims on the table and the port; docs/station.md)
 # Dependencies come from scripts/setup.sh, the one place the package lists live (build and
-# runtime).
+# runtime): the build stage gets the test packages too (chromium for the operator panel's
+# browser tests, postgresql for the line store's), the station image only the runtime list.
 FROM debian:12 AS build
 WORKDIR /src
 COPY scripts/setup.sh scripts/setup.sh

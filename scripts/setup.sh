@@ -17,8 +17,9 @@ build_packages=(
   libeigen3-dev libmodbus-dev libserialport-dev libboost-dev libsqlite3-dev libssl-dev
   libtomlplusplus-dev libcli11-dev nlohmann-json3-dev libfmt-dev libspdlog-dev libpq-dev
   # tests (openssl: the command line that checks an exported certificate as a customer would;
-  # postgresql: the line store tests start a throwaway PostgreSQL server)
-  libgtest-dev libgmock-dev openssl postgresql
+  # postgresql: the line store tests start a throwaway PostgreSQL server; chromium: the operator
+  # panel's tests drive it headless, and scripts/panel-screenshots.sh)
+  libgtest-dev libgmock-dev openssl postgresql chromium
   # fuzzing (scripts/fuzz.sh): clang, and its libFuzzer and sanitizer runtimes
   clang libclang-rt-14-dev
 )
