@@ -16,3 +16,11 @@ target_link_libraries(line_store_benchmark PRIVATE compass::rig compass::db_pg c
 add_executable(cycle_time_benchmark cycle_time_benchmark.cpp)
 target_link_libraries(cycle_time_benchmark PRIVATE compass::station nlohmann_json::nlohmann_json fmt::fmt compass_warnings)
 target_compile_options(cycle_time_benchmark PRIVATE -Wno-mismatched-new-delete)
+
+# Benchmark program (prints figures; not a test): N simulated stations in one `compass-rig serve`
+# against a lone `compass-rig run`: run time per station, samples lost, CPU per station.
+add_executable(line_service_benchmark line_service_benchmark.cpp)
+target_link_libraries(line_service_benchmark PRIVATE compass::rig compass::drivers compass::db fmt::fmt
+                      nlohmann_json::nlohmann_json compass_warnings)
+add_dependencies(line_service_benchmark compass-rig)
+target_compile_definitions(line_service_benchmark PRIVATE COMPASS_RIG_EXE="$<TARGET_FILE:compass-rig>")
