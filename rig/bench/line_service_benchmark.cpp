@@ -1,12 +1,13 @@
 // Line service benchmark: N simulated stations in one `compass-rig serve` process against a lone
 // `compass-rig run` of the same configuration, in one invocation.
 //
-//   line_service_benchmark [--stations N] [--time-scale X] [--shared-store] [--dir DIR]
+//   line_service_benchmark [--stations N] [--time-scale X] [--lone-runs K] [--shared-store] [--dir DIR]
 //
 // This process hosts the N simulated rigs (each a real Modbus TCP server and a pty, on their own
 // threads) and writes a line file of N ordinary station configurations (the built-in defaults
 // pointed at each rig, demo_station_config). It then runs, as child processes of the built
-// binary: one lone `compass-rig run` of station 1's configuration, then `compass-rig serve` with
+// binary: K lone `compass-rig run`s of station 1's configuration (default 1; the mean is the
+// reference), then `compass-rig serve` with
 // all N stations started at once through the HTTP API and followed until each is finished. A
 // run's time is the store's (the run's start to its final state, both recorded by the engine),
 // the same measure for the lone run and for each served station. No sample lost: every position
@@ -171,6 +172,7 @@ int main(int argc, char** argv) {
   int stations = 8;
   double time_scale = 10.0;
   bool shared_store = false;
+  int lone_runs = 1;
   fs::path dir;
   for (int i = 1; i < argc; ++i) {
     const std::string a = argv[i];
@@ -178,18 +180,20 @@ int main(int argc, char** argv) {
       stations = std::atoi(argv[++i]);
     } else if (a == "--time-scale" && i + 1 < argc) {
       time_scale = std::atof(argv[++i]);
+    } else if (a == "--lone-runs" && i + 1 < argc) {
+      lone_runs = std::atoi(argv[++i]);
     } else if (a == "--shared-store") {
       shared_store = true;
     } else if (a == "--dir" && i + 1 < argc) {
       dir = argv[++i];
     } else {
       std::fprintf(stderr,
-                   "usage: line_service_benchmark [--stations N] [--time-scale X] [--shared-store] [--dir DIR]\n");
+                   "usage: line_service_benchmark [--stations N] [--time-scale X] [--lone-runs K] [--shared-store] [--dir DIR]\n");
       return 2;
     }
   }
-  if (stations < 1 || stations > 64 || !(time_scale > 0.0)) {
-    std::fprintf(stderr, "line_service_benchmark: --stations 1..64, --time-scale > 0\n");
+  if (stations < 1 || stations > 64 || !(time_scale > 0.0) || lone_runs < 1) {
+    std::fprintf(stderr, "line_service_benchmark: --stations 1..64, --time-scale > 0, --lone-runs >= 1\n");
     return 2;
   }
   const bool own_dir = dir.empty();
@@ -227,34 +231,43 @@ int main(int argc, char** argv) {
              configs[0].schedule.samples_per_position, configs[0].verify.samples_per_position);
   std::fflush(stdout);
 
-  // 1. A lone `run` of station 1's configuration on a fresh rig of its own (same unit serial,
-  // its table at home like the others'), into a store of its own.
-  auto lone_sc = rig::demo_sim_config("BENCH-0001", time_scale);
-  lone_sc.compass.link_path = (dir / "compass-lone").string();
-  drivers::sim::SimRig lone_rig(lone_sc);
-  lone_rig.start();
-  rig::StationConfig lone_config = configs[0];
-  lone_config.turntable.link.port = lone_rig.modbus_port();
-  lone_config.encoder.link.port = lone_rig.modbus_port();
-  lone_config.compass.port = lone_rig.compass_pty_path();
-  const fs::path lone_db = dir / "lone.db";
-  lone_config.db_path = lone_db;
-  std::ofstream(dir / "lone.toml") << rig::to_toml(lone_config);
-  const double cpu_before_lone = children_cpu_s();
-  const auto lone_started = Clock::now();
-  const pid_t lone = spawn({exe, "run", "--config", (dir / "lone.toml").string(), "--unit", "BENCH-0001"}, log);
-  const int lone_exit = wait_exit(lone);
-  const double lone_wall_s = std::chrono::duration<double>(Clock::now() - lone_started).count();
-  const double lone_cpu_s = children_cpu_s() - cpu_before_lone;
-  const RunFigures lone_run = run_figures(lone_db, configs[0].station_id, "BENCH-0001", configs[0]);
-  if (lone_exit != 0 || !lone_run.found) {
-    fmt::print(stderr, "line_service_benchmark: the lone run failed (exit {}); see {}\n", lone_exit, log.string());
-    return 1;
+  // 1. Lone `run`s of station 1's configuration, each on a fresh rig of its own (same unit
+  // serial, its table at home like the others'), each into a store of its own. Their mean is
+  // the reference; their spread is the run-to-run variation.
+  double lone_run_s = 0.0;
+  double lone_cpu_s = 0.0;
+  bool lone_complete = true;
+  for (int k = 0; k < lone_runs; ++k) {
+    auto lone_sc = rig::demo_sim_config("BENCH-0001", time_scale);
+    lone_sc.compass.link_path = (dir / fmt::format("compass-lone-{}", k + 1)).string();
+    drivers::sim::SimRig lone_rig(lone_sc);
+    lone_rig.start();
+    rig::StationConfig lone_config = configs[0];
+    lone_config.turntable.link.port = lone_rig.modbus_port();
+    lone_config.encoder.link.port = lone_rig.modbus_port();
+    lone_config.compass.port = lone_rig.compass_pty_path();
+    lone_config.db_path = dir / fmt::format("lone-{}.db", k + 1);
+    const fs::path lone_toml = dir / fmt::format("lone-{}.toml", k + 1);
+    std::ofstream(lone_toml) << rig::to_toml(lone_config);
+    const double cpu_before_lone = children_cpu_s();
+    const auto lone_started = Clock::now();
+    const pid_t lone = spawn({exe, "run", "--config", lone_toml.string(), "--unit", "BENCH-0001"}, log);
+    const int lone_exit = wait_exit(lone);
+    const double wall_s = std::chrono::duration<double>(Clock::now() - lone_started).count();
+    const double cpu = children_cpu_s() - cpu_before_lone;
+    const RunFigures f = run_figures(lone_config.db_path, configs[0].station_id, "BENCH-0001", configs[0]);
+    if (lone_exit != 0 || !f.found) {
+      fmt::print(stderr, "line_service_benchmark: the lone run failed (exit {}); see {}\n", lone_exit, log.string());
+      return 1;
+    }
+    fmt::print("lone run {}: {:.2f} s (process {:.2f} s wall), CPU {:.2f} s, {} positions, {} samples, {}\n", k + 1,
+               f.run_s, wall_s, cpu, f.positions, f.samples, f.complete ? "complete" : "INCOMPLETE");
+    std::fflush(stdout);
+    lone_run_s += f.run_s / lone_runs;
+    lone_cpu_s += cpu / lone_runs;
+    lone_complete = lone_complete && f.complete;
   }
-  fmt::print("lone run: {:.2f} s (process {:.2f} s wall), CPU {:.2f} s, {} positions, {} samples, {}\n",
-             lone_run.run_s, lone_wall_s, lone_cpu_s, lone_run.positions, lone_run.samples,
-             lone_run.complete ? "complete" : "INCOMPLETE");
-  std::fflush(stdout);
+  if (lone_runs > 1) fmt::print("lone runs: mean {:.2f} s, CPU {:.2f} s\n", lone_run_s, lone_cpu_s);
 
   // 2. `serve` with every station started at once.
   int pipe_fds[2];
@@ -300,24 +313,24 @@ int main(int argc, char** argv) {
   const double sims_cpu_s = cpu_s(self_after) - cpu_s(self_before);
 
   fmt::print("serve: {} stations at once, {:.2f} s wall until all ended, exit {}, CPU {:.2f} s = {:.2f} s per "
-             "station ({:.2f}x the lone run's CPU); the {} simulated rigs (this process) {:.2f} s\n",
+             "station ({:.2f}x a lone run's CPU); the {} simulated rigs (this process) {:.2f} s\n",
              stations, serve_wall_s, serve_exit, serve_cpu_s, serve_cpu_s / stations,
              serve_cpu_s / stations / lone_cpu_s, stations, sims_cpu_s);
   fmt::print("{:<10} {:>10} {:>10} {:>8} {:>10} {:>10} {}\n", "station", "state", "run s", "x lone", "positions",
              "samples", "lost");
-  bool all_complete = lone_run.complete;
+  bool all_complete = lone_complete;
   double worst = 0.0;
   for (int i = 0; i < stations; ++i) {
     const RunFigures f = run_figures(configs[static_cast<std::size_t>(i)].db_path, configs[static_cast<std::size_t>(i)].station_id,
                                      fmt::format("BENCH-{:04d}", i + 1), configs[static_cast<std::size_t>(i)]);
-    const double ratio = f.run_s / lone_run.run_s;
+    const double ratio = f.run_s / lone_run_s;
     worst = std::max(worst, ratio);
     all_complete = all_complete && f.complete;
     fmt::print("{:<10} {:>10} {:>10.2f} {:>8.3f} {:>4}/{:<5} {:>5}/{:<5} {}\n", fmt::format("bench-st{}", i + 1),
                f.found ? f.state : "no run", f.run_s, ratio, f.positions, f.positions_expected, f.samples,
                f.samples_expected, f.complete ? "none" : "LOST");
   }
-  fmt::print("worst station: {:.3f}x the lone run; samples: {}\n", worst,
+  fmt::print("worst station: {:.3f}x the lone run{}; samples: {}\n", worst, lone_runs > 1 ? "s' mean" : "",
              all_complete ? "none lost" : "SOME LOST OR RUNS INCOMPLETE");
   rigs.clear();
   if (own_dir) fs::remove_all(dir);
