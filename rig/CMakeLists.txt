@@ -41,6 +41,7 @@ add_library(compass_station
   # --- the line service: N stations, the HTTP API and the operator panel ---
   src/serve/line_config.cpp
   src/serve/line_service.cpp
+  src/serve/line_sync.cpp
   src/serve/panel.cpp
   # --- configuration ---
   src/config/toml_reader.cpp
@@ -60,7 +61,7 @@ target_include_directories(compass_station
   PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
 target_link_libraries(compass_station
   PUBLIC compass::calib compass::drivers compass::db nlohmann_json::nlohmann_json
-  PRIVATE tomlplusplus::tomlplusplus fmt::fmt compass_warnings)
+  PRIVATE compass::db_pg tomlplusplus::tomlplusplus fmt::fmt compass_warnings)
 # g++ 12 takes Boost.Asio's awaitable frame allocator (its own operator new/delete pair) for a
 # mismatched pair in coroutines with large frames, as under ASan (see the top-level file).
 target_compile_options(compass_station PRIVATE -Wno-mismatched-new-delete)

@@ -145,6 +145,16 @@ target_include_directories(test_db_pg PRIVATE ${PROJECT_SOURCE_DIR}/tests/db ${P
 add_dependencies(test_db_pg compass-rig)
 target_compile_definitions(test_db_pg PRIVATE COMPASS_RIG_EXE="$<TARGET_FILE:compass-rig>")
 
+# The line service's continuous sync ([line] pg) against a real throwaway PostgreSQL server
+# (tests/db/pg/pg_server.hpp): simulated stations through the HTTP API, the server stopped and
+# restarted, one that never answers.
+compass_add_test(test_line_sync
+  SOURCES rig/line_sync_test.cpp
+  LIBS compass::rig compass::db_pg compass::drivers compass::db fmt::fmt nlohmann_json::nlohmann_json
+       SQLite::SQLite3 PkgConfig::libmodbus PkgConfig::libpq_tests)
+target_include_directories(test_line_sync PRIVATE ${PROJECT_SOURCE_DIR}/rig/src ${PROJECT_SOURCE_DIR}/tests/rig
+                           ${PROJECT_SOURCE_DIR}/tests ${PROJECT_SOURCE_DIR}/tests/db)
+
 # The fault matrix (tests/rig/fault_matrix_test.cpp, docs/fault-matrix.md): every fault of the
 # simulators at several moments of a run, the compass-rig binary against an in-process rig.
 # One test of a few minutes, labelled so that it can be run alone: ctest -L fault-matrix.

@@ -127,8 +127,7 @@ LineConfig parse_line_config(std::string_view text, const std::string& source_na
     const toml::table* t = line_node->as_table();
     if (t == nullptr) fail(source_name, "[line]", "must be a table");
     check_keys(source_name, "line", *t, {"pg"});
-    if (t->get("pg") != nullptr)
-      fail(source_name, "[line] pg", "continuous sync into PostgreSQL is not available in this build (use compass-rig sync)");
+    if (const toml::node* n = t->get("pg")) line.pg_conninfo = string_value(source_name, "[line] pg", *n);
   }
   const toml::node* stations_node = root.get("station");
   const toml::array* stations = stations_node != nullptr ? stations_node->as_array() : nullptr;

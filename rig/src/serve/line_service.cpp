@@ -34,6 +34,7 @@
 #include "compass/rig/station_lock.hpp"
 #include "config/toml_reader.hpp"
 #include "report.hpp"
+#include "serve/line_sync.hpp"
 
 namespace compass::rig {
 
@@ -55,6 +56,8 @@ constexpr auto kRunIdWait = 10s;
 constexpr auto kIdleTimeout = 60s;
 /// An event stream with nothing to say sends a comment this often (a dead client is found).
 constexpr auto kEventPing = 15s;
+/// How often the sync state is looked at for a change to publish.
+constexpr auto kSyncWatch = 500ms;
 
 std::string dump(const Json& j) { return j.dump(-1, ' ', false, Json::error_handler_t::replace); }
 
@@ -154,6 +157,14 @@ struct LineService::Impl {
   std::set<beast::tcp_stream*> streams;  ///< open connections, closed on stop
   bool stopping = false;
   std::atomic<int> bound_port{0};
+  std::unique_ptr<LineSync> sync;  ///< [line] pg: a thread of its own (line_sync.hpp)
+
+  Json sync_status() const {
+    Json j = sync ? sync->status().to_json() : Json{{"enabled", false}, {"state", "off"}};
+    j["version"] = kLineApiVersion;
+    return j;
+  }
+  asio::awaitable<void> watch_sync();
 
   void publish(const Json& record);
   void publish_state(const Station& st) {
@@ -307,6 +318,28 @@ LineService::Impl::Impl(LineConfig c) : config(std::move(c)) {
     throw std::runtime_error(fmt::format("{}: [serve] listen: cannot listen on {}:{}: {}", config.source_name,
                                          config.listen_host, config.listen_port, ec.message()));
   bound_port = acceptor.local_endpoint().port();
+  if (!config.pg_conninfo.empty()) {
+    std::vector<std::filesystem::path> paths;
+    for (const auto& [path, slot] : stores) paths.push_back(path);
+    sync = std::make_unique<LineSync>(config.pg_conninfo, std::move(paths), LineSync::Options{});
+  }
+}
+
+asio::awaitable<void> LineService::Impl::watch_sync() {
+  std::uint64_t seen = 0;
+  asio::steady_timer tick(io);
+  boost::system::error_code ec;
+  while (!stopping) {
+    const LineSyncStatus s = sync->status();
+    if (s.generation != seen) {
+      seen = s.generation;
+      Json j = s.to_json();
+      j["type"] = "sync";
+      publish(j);
+    }
+    tick.expires_after(kSyncWatch);
+    co_await tick.async_wait(asio::redirect_error(asio::use_awaitable, ec));
+  }
 }
 
 void LineService::Impl::publish(const Json& record) {
@@ -431,6 +464,11 @@ asio::awaitable<void> LineService::Impl::event_stream(beast::tcp_stream& stream)
     j["station"] = st->config.station_id;
     client->queue.push_back("data: " + dump(j) + "\n\n");
   }
+  if (sync) {
+    Json j = sync_status();
+    j["type"] = "sync";
+    client->queue.push_back("data: " + dump(j) + "\n\n");
+  }
   clients.push_back(client);
   boost::system::error_code ec;
   while (!client->closed && !stopping) {
@@ -467,6 +505,10 @@ asio::awaitable<Response> LineService::Impl::handle(Request& req) {
     co_return res;
   }
   if (path == "/api/events") co_return not_allowed(req, "GET");
+  if (path == "/api/sync") {
+    if (!get) co_return not_allowed(req, "GET, HEAD");
+    co_return reply(req, http::status::ok, dump(sync_status()) + "\n");
+  }
   if (path == "/api/stations") {
     if (!get) co_return not_allowed(req, "GET, HEAD");
     Json j{{"version", kLineApiVersion}, {"stations", Json::array()}};
@@ -658,6 +700,7 @@ asio::awaitable<void> LineService::Impl::drive(Station& st, UnitRequest request)
   st.spawned = false;
   st.wake_waiters();
   publish_state(st);
+  if (sync) sync->kick();  // its run ended: copied by the sync thread, never here
   if (stopping) finish_if_idle();
 }
 
@@ -697,7 +740,9 @@ int LineService::port() const noexcept { return impl_->bound_port; }
 
 void LineService::run() {
   asio::co_spawn(impl_->io, impl_->accept_loop(), asio::detached);
+  if (impl_->sync) asio::co_spawn(impl_->io, impl_->watch_sync(), asio::detached);
   impl_->io.run();
+  if (impl_->sync) impl_->sync->stop();  // once the stations have ended
 }
 
 void LineService::stop() {

@@ -37,6 +37,8 @@ struct LineConfig {
   std::string token;                 ///< its content, surrounding white space removed
   std::vector<StationConfig> stations;
   std::string source_name;  ///< the line file, for messages
+  /// [line] pg: the line store's libpq connection string; empty: no continuous sync.
+  std::string pg_conninfo;
 };
 
 /// Reads and validates a line file and every station configuration it names (relative to the
