@@ -16,6 +16,7 @@
 
 #include <boost/asio/connect.hpp>
 #include <boost/asio/ip/tcp.hpp>
+#include <boost/asio/write.hpp>
 #include <boost/beast/core.hpp>
 #include <boost/beast/http.hpp>
 #include <fmt/format.h>
@@ -71,6 +72,30 @@ int post_start(int port, const std::string& id, const std::string& unit) {
   http::response<http::string_body> res;
   http::read(socket, buffer, res);
   return static_cast<int>(res.result_int());
+}
+
+/// The first records of GET /api/events, up to the first one of type `type` (empty if none came).
+Json first_event_of_type(int port, const std::string& type) {
+  asio::io_context io;
+  tcp::socket socket(io);
+  socket.connect(tcp::endpoint(asio::ip::make_address("127.0.0.1"), static_cast<unsigned short>(port)));
+  const timeval timeout{30, 0};  // the start of the stream is sent at once; a missing record ends here
+  ::setsockopt(socket.native_handle(), SOL_SOCKET, SO_RCVTIMEO, &timeout, sizeof timeout);
+  asio::write(socket, asio::buffer(std::string("GET /api/events HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")));
+  std::string text;
+  char chunk[4096];
+  for (;;) {
+    boost::system::error_code ec;
+    const std::size_t n = socket.read_some(asio::buffer(chunk), ec);
+    if (ec) return Json();
+    text.append(chunk, n);
+    for (std::size_t at = 0; (at = text.find("data: ", at)) != std::string::npos; ++at) {
+      const std::size_t end = text.find("\n\n", at);
+      if (end == std::string::npos) break;
+      const Json r = Json::parse(text.substr(at + 6, end - at - 6), nullptr, false);
+      if (r.is_object() && r["type"] == type) return r;
+    }
+  }
 }
 
 Json station(int port, const std::string& id) {
@@ -179,6 +204,9 @@ TEST(LineSyncServe, TwoStationsRunsAppearInTheLineStoreExactlyOnce) {
   EXPECT_EQ(count(conninfo, "SELECT count(*) FROM runs"), 3);
   EXPECT_EQ(count(conninfo, "SELECT count(*) FROM samples"), after["samples_copied"].get<std::int64_t>());
   for (const auto& rig : line.rigs) expect_store_copied(conninfo, rig->config.db_path);
+  const Json event = first_event_of_type(line.port, "sync");
+  EXPECT_EQ(event["runs_copied"], 3) << event.dump();
+  EXPECT_EQ(event["state"], "idle");
   // sync by hand finds nothing left to copy
   db::pg::Replicator replicator(conninfo);
   for (const auto& rig : line.rigs) EXPECT_TRUE(replicator.sync_once(rig->config.db_path).copied.empty());

@@ -187,10 +187,10 @@ void LineSync::Shared::run() {
       status.retry_in_s = std::chrono::duration<double>(delay).count();
       next_pass = SteadyClock::now() + delay;
       if (before != status.state)
-        log(fmt::format("{}; {} (the stations go on recording; runs are copied once it is back)", failure,
-                        retryable ? fmt::format("retrying with backoff, up to every {} s",
-                                                std::chrono::duration<double>(options.retry.max).count())
-                                  : "this needs fixing; retrying at the slowest rate"));
+        log(fmt::format("{}; {}retrying with backoff, up to every {} s (the stations go on recording; runs are "
+                        "copied once it is back)",
+                        failure, retryable ? "" : "this needs fixing; ",
+                        std::chrono::duration<double>(options.retry.max).count()));
       logged = status.state;
     }
     changed();

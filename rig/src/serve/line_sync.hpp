@@ -39,7 +39,8 @@ struct StoreSyncStatus {
 struct LineSyncStatus {
   /// `idle` (everything finished is copied), `syncing` (a pass under way; the first one starts
   /// with the service), `unreachable` (retrying with backoff),
-  /// `error` (refused: foreign or newer database, a conflict, credentials; retried at the cap).
+  /// `error` (refused: foreign or newer database, a conflict, credentials, a station store that
+  /// cannot be read; retried with the same backoff).
   std::string state = "idle";
   std::string message;             ///< the last failure's one line, empty when fine
   std::size_t runs_copied = 0;     ///< by this service since it started

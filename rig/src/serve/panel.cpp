@@ -16,6 +16,7 @@ header h1{font-size:1.1em;margin:0;flex:1}
 header input{width:14em}
 #link{font-size:.85em;padding:.15em .5em;border-radius:.3em;background:#7a2e2e}
 #link.live{background:#2e6b3a}
+#sync{font-size:.85em;padding:.15em .5em;border-radius:.3em;background:#2e6b3a}#sync.unreachable,#sync.error{background:#7a2e2e}
 main{display:grid;grid-template-columns:repeat(auto-fill,minmax(22em,1fr));gap:1em;padding:1em}
 .tile{background:#fff;border-radius:.5em;padding:1em;box-shadow:0 1px 3px #0003;display:flex;flex-direction:column;gap:.5em}
 .tile h2{margin:0;font-size:1.1em;display:flex;justify-content:space-between}
@@ -35,7 +36,7 @@ button{font-size:1em}.message{font-size:.85em;color:#444;word-break:break-word}
 <body>
 <header><h1>compass-rig line</h1>
 <label>token <input id="token" type="password" autocomplete="off" placeholder="(only if the line has one)"></label>
-<span id="link">offline</span></header>
+<span id="sync" hidden></span><span id="link">offline</span></header>
 <main id="tiles"></main>
 <template id="tile-template">
 <section class="tile">
@@ -141,6 +142,13 @@ function logEvent(r) {
   list.prepend(li);
   while (list.children.length > 8) list.lastChild.remove();
 }
+function showSync(r) {
+  const s = document.getElementById("sync");
+  s.hidden = !r.enabled;
+  s.className = r.state;
+  s.textContent = "line store: " + r.state + " (" + r.runs_copied + " runs copied)";
+  s.title = r.message || "";
+}
 function connect() {
   const link = document.getElementById("link");
   const es = new EventSource("/api/events");
@@ -150,6 +158,7 @@ function connect() {
     let r;
     try { r = JSON.parse(m.data); } catch (e) { return; }
     if (r.type === "station") show(r);
+    else if (r.type === "sync") showSync(r);
     else if (r.station) logEvent(r);
   };
 }
