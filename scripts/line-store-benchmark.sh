@@ -4,9 +4,11 @@
 # there, tuned as a line server would be (docs/line-store.md, "Benchmark"), stopped and removed
 # afterwards. Durability is PostgreSQL's default: fsync, full-page writes, synchronous commit.
 #   scripts/line-store-benchmark.sh [BENCHMARK OPTIONS]   e.g. --stations 100 --units 100 --jobs 2
+# LINE_STORE_BENCHMARK=PATH runs another build of the benchmark (e.g. a copy built before a
+# change, for a side-by-side comparison on the same stores with --dir DIR --reuse).
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
-bench="$root/build/rig/bench/line_store_benchmark"
+bench="${LINE_STORE_BENCHMARK:-$root/build/rig/bench/line_store_benchmark}"
 [ -x "$bench" ] || { echo "line-store-benchmark: build $bench first (scripts/build.sh)" >&2; exit 1; }
 # The server binaries: Debian's newest /usr/lib/postgresql/N/bin, else postgres on PATH (links resolved).
 bin=$(ls -d /usr/lib/postgresql/*/bin 2>/dev/null | sort -V | tail -1)

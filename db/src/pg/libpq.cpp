@@ -300,6 +300,78 @@ Result Connection::prepared(const char* name, const char* sql, const Params& p) 
   return check(pq.PQexecPrepared(c_, name, p.size(), p.values(), p.lengths(), p.formats(), 0), sql);
 }
 
+std::vector<Result> Connection::pipeline(const std::vector<Statement>& statements) {
+  const Libpq& pq = libpq();
+  const char* const first_sql = statements.empty() ? "" : statements.front().sql;
+  if (pq.PQenterPipelineMode(c_) != 1) throw_result(c_, nullptr, name_, first_sql);
+  struct Sent {
+    const char* sql;
+    const char* prepares;  ///< the name a PQsendPrepare defines, else null
+  };
+  std::vector<Sent> sent;
+  std::vector<std::string> preparing;
+  bool ok = true;
+  for (const Statement& st : statements) {
+    const Params& p = *st.params;
+    if (st.name != nullptr) {
+      bool known = false;
+      for (const auto& n : prepared_) known = known || n == st.name;
+      for (const auto& n : preparing) known = known || n == st.name;
+      if (!known) {
+        ok = pq.PQsendPrepare(c_, st.name, st.sql, p.size(), nullptr) == 1;
+        if (!ok) break;
+        preparing.emplace_back(st.name);
+        sent.push_back({st.sql, st.name});
+      }
+      ok = pq.PQsendQueryPrepared(c_, st.name, p.size(), p.values(), p.lengths(), p.formats(), 0) == 1;
+    } else {
+      ok = pq.PQsendQueryParams(c_, st.sql, p.size(), nullptr, p.values(), p.lengths(), p.formats(), 0) == 1;
+    }
+    if (!ok) break;
+    sent.push_back({st.sql, nullptr});
+  }
+  if (ok) ok = pq.PQpipelineSync(c_) == 1;
+  if (!ok) {
+    (void)pq.PQexitPipelineMode(c_);
+    throw_result(c_, nullptr, name_, first_sql);
+  }
+  std::vector<Result> out;
+  PGresult* failure = nullptr;
+  const char* failed_sql = nullptr;
+  bool lost = false;
+  for (const Sent& s : sent) {
+    PGresult* r = pq.PQgetResult(c_);
+    if (r == nullptr) {
+      lost = true;
+      failed_sql = s.sql;
+      break;
+    }
+    if (PGresult* end = pq.PQgetResult(c_)) pq.PQclear(end);  // the NULL that ends each command's results
+    const auto status = pq.PQresultStatus(r);
+    if (failure == nullptr && (status == PGRES_COMMAND_OK || status == PGRES_TUPLES_OK)) {
+      if (s.prepares != nullptr) {
+        prepared_.emplace_back(s.prepares);
+        pq.PQclear(r);
+      } else {
+        out.emplace_back(r);
+      }
+    } else if (failure == nullptr) {
+      failure = r;
+      failed_sql = s.sql;
+    } else {
+      pq.PQclear(r);  // aborted after the failure
+    }
+  }
+  if (!lost) {
+    PGresult* sync = pq.PQgetResult(c_);  // PGRES_PIPELINE_SYNC
+    if (sync == nullptr) lost = true; else pq.PQclear(sync);
+    if (!lost && pq.PQexitPipelineMode(c_) != 1) lost = true;
+  }
+  if (failure != nullptr) throw_result(c_, failure, name_, failed_sql);
+  if (lost) throw_result(c_, nullptr, name_, failed_sql ? failed_sql : first_sql);
+  return out;
+}
+
 void Connection::copy_in(const char* copy_sql, std::string_view data) {
   const Libpq& pq = libpq();
   PGresult* r = pq.PQexec(c_, copy_sql);

@@ -25,7 +25,8 @@ namespace compass::db::pg::detail {
   X(PQexecPrepared) X(PQresultStatus) X(PQresultErrorField) X(PQresultErrorMessage) X(PQclear) X(PQntuples)  \
   X(PQnfields) X(PQgetvalue) X(PQgetisnull) X(PQgetlength) X(PQputCopyData) X(PQputCopyEnd) X(PQgetResult)  \
   X(PQsetNoticeProcessor) X(PQdb) X(PQhost) X(PQport) X(PQtransactionStatus) X(PQconninfoParse)             \
-  X(PQconninfoFree) X(PQlibVersion) X(PQfreemem)
+  X(PQconninfoFree) X(PQlibVersion) X(PQfreemem) X(PQenterPipelineMode) X(PQexitPipelineMode)                \
+  X(PQpipelineSync) X(PQsendPrepare) X(PQsendQueryPrepared) X(PQsendQueryParams)
 
 /// The libpq functions this project calls.
 struct Libpq {
@@ -116,6 +117,17 @@ class Connection {
   Result query_binary(const char* sql, const Params& params);
   /// A named prepared statement (prepared on first use on this connection), text results.
   Result prepared(const char* name, const char* sql, const Params& params);
+  /// One statement of a pipeline: a named prepared statement (prepared on first use), or with
+  /// a null `name` an unnamed one (BEGIN, COMMIT).
+  struct Statement {
+    const char* name;
+    const char* sql;
+    const Params* params;
+  };
+  /// Sends every statement in one round trip (libpq's pipeline mode) and returns their results
+  /// in order. The first failure throws as its statement alone would; the server runs none of
+  /// the statements after it (they are aborted up to the pipeline's end).
+  std::vector<Result> pipeline(const std::vector<Statement>& statements);
   /// COPY ... FROM STDIN with `data` (the whole COPY stream).
   void copy_in(const char* copy_sql, std::string_view data);
 

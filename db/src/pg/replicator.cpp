@@ -141,8 +141,17 @@ std::string calibration_insert_sql() {
   return "INSERT INTO calibrations (" + cols + ") VALUES (" + vals + ") ON CONFLICT (store_id, local_id) DO NOTHING";
 }
 
-void insert_calibration(Connection& c, std::int64_t store, std::int64_t line_run, const Calibration& k) {
+// Each insert as a statement (name, SQL, parameters), run alone or in a pipeline.
+const char* const kInsertCalibration = "insert_calibration";
+const char* const kInsertCertificate = "insert_certificate";
+const char* const kInsertEvent = "insert_event";
+
+const char* calibration_sql() {
   static const std::string sql = calibration_insert_sql();
+  return sql.c_str();
+}
+
+Params calibration_params(std::int64_t store, std::int64_t line_run, const Calibration& k) {
   Params p;
   p.integer(store).integer(k.id).integer(line_run).text(k.method).text(k.fit_status);
   for (double v : k.mag_matrix) p.real(v);
@@ -150,20 +159,25 @@ void insert_calibration(Connection& c, std::int64_t store, std::int64_t line_run
   for (double v : k.accel_matrix) p.real(v);
   for (double v : k.accel_offset_mps2) p.real(v);
   p.optional_real(k.lambda).text(k.quality_json).text(k.calibration_json).text(to_string(k.source)).integer(k.created_utc_ms);
-  c.prepared("insert_calibration", sql.c_str(), p);
+  return p;
 }
 
-void insert_certificate(Connection& c, std::int64_t store, std::int64_t line_run, const Certificate& k) {
-  // The calibration it rests on by its natural key: copied with the run, or earlier.
-  c.prepared("insert_certificate",
+void insert_calibration(Connection& c, std::int64_t store, std::int64_t line_run, const Calibration& k) {
+  c.prepared(kInsertCalibration, calibration_sql(), calibration_params(store, line_run, k));
+}
+
+// The calibration a certificate rests on by its natural key: copied with the run, or earlier.
+constexpr const char* kCertificateSql =
              "INSERT INTO certificates (store_id, local_id, run_id, calibration_id, verdict, limit_deg, "
              "peak_error_deg, rms_error_deg, mean_error_deg, samples_sha256, detail_json, source, created_utc_ms, "
              "payload, signature, key_fingerprint) SELECT $1::bigint, $2::bigint, $3::bigint, k.id, $5::verdict, "
              "$6::float8, $7::float8, $8::float8, $9::float8, $10::text, $11::text, $12::record_source, $13::bigint, "
              "$14::text, $15::bytea, $16::text FROM calibrations k WHERE k.store_id = $1::bigint AND "
              "k.local_id = $4::bigint "
-             "ON CONFLICT (store_id, local_id) DO NOTHING",
-             Params()
+             "ON CONFLICT (store_id, local_id) DO NOTHING";
+
+Params certificate_params(std::int64_t store, std::int64_t line_run, const Certificate& k) {
+  return Params()
                  .integer(store)
                  .integer(k.id)
                  .integer(line_run)
@@ -179,35 +193,54 @@ void insert_certificate(Connection& c, std::int64_t store, std::int64_t line_run
                  .integer(k.created_utc_ms)
                  .optional_text(k.payload)
                  .optional_binary(k.signature)
-                 .optional_text(k.key_fingerprint));
+                 .optional_text(k.key_fingerprint);
 }
 
-void insert_event(Connection& c, std::int64_t store, std::optional<std::int64_t> line_run, const Event& e) {
-  c.prepared("insert_event",
-             "INSERT INTO events (store_id, local_id, run_id, time_utc_ms, level, kind, detail) VALUES "
-             "($1, $2, $3, $4, $5, $6, $7) ON CONFLICT (store_id, local_id) DO NOTHING",
-             Params()
+void insert_certificate(Connection& c, std::int64_t store, std::int64_t line_run, const Certificate& k) {
+  c.prepared(kInsertCertificate, kCertificateSql, certificate_params(store, line_run, k));
+}
+
+constexpr const char* kEventSql =
+    "INSERT INTO events (store_id, local_id, run_id, time_utc_ms, level, kind, detail) VALUES "
+    "($1, $2, $3, $4, $5, $6, $7) ON CONFLICT (store_id, local_id) DO NOTHING";
+
+Params event_params(std::int64_t store, std::optional<std::int64_t> line_run, const Event& e) {
+  return Params()
                  .integer(store)
                  .integer(e.id)
                  .optional_integer(line_run)
                  .integer(e.time_utc_ms)
                  .text(to_string(e.level))
                  .text(e.kind)
-                 .text(e.detail));
+                 .text(e.detail);
+}
+
+void insert_event(Connection& c, std::int64_t store, std::optional<std::int64_t> line_run, const Event& e) {
+  c.prepared(kInsertEvent, kEventSql, event_params(store, line_run, e));
 }
 
 /// Copies one run in one transaction; false if another sync committed it first.
 bool copy_run(Connection& c, std::int64_t store, const RunRecord& r, CopiedRun& out) {
   std::size_t samples = 0;
   for (const auto& p : r.positions) samples += p.samples.size();
-  c.exec("BEGIN");
+  // Three round trips in all: BEGIN with the run's row (one pipeline), the two COPY streams,
+  // then its calibrations, certificates, events and COMMIT (one pipeline).
+  const Params none;
+  std::vector<Connection::Statement> head{{nullptr, "BEGIN", &none}};
   try {
-    c.prepared("upsert_station",
+    const Params station_params = Params().text(r.station.station_id).text(r.station.description);
+    head.push_back({"upsert_station",
                "INSERT INTO stations (station_id, description) VALUES ($1, $2) ON CONFLICT (station_id) DO UPDATE "
                "SET description = excluded.description WHERE stations.description IS DISTINCT FROM "
                "excluded.description AND excluded.description <> ''",
-               Params().text(r.station.station_id).text(r.station.description));
-    c.prepared("upsert_unit",
+               &station_params});
+    const Params unit_params = Params()
+                   .text(r.unit.serial)
+                   .text(r.unit.model)
+                   .text(r.unit.firmware)
+                   .integer(r.unit.first_seen_utc_ms)
+                   .integer(r.unit.last_seen_utc_ms);
+    head.push_back({"upsert_unit",
                "INSERT INTO units (serial, model, firmware, first_seen_utc_ms, last_seen_utc_ms) VALUES "
                "($1, $2, $3, $4, $5) ON CONFLICT (serial) DO UPDATE SET "
                "model = CASE WHEN excluded.last_seen_utc_ms >= units.last_seen_utc_ms AND excluded.model <> '' "
@@ -218,23 +251,11 @@ bool copy_run(Connection& c, std::int64_t store, const RunRecord& r, CopiedRun& 
                "last_seen_utc_ms = greatest(units.last_seen_utc_ms, excluded.last_seen_utc_ms) "
                "WHERE excluded.last_seen_utc_ms > units.last_seen_utc_ms OR "
                "excluded.first_seen_utc_ms < units.first_seen_utc_ms",
-               Params()
-                   .text(r.unit.serial)
-                   .text(r.unit.model)
-                   .text(r.unit.firmware)
-                   .integer(r.unit.first_seen_utc_ms)
-                   .integer(r.unit.last_seen_utc_ms));
+               &unit_params});
     const Run& run = r.run;
     // The run's key decides: a concurrent sync of the same store waits here for the other's
     // transaction and then finds the run there.
-    const Result id = c.prepared(
-        "insert_run",
-        "INSERT INTO runs (store_id, local_run_id, unit_serial, station_id, state, state_detail, started_utc_ms, "
-        "ended_utc_ms, software_version, git_revision, config_text, config_sha256, operator_name, method, "
-        "north_offset_deg, max_heading_error_deg, position_count, sample_count, synced_utc_ms) VALUES "
-        "($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19) "
-        "ON CONFLICT (store_id, local_run_id) DO NOTHING RETURNING id",
-        Params()
+    const Params run_params = Params()
             .integer(store)
             .integer(run.id)
             .text(run.unit_serial)
@@ -253,7 +274,17 @@ bool copy_run(Connection& c, std::int64_t store, const RunRecord& r, CopiedRun& 
             .real(run.max_heading_error_deg)
             .integer(static_cast<std::int64_t>(r.positions.size()))
             .integer(static_cast<std::int64_t>(samples))
-            .integer(now_utc_ms()));
+            .integer(now_utc_ms());
+    head.push_back({
+        "insert_run",
+        "INSERT INTO runs (store_id, local_run_id, unit_serial, station_id, state, state_detail, started_utc_ms, "
+        "ended_utc_ms, software_version, git_revision, config_text, config_sha256, operator_name, method, "
+        "north_offset_deg, max_heading_error_deg, position_count, sample_count, synced_utc_ms) VALUES "
+        "($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19) "
+        "ON CONFLICT (store_id, local_run_id) DO NOTHING RETURNING id",
+        &run_params});
+    const std::vector<Result> started = c.pipeline(head);
+    const Result& id = started.back();
     if (id.rows() == 0) {
       c.exec("ROLLBACK");
       return false;
@@ -304,10 +335,22 @@ bool copy_run(Connection& c, std::int64_t store, const RunRecord& r, CopiedRun& 
                   "FROM STDIN (FORMAT binary)",
                   copy.finish());
     }
-    for (const auto& k : r.calibrations) insert_calibration(c, store, line_run, k);
-    for (const auto& k : r.certificates) insert_certificate(c, store, line_run, k);
-    for (const auto& e : r.events) insert_event(c, store, line_run, e);
-    c.exec("COMMIT");
+    std::deque<Params> rows;  // stable addresses for the pipeline
+    std::vector<Connection::Statement> tail;
+    for (const auto& k : r.calibrations) {
+      rows.push_back(calibration_params(store, line_run, k));
+      tail.push_back({kInsertCalibration, calibration_sql(), &rows.back()});
+    }
+    for (const auto& k : r.certificates) {
+      rows.push_back(certificate_params(store, line_run, k));
+      tail.push_back({kInsertCertificate, kCertificateSql, &rows.back()});
+    }
+    for (const auto& e : r.events) {
+      rows.push_back(event_params(store, line_run, e));
+      tail.push_back({kInsertEvent, kEventSql, &rows.back()});
+    }
+    tail.push_back({nullptr, "COMMIT", &none});
+    (void)c.pipeline(tail);
     out = CopiedRun{run.id, line_run, run.unit_serial, run.station_id, run.state, r.positions.size(), samples,
                     r.calibrations.size(), r.certificates.size(), r.events.size()};
     return true;
