@@ -26,6 +26,7 @@
 #include "compass/db/pg/line_store.hpp"
 #include "compass/db/pg/replicator.hpp"
 #include "compass/rig/line_service.hpp"
+#include "config/toml_reader.hpp"
 #include "pg/pg_server.hpp"
 #include "rig_test_support.hpp"
 #include "serve/line_sync.hpp"
@@ -355,6 +356,30 @@ TEST(LineSync, LogsOneLinePerStateChangeNotPerAttempt) {
   down.kick();  // a kick while failing waits for the backoff: still one line
   ASSERT_TRUE(wait_until([&] { return down.status().failures >= 6; }, kSyncDeadline));
   EXPECT_EQ(logged().size(), 1u);
+}
+
+TEST(LineConfig, LinePgIsTheLineStoresConnectionString) {
+  TestRig rig;
+  TempDir dir;
+  dir.write("st1.toml", to_toml(rig.config));
+  const auto parse = [&](const std::string& line) {
+    return parse_line_config(line + "[[station]]\nconfig = \"st1.toml\"\n", "line.toml", dir.path);
+  };
+  EXPECT_EQ(parse("[line]\npg = \"host=/run/postgresql dbname=line\"\n").pg_conninfo, "host=/run/postgresql dbname=line");
+  EXPECT_EQ(parse("").pg_conninfo, "");
+  for (const auto& [text, part] : std::vector<std::pair<std::string, std::string>>{
+           {"[line]\npg = \"\"\n", "[line] pg: must not be empty"},
+           {"[line]\npg = 3\n", "[line] pg: expected a string"},
+           {"[line]\npgg = \"x\"\n", "unknown key"},
+           {"line = 1\n", "[line]: must be a table"}}) {
+    try {
+      parse(text);
+      ADD_FAILURE() << "accepted: " << text;
+    } catch (const config::ConfigError& e) {
+      EXPECT_NE(std::string(e.what()).find(part), std::string::npos) << e.what();
+      EXPECT_EQ(std::string(e.what()).find('\n'), std::string::npos);
+    }
+  }
 }
 
 }  // namespace
