@@ -183,8 +183,9 @@ TEST(PanelInBrowser, WithATokenThePanelIsRefusedUntilTheTokenFieldIsFilled) {
   const Json finished = station(line.port, st1);
   EXPECT_EQ(finished["run_id"], stopped["run_id"]);  // resumed, not a new run
   EXPECT_EQ(page.evaluate("window.loadMarker"), "kept");
-  const Json seen = page.evaluate("window.seen[" + Json(st1).dump() + "]");
-  EXPECT_EQ(seen["states"], Json({"idle", "running", "stopping", "aborted", "running", "finished"})) << seen.dump();
+  // ("stopping" lasts until the table has stopped: the tile may go past it between two frames)
+  const Json seen = page.evaluate("window.seen[" + Json(st1).dump() + "].states.filter(s => s !== 'stopping')");
+  EXPECT_EQ(seen, Json({"idle", "running", "aborted", "running", "finished"})) << seen.dump();
   expect_complete_run(line.rigs[0]->config.db_path, finished["run_id"].get<db::RunId>(), line.rigs[0]->config);
 }
 
