@@ -168,6 +168,20 @@ std::string certificate_payload(const PayloadRecords& r) {
   const Run& run = *r.run;
   const Calibration& cal = *r.calibration;
   const Certificate& cert = *r.certificate;
+  std::vector<std::pair<std::string, Json>> certificate = {
+      {"source", Json::string(to_string(cert.source))},
+      {"issued_utc_ms", Json::integer(cert.created_utc_ms)},
+      {"verdict", Json::string(to_string(cert.verdict))},
+      {"limit_deg", Json::number(cert.limit_deg)},
+      {"peak_error_deg", Json::number(cert.peak_error_deg)},
+      {"rms_error_deg", Json::number(cert.rms_error_deg)},
+      {"mean_error_deg", Json::number(cert.mean_error_deg)}};
+  // Only a certificate judged with a guard band states it, so that every earlier payload is
+  // rebuilt byte for byte from its row.
+  if (cert.guard_band_deg) {
+    certificate.emplace_back("guard_band_deg", Json::number(*cert.guard_band_deg));
+    certificate.emplace_back("grade", Json::string(grade(cert)));
+  }
   const Json doc = Json::object({
       {"format", Json::string(kCertificatePayloadFormat)},
       {"unit",
@@ -189,14 +203,7 @@ std::string certificate_payload(const PayloadRecords& r) {
                                            {"offset", numbers(cal.mag_offset_uT.data(), 3)}})},
                      {"accel", Json::object({{"matrix", matrix(cal.accel_matrix)},
                                              {"offset", numbers(cal.accel_offset_mps2.data(), 3)}})}})},
-      {"certificate",
-       Json::object({{"source", Json::string(to_string(cert.source))},
-                     {"issued_utc_ms", Json::integer(cert.created_utc_ms)},
-                     {"verdict", Json::string(to_string(cert.verdict))},
-                     {"limit_deg", Json::number(cert.limit_deg)},
-                     {"peak_error_deg", Json::number(cert.peak_error_deg)},
-                     {"rms_error_deg", Json::number(cert.rms_error_deg)},
-                     {"mean_error_deg", Json::number(cert.mean_error_deg)}})},
+      {"certificate", Json::object(std::move(certificate))},
       {"samples",
        Json::object({{"sha256", Json::string(r.samples.all)},
                      {"calibration_sha256", Json::string(r.samples.calibration)},

@@ -60,6 +60,11 @@ Source source_from_string(std::string_view n) { return from_name(n, kSources, "s
 EventLevel event_level_from_string(std::string_view n) { return from_name(n, kLevels, "event level"); }
 Verdict verdict_from_string(std::string_view n) { return from_name(n, kVerdicts, "verdict"); }
 
+const char* grade(const Certificate& c) noexcept {
+  if (c.verdict != Verdict::pass) return "fail";
+  return c.guard_band_deg && c.marginal ? "marginal" : "pass";
+}
+
 std::int64_t now_utc_ms() {
   using namespace std::chrono;
   return duration_cast<milliseconds>(system_clock::now().time_since_epoch()).count();

@@ -261,17 +261,26 @@ Certificate read_certificate(const Statement& s) {
   c.payload = s.column_optional_text(12);
   if (!s.column_is_null(13)) c.signature = std::string(s.column_bytes(13));
   c.key_fingerprint = s.column_optional_text(14);
+  if (!s.column_is_null(15)) {
+    c.guard_band_deg = s.column_double(15);
+    c.marginal = s.column_int(16) != 0;
+  }
   return c;
 }
 
-/// The certificate columns; a version-1 store (read-only, not migrated) has no signature ones.
+/// The certificate columns; a version-1 store (read-only, not migrated) has no signature ones,
+/// a store before version 4 no guard band.
 const char* certificate_select(int schema_version) {
-  return schema_version >= 2
+  return schema_version >= 4
              ? "SELECT id, run_id, calibration_id, verdict, limit_deg, peak_error_deg, rms_error_deg, mean_error_deg, "
-               "samples_sha256, detail_json, source, created_utc_ms, payload, signature, key_fingerprint "
+               "samples_sha256, detail_json, source, created_utc_ms, payload, signature, key_fingerprint, "
+               "guard_band_deg, marginal FROM certificates "
+         : schema_version >= 2
+             ? "SELECT id, run_id, calibration_id, verdict, limit_deg, peak_error_deg, rms_error_deg, mean_error_deg, "
+               "samples_sha256, detail_json, source, created_utc_ms, payload, signature, key_fingerprint, NULL, NULL "
                "FROM certificates "
              : "SELECT id, run_id, calibration_id, verdict, limit_deg, peak_error_deg, rms_error_deg, mean_error_deg, "
-               "samples_sha256, detail_json, source, created_utc_ms, NULL, NULL, NULL FROM certificates ";
+               "samples_sha256, detail_json, source, created_utc_ms, NULL, NULL, NULL, NULL, NULL FROM certificates ";
 }
 
 }  // namespace
@@ -299,9 +308,10 @@ std::optional<Calibration> RunStore::calibration(CalibrationId id) const {
 
 std::vector<Certificate> RunStore::certificates(RunId run) const {
   return impl_->read([&]() -> std::vector<Certificate> {
-    static const std::string sql[2] = {std::string(certificate_select(1)) + "WHERE run_id = ?1 ORDER BY id",
-                                       std::string(certificate_select(2)) + "WHERE run_id = ?1 ORDER BY id"};
-    StatementUse s(impl_->stmt(sql[impl_->schema_version >= 2 ? 1 : 0]));
+    static const std::string sql[3] = {std::string(certificate_select(1)) + "WHERE run_id = ?1 ORDER BY id",
+                                       std::string(certificate_select(2)) + "WHERE run_id = ?1 ORDER BY id",
+                                       std::string(certificate_select(4)) + "WHERE run_id = ?1 ORDER BY id"};
+    StatementUse s(impl_->stmt(sql[impl_->schema_version >= 4 ? 2 : impl_->schema_version >= 2 ? 1 : 0]));
     s->bind(1, run);
     std::vector<Certificate> out;
     while (s->step()) out.push_back(read_certificate(*s));
@@ -321,10 +331,11 @@ std::optional<Calibration> RunStore::run_calibration(RunId run) const {
 
 std::optional<Certificate> RunStore::run_certificate(RunId run) const {
   return impl_->read([&]() -> std::optional<Certificate> {
-    static const std::string sql[2] = {
+    static const std::string sql[3] = {
         std::string(certificate_select(1)) + "WHERE run_id = ?1 AND source = 'run' ORDER BY id LIMIT 1",
-        std::string(certificate_select(2)) + "WHERE run_id = ?1 AND source = 'run' ORDER BY id LIMIT 1"};
-    StatementUse s(impl_->stmt(sql[impl_->schema_version >= 2 ? 1 : 0]));
+        std::string(certificate_select(2)) + "WHERE run_id = ?1 AND source = 'run' ORDER BY id LIMIT 1",
+        std::string(certificate_select(4)) + "WHERE run_id = ?1 AND source = 'run' ORDER BY id LIMIT 1"};
+    StatementUse s(impl_->stmt(sql[impl_->schema_version >= 4 ? 2 : impl_->schema_version >= 2 ? 1 : 0]));
     s->bind(1, run);
     if (!s->step()) return std::nullopt;
     return read_certificate(*s);

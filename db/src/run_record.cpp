@@ -139,8 +139,8 @@ void RunStore::import_run(const RunRecord& r) {
   for (const auto& c : r.certificates) {
     StatementUse s(impl_->stmt(
         "INSERT INTO certificates (id, run_id, calibration_id, verdict, limit_deg, peak_error_deg, rms_error_deg, "
-        "mean_error_deg, samples_sha256, detail_json, source, created_utc_ms, payload, signature, key_fingerprint) "
-        "VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15)"));
+        "mean_error_deg, samples_sha256, detail_json, source, created_utc_ms, payload, signature, key_fingerprint, "
+        "guard_band_deg, marginal) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16, ?17)"));
     s->bind(1, c.id);
     s->bind(2, r.run.id);
     s->bind(3, c.calibration_id);
@@ -156,6 +156,13 @@ void RunStore::import_run(const RunRecord& r) {
     if (c.payload) s->bind(13, *c.payload); else s->bind_null(13);
     if (c.signature) s->bind_blob(14, c.signature->data(), c.signature->size()); else s->bind_null(14);
     if (c.key_fingerprint) s->bind(15, *c.key_fingerprint); else s->bind_null(15);
+    if (c.guard_band_deg) {
+      s->bind(16, *c.guard_band_deg);
+      s->bind(17, std::int64_t{c.marginal ? 1 : 0});
+    } else {
+      s->bind_null(16);
+      s->bind_null(17);
+    }
     s->run();
   }
   for (const auto& e : r.events) {

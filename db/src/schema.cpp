@@ -221,6 +221,15 @@ CREATE TRIGGER store_identity_no_delete BEFORE DELETE ON store_identity
   BEGIN SELECT RAISE(ABORT, 'a run store keeps its identity'); END;
 )sql";
 
+// Version 4: the guard band a certificate was judged with and whether its unit was marginal
+// (docs/certificates.md). Both NULL for every earlier row and when no guard band is configured,
+// so the payload rebuilt from an earlier row is the one that was signed.
+constexpr const char* kSchemaV4 = R"sql(
+ALTER TABLE certificates ADD COLUMN guard_band_deg REAL CHECK (guard_band_deg IS NULL OR guard_band_deg >= 0);
+ALTER TABLE certificates ADD COLUMN marginal INTEGER
+  CHECK ((marginal IS NULL) = (guard_band_deg IS NULL) AND (marginal IS NULL OR marginal IN (0, 1)));
+)sql";
+
 void migrate_to_v3(const Connection& c) {
   c.exec(kSchemaV3);
   Statement s(c, "INSERT INTO store_identity (id, store_uuid, created_utc_ms) VALUES (1, ?1, ?2)", false);
@@ -237,8 +246,9 @@ void migrate(const Connection& connection, int from_version, int to_version) {
       [](const Connection& c) { c.exec(schema_v1().c_str()); },
       [](const Connection& c) { c.exec(kSchemaV2); },
       [](const Connection& c) { migrate_to_v3(c); },
+      [](const Connection& c) { c.exec(kSchemaV4); },
   };
-  static_assert(kSchemaVersion == 3, "add the migration for the new schema version");
+  static_assert(kSchemaVersion == 4, "add the migration for the new schema version");
   for (int v = from_version; v < to_version; ++v) {
     migrations.at(static_cast<std::size_t>(v))(connection);
     connection.exec(("PRAGMA user_version = " + std::to_string(v + 1)).c_str());

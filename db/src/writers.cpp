@@ -313,7 +313,8 @@ CertificateId RunStore::store_certificate(const Certificate& c) {
   StatementUse s(impl_->stmt(
       "INSERT INTO certificates (run_id, calibration_id, verdict, limit_deg, peak_error_deg, "
       "rms_error_deg, mean_error_deg, samples_sha256, detail_json, source, created_utc_ms, payload, signature, "
-      "key_fingerprint) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14)"));
+      "key_fingerprint, guard_band_deg, marginal) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, "
+      "?15, ?16)"));
   s->bind(1, c.run_id);
   s->bind(2, c.calibration_id);
   s->bind(3, to_string(c.verdict));
@@ -328,6 +329,13 @@ CertificateId RunStore::store_certificate(const Certificate& c) {
   if (c.payload) s->bind(12, *c.payload); else s->bind_null(12);
   if (c.signature) s->bind_blob(13, c.signature->data(), c.signature->size()); else s->bind_null(13);
   if (c.key_fingerprint) s->bind(14, *c.key_fingerprint); else s->bind_null(14);
+  if (c.guard_band_deg) {
+    s->bind(15, *c.guard_band_deg);
+    s->bind(16, std::int64_t{c.marginal ? 1 : 0});
+  } else {
+    s->bind_null(15);
+    s->bind_null(16);
+  }
   s->run();
   const CertificateId id = sqlite3_last_insert_rowid(impl_->conn.get());
   tx.commit();

@@ -5,6 +5,7 @@
 #include <cmath>
 #include <ctime>
 #include <map>
+#include <string_view>
 #include <tuple>
 
 #include <Eigen/Dense>
@@ -53,6 +54,7 @@ void count(YieldFigures& g, const db::LineRun& r, bool first) {
   const bool pass = r.certificate->verdict == db::Verdict::pass;
   ++g.certified;
   g.passed += pass;
+  g.marginal += std::string_view(db::grade(*r.certificate)) == "marginal";
   if (first) {
     ++g.first_runs;
     g.first_passed += pass;

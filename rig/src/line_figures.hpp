@@ -20,6 +20,7 @@ struct YieldFigures {
   int runs_ended = 0;       ///< runs in a final state (completed, failed, aborted)
   int certified = 0;        ///< runs with a certificate of their own (source run)
   int passed = 0;           ///< of those, verdict pass
+  int marginal = 0;         ///< of those passed, marginal (within the guard band)
   int first_runs = 0;       ///< certified runs that are their unit's first certified run on the line
   int first_passed = 0;     ///< of those, verdict pass
   int retests = 0;          ///< certified runs that are not their unit's first (certified - first_runs)

@@ -9,6 +9,7 @@
 #include <map>
 #include <stdexcept>
 #include <string>
+#include <string_view>
 #include <vector>
 
 #include <fmt/format.h>
@@ -62,8 +63,8 @@ table { border-collapse: collapse; margin: 0.5em 0; }
 td, th { border: 1px solid #ccc; padding: 0.2em 0.6em; text-align: left; }
 td.num, th.num { text-align: right; font-variant-numeric: tabular-nums; }
 .verdict { display: inline-block; font-size: 2em; font-weight: bold; padding: 0.1em 0.6em; color: #fff; }
-.pass { background: #1a7f37; } .fail { background: #cf222e; } .none { background: #6e7781; }
-td.pass, td.fail, td.none { color: #fff; font-weight: bold; }
+.pass { background: #1a7f37; } .fail { background: #cf222e; } .none { background: #6e7781; } .marginal { background: #9a6700; }
+td.pass, td.fail, td.none, td.marginal { color: #fff; font-weight: bold; }
 .bad { color: #cf222e; font-weight: bold; } .ok { color: #1a7f37; font-weight: bold; }
 code { font-size: 0.9em; word-break: break-all; }
 .meta { color: #555; }
@@ -106,12 +107,13 @@ std::string signer_html(const db::Certificate& c, bool full) {
 
 std::string verdict_class(const std::optional<db::Certificate>& c) {
   if (!c) return "none";
-  return c->verdict == db::Verdict::pass ? "pass" : "fail";
+  return db::grade(*c);
 }
 
 std::string verdict_text(const std::optional<db::Certificate>& c) {
   if (!c) return "NOT CERTIFIED";
-  return c->verdict == db::Verdict::pass ? "PASS" : "FAIL";
+  const std::string g = db::grade(*c);
+  return g == "marginal" ? "MARGINAL" : g == "pass" ? "PASS" : "FAIL";
 }
 
 /// Heading error of each verification position: computed with the certificate's calibration,
@@ -185,6 +187,107 @@ std::string error_chart(const std::vector<PositionRow>& rows, double limit_deg) 
   return svg;
 }
 
+/// What a person reads for each figure of a calibration's quality document (calibration_io.cpp):
+/// its name, its unit and what it says. Figures not listed here are shown under their key.
+struct QualityFigure {
+  const char* key;
+  const char* name;
+  const char* unit;  ///< "" for a count or a pure number
+  const char* what;
+};
+
+constexpr QualityFigure kQualityFigures[] = {
+    {"samples_total", "samples", "", "calibration samples recorded"},
+    {"samples_used", "samples used", "", "after outlier rejection"},
+    {"samples_rejected", "samples rejected", "", "left out as outliers"},
+    {"mag_residual_rms", "magnetometer fit residual (RMS)", "", "of the fitted model, relative to the field"},
+    {"field_magnitude_mean_uT", "calibrated field magnitude (mean)", "uT", "|m_cal| over the samples"},
+    {"field_magnitude_std_uT", "calibrated field magnitude (spread)", "uT", "standard deviation of |m_cal|: 0 for a perfect sphere"},
+    {"dip_mean_deg", "dip angle (mean)", "deg", "angle of the calibrated field below the horizontal"},
+    {"dip_std_deg", "dip angle (spread)", "deg", "standard deviation of the dip: constant for a perfect calibration"},
+    {"gravity_mean_mps2", "calibrated gravity (mean)", "m/s^2", "|a_cal| over the samples"},
+    {"gravity_std_mps2", "calibrated gravity (spread)", "m/s^2", "standard deviation of |a_cal|"},
+    {"accel_residual_rms", "accelerometer fit residual (RMS)", "", ""},
+    {"mag_coverage_isotropy", "magnetometer coverage isotropy", "", "0 .. 1: how evenly the field directions cover the sphere"},
+    {"mag_coverage_bins", "magnetometer coverage", "", "fraction of the sphere's bins reached"},
+    {"accel_coverage_isotropy", "accelerometer coverage isotropy", "", "0 .. 1"},
+    {"accel_coverage_bins", "accelerometer coverage", "", "fraction of the sphere's bins reached"},
+    {"accel_route", "accelerometer calibration route", "", "ellipsoid, truth or planar"},
+    {"accel_columns_observed", "accelerometer columns observed", "", "matrix columns the schedule excites"},
+    {"mag_condition_number", "magnetometer fit condition number", "", "large: poorly determined"},
+    {"accel_condition_number", "accelerometer fit condition number", "", ""},
+    {"rotation_condition_number", "rotation step condition number", "", "0 for the ellipsoid method"},
+    {"rotation_angle_deg", "rotation applied on top of the ellipsoid fit", "deg", "misalignment corrected"},
+    {"lambda", "Tikhonov lambda", "", "regularisation of cia-linear"},
+    {"iterations", "iterations", "", ""},
+    {"predicted_heading_sigma_deg", "predicted heading error (1 sigma)", "deg", "at level, from the fit's covariance"},
+    {"dip_sigma_deg", "dip uncertainty (1 sigma)", "deg", ""},
+    {"noise_sigma_uT", "magnetometer noise (1 sigma)", "uT", "estimated from the residuals"},
+    {"singular_values", "singular values of the rotation step", "", ""},
+};
+
+std::string quality_value(const nlohmann::json& value) {
+  if (value.is_number_float()) return fmt::format("{:.6g}", value.get<double>());
+  if (value.is_string()) return value.get<std::string>();
+  if (value.is_array()) {
+    std::string out;
+    for (const auto& v : value) out += (out.empty() ? "" : ", ") + quality_value(v);
+    return "[" + out + "]";
+  }
+  return value.dump();
+}
+
+/// The quality document as a table a person reads: known figures by name with their unit and
+/// meaning, in a fixed order, then any other figure under its key.
+std::string quality_table(const nlohmann::json& quality) {
+  std::string b = "<table class=\"quality\">\n<thead><tr><th>figure</th><th class=\"num\">value</th><th>unit</th>"
+                  "<th>what it says</th></tr></thead>\n";
+  for (const QualityFigure& f : kQualityFigures) {
+    if (!quality.contains(f.key)) continue;
+    b += fmt::format("<tr><td>{}</td><td class=\"num\">{}</td><td>{}</td><td>{}</td></tr>\n", escape(f.name),
+                     escape(quality_value(quality[f.key])), escape(f.unit), escape(f.what));
+  }
+  for (const auto& [key, value] : quality.items()) {
+    const bool known = std::any_of(std::begin(kQualityFigures), std::end(kQualityFigures),
+                                   [&](const QualityFigure& f) { return key == f.key; });
+    if (!known)
+      b += fmt::format("<tr><td><code>{}</code></td><td class=\"num\">{}</td><td></td><td></td></tr>\n", escape(key),
+                       escape(quality_value(value)));
+  }
+  return b + "</table>\n";
+}
+
+/// Every limit the certificate was judged on, with its value and outcome: the peak heading
+/// error (with the guard band, if any) and the limits beyond it recorded in the detail.
+std::string limits_table(const db::Certificate& c, const nlohmann::json& detail) {
+  const auto outcome = [](const std::string& css, const std::string& text) {
+    return fmt::format("<td class=\"{}\">{}</td>", css, text);
+  };
+  std::string b = "<h3>Limits</h3>\n<table class=\"limits\">\n<thead><tr><th>limit</th><th class=\"num\">value</th>"
+                  "<th class=\"num\">limit</th><th>unit</th><th>outcome</th></tr></thead>\n";
+  const std::string g = db::grade(c);
+  const bool peak_over = c.peak_error_deg > c.limit_deg;
+  b += fmt::format("<tr><td>peak heading error (per-position mean)</td><td class=\"num\">{:.4f}</td><td class=\"num\">{:.4f}{}</td>"
+                   "<td>deg</td>{}</tr>\n",
+                   c.peak_error_deg, c.limit_deg,
+                   c.guard_band_deg ? fmt::format(" (guard band {:.4f})", *c.guard_band_deg) : std::string(),
+                   peak_over ? outcome("fail", "FAIL") : g == "marginal" ? outcome("marginal", "MARGINAL") : outcome("pass", "PASS"));
+  if (detail.is_object() && detail.contains("limits") && detail["limits"].is_array()) {
+    for (const auto& l : detail["limits"]) {
+      if (!l.is_object()) continue;
+      const auto text = [&](const char* k) { return l.contains(k) && l[k].is_string() ? l[k].get<std::string>() : std::string(); };
+      const auto number = [&](const char* k) {
+        return l.contains(k) && l[k].is_number() ? fmt::format("{:.4f}", l[k].get<double>()) : std::string("-");
+      };
+      const bool pass = l.contains("pass") && l["pass"].is_boolean() && l["pass"].get<bool>();
+      b += fmt::format("<tr><td>{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td>{}</td>{}</tr>\n",
+                       escape(text("name")), number("value"), number("limit"), escape(text("unit")),
+                       pass ? outcome("pass", "PASS") : outcome("fail", "FAIL"));
+    }
+  }
+  return b + "</table>\n";
+}
+
 std::string number_or_dash(const std::optional<double>& v, const char* format = "{:+.4f}") {
   return v ? fmt::format(fmt::runtime(format), *v) : std::string("-");
 }
@@ -222,8 +325,9 @@ std::string unit_report_html(const db::RunStore& store, const std::string& seria
   b += fmt::format("<p><span class=\"verdict {}\">{}</span>{}</p>\n", verdict_class(certificate), verdict_text(certificate),
                    certificate && !certificate->signature ? " <span class=\"bad\">UNSIGNED</span>" : "");
   std::string reason;
+  nlohmann::json detail;
   if (certificate) {
-    const auto detail = nlohmann::json::parse(certificate->detail_json, nullptr, false);
+    detail = nlohmann::json::parse(certificate->detail_json, nullptr, false);
     if (detail.is_object() && detail.contains("reason") && detail["reason"].is_string())
       reason = detail["reason"].get<std::string>();
   }
@@ -235,6 +339,11 @@ std::string unit_report_html(const db::RunStore& store, const std::string& seria
     b += row("RMS heading error", fmt::format("{:.4f} deg", certificate->rms_error_deg));
     b += row("mean heading error", fmt::format("{:+.4f} deg", certificate->mean_error_deg));
     b += row("margin to the limit", fmt::format("{:+.4f} deg", certificate->limit_deg - certificate->peak_error_deg));
+    if (certificate->guard_band_deg)
+      b += row("guard band", fmt::format("{:.4f} deg below the limit: a passing unit whose peak lies above {:.4f} deg is "
+                                         "MARGINAL (it passes and is shipped); this one is {}",
+                                         *certificate->guard_band_deg, certificate->limit_deg - *certificate->guard_band_deg,
+                                         certificate->marginal ? "MARGINAL" : db::grade(*certificate) == std::string_view("pass") ? "not marginal" : "FAIL"));
     if (!reason.empty()) b += row("reason", escape(reason));
     b += row("issued", escape(utc(certificate->created_utc_ms)) + " (" + db::to_string(certificate->source) + ")");
   } else {
@@ -243,6 +352,7 @@ std::string unit_report_html(const db::RunStore& store, const std::string& seria
   }
   b += row("verification positions", fmt::format("{}", verification.size()));
   b += "</table>\n";
+  if (certificate) b += limits_table(*certificate, detail);
 
   b += "<h2>Evidence</h2>\n<table>\n";
   if (certificate) {
@@ -292,13 +402,9 @@ std::string unit_report_html(const db::RunStore& store, const std::string& seria
     b += row("magnetometer offset (uT)", vector_html(calibration->mag_offset_uT));
     b += row("accelerometer matrix", matrix_html(calibration->accel_matrix));
     b += row("accelerometer offset (m/s^2)", vector_html(calibration->accel_offset_mps2));
-    const auto quality = nlohmann::json::parse(calibration->quality_json, nullptr, false);
-    if (quality.is_object())
-      for (const auto& [key, value] : quality.items())
-        b += row(key, escape(value.is_number_float() ? fmt::format("{:.6g}", value.get<double>())
-                             : value.is_string()     ? value.get<std::string>()
-                                                     : value.dump()));
     b += "</table>\n<p class=\"meta\">m_cal = matrix (m_raw - offset), body frame FRD.</p>\n";
+    const auto quality = nlohmann::json::parse(calibration->quality_json, nullptr, false);
+    if (quality.is_object() && !quality.empty()) b += "<h3>Calibration quality</h3>\n" + quality_table(quality);
   } else {
     b += "<p>No calibration was stored for this run.</p>\n";
   }
@@ -475,7 +581,8 @@ std::string percent(const std::optional<double>& v) { return v ? fmt::format("{:
 std::string yield_table(const std::vector<YieldFigures>& groups, const std::string& what, const std::string& css,
                         const std::vector<RunChart>* charts) {
   std::string b = fmt::format("<table>\n<tr><th>{}</th><th class=\"num\">runs ended</th><th class=\"num\">certified</th>"
-                              "<th class=\"num\">pass</th><th class=\"num\">fail</th><th class=\"num\">yield</th>"
+                              "<th class=\"num\">pass</th><th class=\"num\">of those marginal</th><th class=\"num\">fail</th>"
+                              "<th class=\"num\">yield</th>"
                               "<th class=\"num\">first-pass yield</th><th class=\"num\">retests</th>{}</tr>\n",
                               escape(what), charts ? "<th class=\"num\">beyond control limits</th>" : "");
   for (const auto& g : groups) {
@@ -486,8 +593,8 @@ std::string yield_table(const std::vector<YieldFigures>& groups, const std::stri
       extra = "<td class=\"num\">" + (extra.empty() ? std::string("-") : extra) + "</td>";
     }
     b += fmt::format("<tr class=\"{}\" data-key=\"{}\"><td>{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td>"
-                     "<td class=\"num\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td>{}</tr>\n",
-                     css, escape(g.key), escape(g.key), g.runs_ended, g.certified, g.passed, g.certified - g.passed,
+                     "<td class=\"num\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td>{}</tr>\n",
+                     css, escape(g.key), escape(g.key), g.runs_ended, g.certified, g.passed, g.marginal, g.certified - g.passed,
                      percent(g.yield()), percent(g.first_pass_yield()), g.retests, extra);
   }
   return b + "</table>\n";
@@ -517,7 +624,7 @@ std::string line_view_html(const db::LineData& data) {
     latest_any[r.unit_serial] = &r;
     if (r.state == db::RunState::completed) latest_completed[r.unit_serial] = &r;
   }
-  int pass = 0, fail = 0, uncertified = 0, changed = 0, unchecked = 0, unsigned_count = 0;
+  int pass = 0, marginal = 0, fail = 0, uncertified = 0, changed = 0, unchecked = 0, unsigned_count = 0;
   std::string rows;
   for (const auto& u : data.units) {
     const db::LineRun* run = nullptr;
@@ -545,6 +652,7 @@ std::string line_view_html(const db::LineData& data) {
       ++uncertified;
     } else {
       ++(cert->verdict == db::Verdict::pass ? pass : fail);
+      marginal += std::string_view(db::grade(*cert)) == "marginal";
     }
     rows += fmt::format(
         "<tr class=\"unit\"><td><a href=\"{}\">{}</a></td><td>{}</td><td>{}</td><td>{}</td><td class=\"num\">{}</td><td>{}</td><td>{}</td><td>{}</td>"
@@ -565,6 +673,7 @@ std::string line_view_html(const db::LineData& data) {
   b += row("stations", fmt::format("{}", f.stations.size()));
   b += row("units", fmt::format("{}", data.units.size()));
   b += row("pass", fmt::format("{}", pass));
+  b += row("of those marginal (within the guard band, shipped)", fmt::format("{}", marginal));
   b += row("fail", fmt::format("{}", fail));
   b += row("not certified", fmt::format("{}", uncertified));
   b += row("yield (pass / certified)", certified > 0 ? fmt::format("{:.1f} %", 100.0 * pass / certified) : "-");

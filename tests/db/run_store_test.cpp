@@ -755,6 +755,57 @@ void make_version_1_store(const std::filesystem::path& file) {
   test::raw_exec(file, sql);
 }
 
+TEST(RunStoreMigration, AVersion3StoreMigratesToVersion4ItsCertificatesHaveNoGuardBandAndNewOnesKeepTheirs) {
+  TempDir dir;
+  const auto file = dir / "v3.db";
+  make_version_1_store(file);
+  {
+    detail::Connection c(file.string(), SQLITE_OPEN_READWRITE);
+    c.exec("BEGIN");
+    detail::migrate(c, 1, 3);
+    c.exec("COMMIT");
+  }
+  ASSERT_EQ(raw_int(file, "PRAGMA user_version"), 3);
+  {  // read-only: not migrated, read without a guard band
+    auto store = RunStore::open(file, RunStore::Mode::read_only);
+    EXPECT_EQ(store.schema_version(), 3);
+    ASSERT_TRUE(store.run_certificate(2));
+    EXPECT_FALSE(store.run_certificate(2)->guard_band_deg);
+  }
+  auto store = RunStore::open(file);
+  EXPECT_EQ(store.schema_version(), 4);
+  EXPECT_EQ(store.integrity_check(), "ok");
+  for (const auto& c : store.certificates(2)) {
+    EXPECT_FALSE(c.guard_band_deg);
+    EXPECT_FALSE(c.marginal);
+  }
+  Certificate banded = test_certificate(store, 2, store.run_calibration(2)->id, Source::replay);
+  banded.guard_band_deg = 0.375;  // peak 0.2 > 0.5 - 0.375
+  banded.marginal = true;
+  const CertificateId id = store.store_certificate(banded);
+  const auto all = store.certificates(2);
+  ASSERT_EQ(all.back().id, id);
+  EXPECT_EQ(all.back().guard_band_deg, 0.375);
+  EXPECT_TRUE(all.back().marginal);
+  EXPECT_STREQ(grade(all.back()), "marginal");
+  EXPECT_STREQ(grade(all.front()), "fail");
+  // A marginal mark without its band is refused by the table itself.
+  const auto status_of = [](const std::filesystem::path& f, const std::string& sql) {
+    sqlite3* db = nullptr;
+    sqlite3_open(f.c_str(), &db);
+    const int rc = sqlite3_exec(db, sql.c_str(), nullptr, nullptr, nullptr);
+    sqlite3_close(db);
+    return rc;
+  };
+  EXPECT_EQ(status_of(file, "INSERT INTO certificates (run_id, calibration_id, verdict, limit_deg, "
+                                        "peak_error_deg, rms_error_deg, mean_error_deg, samples_sha256, detail_json, "
+                                        "source, created_utc_ms, marginal) SELECT run_id, calibration_id, verdict, "
+                                        "limit_deg, peak_error_deg, rms_error_deg, mean_error_deg, samples_sha256, "
+                                        "detail_json, 'replay', 9, 1 FROM certificates WHERE id = " +
+                                            std::to_string(id)),
+            SQLITE_CONSTRAINT);
+}
+
 TEST(RunStoreMigration, AVersion1StoreMigratesKeepingEveryRowAndTheEarliestRunCertificateIsTheRuns) {
   TempDir dir;
   const auto file = dir / "v1.db";

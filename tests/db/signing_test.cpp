@@ -221,6 +221,25 @@ TEST(CertificatePayload, TheDocumentedExampleIsExactlyWhatIsSigned) {
   EXPECT_EQ(certificate_payload(e.records), expected);
 }
 
+TEST(CertificatePayload, AGuardBandAndTheGradeAppearOnlyInACertificateJudgedWithOne) {
+  ExampleRecords e;
+  const std::string without = certificate_payload(e.records);
+  EXPECT_EQ(without.find("guard_band"), std::string::npos);
+  e.certificate.guard_band_deg = 0.25;
+  e.certificate.marginal = false;
+  const std::string passed = certificate_payload(e.records);
+  EXPECT_NE(passed.find("\"certificate\":{\"grade\":\"pass\",\"guard_band_deg\":0.25,\"issued_utc_ms\":1765000123456,"),
+            std::string::npos)
+      << passed;
+  e.certificate.marginal = true;  // peak 0.1875 > 0.5 - 0.375
+  e.certificate.guard_band_deg = 0.375;
+  const std::string marginal = certificate_payload(e.records);
+  EXPECT_NE(marginal.find("\"grade\":\"marginal\",\"guard_band_deg\":0.375,"), std::string::npos) << marginal;
+  EXPECT_NE(marginal.find("\"verdict\":\"pass\""), std::string::npos);  // a marginal unit passes
+  e.certificate.verdict = Verdict::fail;
+  EXPECT_NE(certificate_payload(e.records).find("\"grade\":\"fail\""), std::string::npos);
+}
+
 /// Whether every object of `j` (parsed in document order) has its keys in ascending byte order.
 bool keys_sorted(const nlohmann::ordered_json& j) {
   if (j.is_object()) {

@@ -134,6 +134,25 @@ TEST(StationConfig, OutOfRangeNamesTheKey) {
   EXPECT_TRUE(starts_with(error_of("[calibration]\nmethod = \"magic\"\n"), "station.toml: [calibration] method: expected one of"));
 }
 
+TEST(StationConfig, AGuardBandIsFixedOrPredictedAndOnlyEverOneOfThem) {
+  EXPECT_EQ(parse_station_config("", "station.toml").guard_band.kind, GuardBandConfig::Kind::none);
+  const StationConfig fixed = parse_station_config("[limits]\nmax_heading_error_deg = 0.5\nguard_band_deg = 0.05\n", "s.toml");
+  EXPECT_EQ(fixed.guard_band.kind, GuardBandConfig::Kind::fixed);
+  EXPECT_EQ(fixed.guard_band.fixed_deg, 0.05);
+  const StationConfig predicted = parse_station_config("[limits]\nguard_band = \"predicted\"\nguard_band_sigmas = 3\n", "s.toml");
+  EXPECT_EQ(predicted.guard_band.kind, GuardBandConfig::Kind::predicted);
+  EXPECT_EQ(predicted.guard_band.sigmas, 3.0);
+  EXPECT_EQ(parse_station_config("[limits]\nguard_band = \"predicted\"\n", "s.toml").guard_band.sigmas, 2.0);
+  EXPECT_EQ(error_of("[limits]\nguard_band_deg = 0.1\nguard_band = \"predicted\"\n"),
+            "station.toml: [limits] guard_band: give either guard_band_deg or guard_band = \"predicted\", not both (line 3)");
+  EXPECT_TRUE(starts_with(error_of("[limits]\nmax_heading_error_deg = 0.5\nguard_band_deg = 0.6\n"),
+                          "station.toml: [limits] guard_band_deg: expected a number in 0..0.5, got 0.6"));
+  EXPECT_TRUE(starts_with(error_of("[limits]\nguard_band = \"half\"\n"),
+                          "station.toml: [limits] guard_band: expected one of \"predicted\", got \"half\""));
+  EXPECT_EQ(error_of("[limits]\nguard_band_sigmas = 2\n"),
+            "station.toml: [limits] guard_band_sigmas: applies only with guard_band = \"predicted\" (line 2)");
+}
+
 TEST(StationConfig, UnknownKeysAndSectionsAreErrors) {
   const std::string key = error_of("[turntable]\nprot = 1502\n");
   EXPECT_TRUE(starts_with(key, "station.toml: [turntable] prot: unknown key")) << key;

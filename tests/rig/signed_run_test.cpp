@@ -10,6 +10,7 @@
 #include <string>
 #include <vector>
 
+#include <fmt/format.h>
 #include <gtest/gtest.h>
 #include <nlohmann/json.hpp>
 
@@ -98,6 +99,49 @@ TEST(SignedRun, TheCertificateOfASignedSimulatedRunVerifiesWithTheStationKey) {
   const Result v = cli({"verify", "--db", t.config.db_path.string(), "--trust", keys.public_file.string()});
   EXPECT_EQ(v.exit_code, 0) << v.out << v.err;
   EXPECT_EQ(v.out.rfind("OK ", 0), 0u) << v.out;
+}
+
+TEST(SignedRun, AUnitWhosePeakLiesInTheGuardBandIsMarginalPassesAndItsSignedCertificateSaysSo) {
+  TestRig t;
+  const KeyPair keys(t.dir.path);
+  t.config.signing_key = keys.private_file;
+  // A band as wide as the limit: any peak that passes lies within it.
+  t.config.guard_band.kind = GuardBandConfig::Kind::fixed;
+  t.config.guard_band.fixed_deg = t.config.max_heading_error_deg;
+  std::ostringstream log;
+  const RunResult r = run_quietly(t.config, "SIM-0001", log);
+  ASSERT_EQ(r.exit_code, kExitPass) << r.message << "\n" << log.str();  // a marginal unit is shipped
+  EXPECT_TRUE(r.marginal);
+  EXPECT_NE(log.str().find("unit SIM-0001  MARGINAL"), std::string::npos) << log.str();
+  EXPECT_NE(log.str().find(fmt::format("guard band {:.3f} deg", t.config.max_heading_error_deg)), std::string::npos);
+
+  const auto store = db::RunStore::open_read_only(t.config.db_path);
+  const db::Certificate c = store.run_certificate(r.run_id).value();
+  EXPECT_EQ(c.verdict, db::Verdict::pass);
+  ASSERT_TRUE(c.guard_band_deg.has_value());
+  EXPECT_EQ(*c.guard_band_deg, t.config.max_heading_error_deg);
+  EXPECT_TRUE(c.marginal);
+  EXPECT_STREQ(db::grade(c), "marginal");
+  ASSERT_TRUE(c.payload && c.signature);
+  const auto payload = nlohmann::json::parse(*c.payload);
+  EXPECT_EQ(payload["certificate"]["verdict"], "pass");
+  EXPECT_EQ(payload["certificate"]["grade"], "marginal");
+  EXPECT_EQ(payload["certificate"]["guard_band_deg"], t.config.max_heading_error_deg);
+
+  const Result v = cli({"verify", "--db", t.config.db_path.string(), "--trust", keys.public_file.string()});
+  EXPECT_EQ(v.exit_code, 0) << v.out << v.err;
+  EXPECT_EQ(v.out.rfind("OK ", 0), 0u) << v.out;
+
+  const auto html = t.dir.path / "unit.html", line = t.dir.path / "line.html";
+  ASSERT_EQ(cli({"report", "--db", t.config.db_path.string(), "--unit", "SIM-0001", "--output", html.string()}).exit_code, 0);
+  const std::string unit_page = slurp(html);
+  EXPECT_NE(unit_page.find("<span class=\"verdict marginal\">MARGINAL</span>"), std::string::npos);
+  EXPECT_NE(unit_page.find("this one is MARGINAL"), std::string::npos);
+  ASSERT_EQ(cli({"report", "--db", t.config.db_path.string(), "--output", line.string()}).exit_code, 0);
+  const std::string line_page = slurp(line);
+  EXPECT_NE(line_page.find("<tr><th>of those marginal (within the guard band, shipped)</th><td>1</td></tr>"), std::string::npos)
+      << line_page.substr(0, 3000);
+  EXPECT_NE(line_page.find("<td class=\"marginal\">MARGINAL</td>"), std::string::npos);
 }
 
 TEST(SignedRun, AnUnsignedRunSaysSoOnceAndInItsSummary) {

@@ -360,5 +360,63 @@ TEST(Certification, ACalibrationOverTheLimitFailsOnItsOwnReason) {
   EXPECT_GT(r.certificate.errors.peak_abs_deg, 0.5);
 }
 
+TEST(Certification, APassingPeakWithinTheGuardBandIsMarginalAndStillPasses) {
+  // The unit's own heading is off by 0.45 deg: within 0.1 deg below the 0.5 deg limit.
+  const auto positions = ideal_positions(0.0, 0.45);
+  const CertificationResult r = certify_positions(identity_calibration(), positions, 0.0, 0.5, 0.1);
+  EXPECT_TRUE(r.pass) << r.reason;
+  EXPECT_TRUE(r.marginal);
+  EXPECT_STREQ(r.grade(), "marginal");
+  EXPECT_EQ(r.reason, "peak 0.450 deg within the guard band of 0.100 deg below the limit 0.500 deg");
+  const db::Certificate d = to_db(r, 7, 3, "abc", db::Source::run);
+  EXPECT_EQ(d.verdict, db::Verdict::pass);
+  ASSERT_TRUE(d.guard_band_deg.has_value());
+  EXPECT_EQ(*d.guard_band_deg, 0.1);
+  EXPECT_TRUE(d.marginal);
+  EXPECT_STREQ(db::grade(d), "marginal");
+  EXPECT_EQ(r.detail().at("grade"), "marginal");
+  EXPECT_EQ(r.detail().at("guard_band_deg"), 0.1);
+}
+
+TEST(Certification, APeakBelowTheGuardBandPassesAndWithoutABandNothingIsMarginal) {
+  const auto positions = ideal_positions(0.0, 0.35);
+  const CertificationResult banded = certify_positions(identity_calibration(), positions, 0.0, 0.5, 0.1);
+  EXPECT_TRUE(banded.pass);
+  EXPECT_FALSE(banded.marginal);
+  EXPECT_STREQ(banded.grade(), "pass");
+  const CertificationResult plain = certify_positions(identity_calibration(), ideal_positions(0.0, 0.45), 0.0, 0.5);
+  EXPECT_TRUE(plain.pass);
+  EXPECT_FALSE(plain.marginal);
+  const db::Certificate d = to_db(plain, 7, 3, "abc", db::Source::run);
+  EXPECT_FALSE(d.guard_band_deg.has_value());
+  EXPECT_STREQ(db::grade(d), "pass");
+  EXPECT_FALSE(plain.detail().contains("grade"));
+}
+
+TEST(Certification, AFailingUnitIsNeverMarginal) {
+  const CertificationResult r = certify_positions(identity_calibration(), ideal_positions(0.0, 0.8), 0.0, 0.5, 0.1);
+  EXPECT_FALSE(r.pass);
+  EXPECT_FALSE(r.marginal);
+  EXPECT_STREQ(r.grade(), "fail");
+  EXPECT_EQ(r.reason, "the unit's own heading is off by 0.800 deg (limit 0.500)");
+}
+
+TEST(Certification, TheGuardBandIsFixedOrTheFitsPredictedSigmaTimesAFactorAndNeverAboveTheLimit) {
+  db::Calibration c;
+  c.quality_json = R"({"predicted_heading_sigma_deg": 0.04, "mag_residual_rms": 0.1})";
+  GuardBandConfig g;
+  EXPECT_FALSE(guard_band_deg(g, c, 0.5).has_value());
+  g.kind = GuardBandConfig::Kind::fixed;
+  g.fixed_deg = 0.05;
+  EXPECT_EQ(guard_band_deg(g, c, 0.5), 0.05);
+  EXPECT_EQ(guard_band_deg(g, c, 0.03), 0.03);
+  g.kind = GuardBandConfig::Kind::predicted;
+  g.sigmas = 3.0;
+  EXPECT_NEAR(guard_band_deg(g, c, 0.5).value(), 0.12, 1e-12);
+  EXPECT_EQ(guard_band_deg(g, c, 0.1), 0.1);
+  c.quality_json = R"({"mag_residual_rms": 0.1})";  // a method that predicts nothing: no band
+  EXPECT_EQ(guard_band_deg(g, c, 0.5), 0.0);
+}
+
 }  // namespace
 }  // namespace compass::rig

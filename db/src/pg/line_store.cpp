@@ -70,11 +70,14 @@ Certificate read_certificate(RowReader& row) {
   c.payload = row.opt_text();
   c.signature = row.opt_text();
   c.key_fingerprint = row.opt_text();
+  c.guard_band_deg = row.opt_f64();
+  c.marginal = row.opt_text().value_or("f") == "t";
   return c;
 }
 constexpr const char* kCertificateColumns =
     "c.local_id, k.local_id, c.verdict, c.limit_deg, c.peak_error_deg, c.rms_error_deg, c.mean_error_deg, "
-    "c.samples_sha256, c.detail_json, c.source, c.created_utc_ms, c.payload, c.signature, c.key_fingerprint";
+    "c.samples_sha256, c.detail_json, c.source, c.created_utc_ms, c.payload, c.signature, c.key_fingerprint, "
+    "c.guard_band_deg, c.marginal";
 
 Calibration read_calibration(RowReader& row, bool with_document) {
   Calibration c;

@@ -187,14 +187,21 @@ std::string immutability_triggers() {
   return sql;
 }
 
+// Version 2: a certificate's guard band and marginal mark, as in the station store's version 4.
+constexpr const char* kSchemaV2 = R"sql(
+ALTER TABLE certificates ADD COLUMN guard_band_deg double precision;
+ALTER TABLE certificates ADD COLUMN marginal boolean;
+)sql";
+
 void migrate(Connection& c, int from) {
   // migrations[i] takes the schema from version i to i + 1.
-  static_assert(kLineSchemaVersion == 1, "add the migration for the new line schema version");
+  static_assert(kLineSchemaVersion == 2, "add the migration for the new line schema version");
   for (int v = from; v < kLineSchemaVersion; ++v) {
     if (v == 0) {
       c.exec(kSchemaV1);
       c.exec(immutability_triggers().c_str());
     }
+    if (v == 1) c.exec(kSchemaV2);
   }
   c.exec("CREATE TABLE IF NOT EXISTS compass_line_store (application text NOT NULL, version integer NOT NULL, "
          "migrated_utc_ms bigint NOT NULL)");

@@ -158,9 +158,10 @@ void insert_certificate(Connection& c, std::int64_t store, std::int64_t line_run
   c.prepared("insert_certificate",
              "INSERT INTO certificates (store_id, local_id, run_id, calibration_id, verdict, limit_deg, "
              "peak_error_deg, rms_error_deg, mean_error_deg, samples_sha256, detail_json, source, created_utc_ms, "
-             "payload, signature, key_fingerprint) SELECT $1::bigint, $2::bigint, $3::bigint, k.id, $5::verdict, "
-             "$6::float8, $7::float8, $8::float8, $9::float8, $10::text, $11::text, $12::record_source, $13::bigint, "
-             "$14::text, $15::bytea, $16::text FROM calibrations k WHERE k.store_id = $1::bigint AND "
+             "payload, signature, key_fingerprint, guard_band_deg, marginal) SELECT $1::bigint, $2::bigint, $3::bigint, "
+             "k.id, $5::verdict, $6::float8, $7::float8, $8::float8, $9::float8, $10::text, $11::text, "
+             "$12::record_source, $13::bigint, $14::text, $15::bytea, $16::text, $17::float8, $18::boolean "
+             "FROM calibrations k WHERE k.store_id = $1::bigint AND "
              "k.local_id = $4::bigint "
              "ON CONFLICT (store_id, local_id) DO NOTHING",
              Params()
@@ -179,7 +180,10 @@ void insert_certificate(Connection& c, std::int64_t store, std::int64_t line_run
                  .integer(k.created_utc_ms)
                  .optional_text(k.payload)
                  .optional_binary(k.signature)
-                 .optional_text(k.key_fingerprint));
+                 .optional_text(k.key_fingerprint)
+                 .optional_real(k.guard_band_deg)
+                 .optional_text(k.guard_band_deg ? std::optional<std::string>(k.marginal ? "true" : "false")
+                                                 : std::nullopt));
 }
 
 void insert_event(Connection& c, std::int64_t store, std::optional<std::int64_t> line_run, const Event& e) {

@@ -90,7 +90,7 @@ struct Tally {
                                      : std::string("unsigned");
       std::cout << terminal_safe(fmt::format("{:<17}  unit {}  run {}{}  certificate {} ({}, {})  {}{}",
                                              to_string(check.status), w.run.unit_serial, w.run.id, w.where,
-                                             certificate.id, db::to_string(certificate.verdict),
+                                             certificate.id, db::grade(certificate),
                                              db::to_string(certificate.source), signer,
                                              check.detail.empty() ? "" : ": " + check.detail))
                 << '\n';

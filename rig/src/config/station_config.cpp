@@ -332,6 +332,20 @@ StationConfig parse_station_config(std::string_view text, const std::string& sou
   {
     TomlSection s = doc.section("limits");
     c.max_heading_error_deg = s.get_double("max_heading_error_deg", c.max_heading_error_deg, 0.0, 180.0);
+    const bool fixed = s.has("guard_band_deg");
+    const bool named = s.has("guard_band");
+    if (fixed && named) s.fail("guard_band", "give either guard_band_deg or guard_band = \"predicted\", not both");
+    if (fixed) {
+      c.guard_band.kind = GuardBandConfig::Kind::fixed;
+      c.guard_band.fixed_deg = s.get_double("guard_band_deg", 0.0, 0.0, c.max_heading_error_deg);
+    }
+    if (named && s.get_choice("guard_band", "predicted", {"predicted"}) == "predicted")
+      c.guard_band.kind = GuardBandConfig::Kind::predicted;
+    if (s.has("guard_band_sigmas")) {
+      if (c.guard_band.kind != GuardBandConfig::Kind::predicted)
+        s.fail("guard_band_sigmas", "applies only with guard_band = \"predicted\"");
+      c.guard_band.sigmas = s.get_double("guard_band_sigmas", 2.0, 0.0, 10.0);
+    }
     s.check_unknown();
   }
   {
@@ -454,6 +468,11 @@ std::string to_toml(const StationConfig& c) {
   out << "\n[verify]\n";
   write_schedule(out, c.verify);
   out << "\n[limits]\nmax_heading_error_deg = " << num(c.max_heading_error_deg) << "\n";
+  // Written only when configured, so that the effective configuration (and its hash) of a
+  // station without a guard band is what it always was.
+  if (c.guard_band.kind == GuardBandConfig::Kind::fixed) out << "guard_band_deg = " << num(c.guard_band.fixed_deg) << "\n";
+  if (c.guard_band.kind == GuardBandConfig::Kind::predicted)
+    out << "guard_band = \"predicted\"\nguard_band_sigmas = " << num(c.guard_band.sigmas) << "\n";
   out << "\n[site]\nnorth_offset_deg = " << num(c.north_offset_deg) << "\n";
   if (c.field_magnitude_uT) out << "field_magnitude_uT = " << num(*c.field_magnitude_uT) << "\n";
   out << "\n[calibration]\nmethod = " << config::toml_quote(c.method) << "\n";

@@ -101,6 +101,7 @@ struct Station {
   int total = 0;
   std::optional<double> eta_s;
   std::optional<db::Verdict> verdict;
+  bool marginal = false;  ///< verdict pass within the guard band: "marginal"
   std::optional<double> peak_error_deg;
   std::string message;
   std::optional<std::string> prompt;
@@ -126,7 +127,7 @@ struct Station {
            {"done", done},
            {"total", total},
            {"eta_s", or_null(eta_s)},
-           {"verdict", verdict ? Json(db::to_string(*verdict)) : Json(nullptr)},
+           {"verdict", verdict ? Json(marginal ? "marginal" : db::to_string(*verdict)) : Json(nullptr)},
            {"peak_error_deg", or_null(peak_error_deg)},
            {"limit_deg", config.max_heading_error_deg},
            {"message", message},
@@ -225,6 +226,7 @@ class StationObserver final : public RunObserver {
     json_.summary(s);
     forward();
     st_.verdict = s.verdict;
+    st_.marginal = s.marginal;
     if (s.certified) st_.peak_error_deg = s.peak_error_deg;
   }
   void run_begun(db::RunId run_id) override {
@@ -558,6 +560,7 @@ asio::awaitable<Response> LineService::Impl::start(Request& req, Station& st) {
   st.done = 0;
   st.eta_s.reset();
   st.verdict.reset();
+  st.marginal = false;
   st.peak_error_deg.reset();
   st.message.clear();
   st.prompt.reset();
@@ -644,6 +647,7 @@ asio::awaitable<void> LineService::Impl::drive(Station& st, UnitRequest request)
     st.state = "error";
   }
   st.verdict = result.verdict;
+  st.marginal = result.marginal;
   if (st.state == "finished") {
     st.peak_error_deg = result.peak_error_deg;
     st.done = st.total;

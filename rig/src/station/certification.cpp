@@ -31,7 +31,8 @@ UnitHeadingStats unit_heading_stats(const std::vector<db::Position>& positions, 
 }
 
 CertificationResult certify_positions(const calib::Calibration& calibration, const std::vector<db::Position>& verification,
-                                      double north_offset_deg, double limit_deg) {
+                                      double north_offset_deg, double limit_deg,
+                                      std::optional<double> guard_band_deg) {
   std::vector<db::Position> positions;
   for (const db::Position& p : verification) {
     if (p.phase == db::Phase::verification) positions.push_back(p);
@@ -52,12 +53,38 @@ CertificationResult certify_positions(const calib::Calibration& calibration, con
     r.pass = false;
     r.reason = "the unit reported no heading after the calibration was written";
   }
+  r.guard_band_deg = guard_band_deg;
+  if (r.pass && guard_band_deg) {
+    const double peak_deg = std::max(r.certificate.errors.peak_abs_deg, r.unit.peak_abs_deg);
+    r.marginal = peak_deg > limit_deg - *guard_band_deg;
+    if (r.marginal)
+      r.reason = fmt::format("peak {:.3f} deg within the guard band of {:.3f} deg below the limit {:.3f} deg", peak_deg,
+                             *guard_band_deg, limit_deg);
+  }
   return r;
+}
+
+std::optional<double> guard_band_deg(const GuardBandConfig& config, const db::Calibration& calibration, double limit_deg) {
+  switch (config.kind) {
+    case GuardBandConfig::Kind::none:
+      return std::nullopt;
+    case GuardBandConfig::Kind::fixed:
+      return std::min(config.fixed_deg, limit_deg);
+    case GuardBandConfig::Kind::predicted: {
+      double sigma_deg = 0.0;
+      const nlohmann::json q = nlohmann::json::parse(calibration.quality_json, nullptr, false);
+      if (q.is_object() && q.contains("predicted_heading_sigma_deg") && q["predicted_heading_sigma_deg"].is_number())
+        sigma_deg = q["predicted_heading_sigma_deg"].get<double>();
+      if (!std::isfinite(sigma_deg) || sigma_deg < 0.0) sigma_deg = 0.0;
+      return std::min(config.sigmas * sigma_deg, limit_deg);
+    }
+  }
+  return std::nullopt;
 }
 
 nlohmann::json CertificationResult::detail() const {
   const calib::HeadingErrorStats& e = certificate.errors;
-  return {{"reason", reason},
+  nlohmann::json j{{"reason", reason},
           {"positions", e.per_position.size()},
           {"samples", e.count},
           {"excluded_samples", e.excluded},
@@ -70,6 +97,11 @@ nlohmann::json CertificationResult::detail() const {
             {"missing", unit.missing},
             {"peak_abs_deg", unit.peak_abs_deg},
             {"rms_deg", unit.rms_deg}}}};
+  if (guard_band_deg) {
+    j["guard_band_deg"] = *guard_band_deg;
+    j["grade"] = grade();
+  }
+  return j;
 }
 
 db::Certificate to_db(const CertificationResult& result, db::RunId run, db::CalibrationId calibration,
@@ -85,6 +117,8 @@ db::Certificate to_db(const CertificationResult& result, db::RunId run, db::Cali
   d.samples_sha256 = samples_sha256;
   d.detail_json = result.detail().dump();
   d.source = source;
+  d.guard_band_deg = result.guard_band_deg;
+  d.marginal = result.marginal;
   return d;
 }
 

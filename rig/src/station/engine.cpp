@@ -175,7 +175,8 @@ asio::awaitable<void> StationEngine::certify_and_finish(UnitRun& run) {
     Certified out;
     const auto positions = store.positions(run_id, db::Phase::verification);
     out.positions = positions.size();
-    out.result = certify_positions(from_db(calibration), positions, north_offset_deg, limit_deg);
+    out.result = certify_positions(from_db(calibration), positions, north_offset_deg, limit_deg,
+                                   guard_band_deg(config_.guard_band, calibration, limit_deg));
     if (auto existing = store.run_certificate(run_id)) {  // resumed after it was stored
       out.stored = *existing;
     } else {
@@ -188,12 +189,16 @@ asio::awaitable<void> StationEngine::certify_and_finish(UnitRun& run) {
   });
   const db::Certificate& d = c.stored;
   const bool passed = d.verdict == db::Verdict::pass;
-  run.log.event(passed ? db::EventLevel::info : db::EventLevel::warning, "certificate",
-                fmt::format("{}: peak {:.3f} deg, rms {:.3f} deg, limit {:.3f} deg", passed ? "PASS" : "FAIL",
-                            d.peak_error_deg, d.rms_error_deg, d.limit_deg));
+  const bool marginal = passed && d.guard_band_deg && d.marginal;
+  run.log.event(passed && !marginal ? db::EventLevel::info : db::EventLevel::warning, "certificate",
+                fmt::format("{}: peak {:.3f} deg, rms {:.3f} deg, limit {:.3f} deg{}",
+                            marginal ? "MARGINAL" : passed ? "PASS" : "FAIL", d.peak_error_deg, d.rms_error_deg,
+                            d.limit_deg,
+                            d.guard_band_deg ? fmt::format(", guard band {:.3f} deg", *d.guard_band_deg) : std::string()));
   co_await run.ledger.finish(db::RunState::completed, passed ? "pass" : "fail");
 
   run.result.verdict = d.verdict;
+  run.result.marginal = marginal;
   run.result.peak_error_deg = d.peak_error_deg;
   run.result.rms_error_deg = d.rms_error_deg;
   run.result.exit_code = passed ? kExitPass : kExitFail;
@@ -205,6 +210,8 @@ asio::awaitable<void> StationEngine::certify_and_finish(UnitRun& run) {
   s.station = config_.station_id;
   s.run_id = run_id;
   s.verdict = d.verdict;
+  s.guard_band_deg = d.guard_band_deg;
+  s.marginal = marginal;
   s.reason = c.result.reason;
   s.peak_error_deg = d.peak_error_deg;
   s.rms_error_deg = d.rms_error_deg;

@@ -17,10 +17,12 @@ std::string summary_text(const RunSummary& s) {
   const auto& m = c.mag_matrix;
   const auto& a = c.accel_matrix;
   std::string text;
-  text += fmt::format("\n  unit {}  {}   (model {}, firmware {}; station {}, run {})\n", s.unit, passed ? "PASS" : "FAIL",
-                      s.model, s.firmware, s.station, s.run_id);
-  text += fmt::format("  heading error   peak {:.3f} deg   rms {:.3f} deg   mean {:+.3f} deg   limit {:.3f} deg\n",
-                      s.peak_error_deg, s.rms_error_deg, s.mean_error_deg, s.limit_deg);
+  text += fmt::format("\n  unit {}  {}   (model {}, firmware {}; station {}, run {})\n", s.unit,
+                      s.marginal ? "MARGINAL" : passed ? "PASS" : "FAIL", s.model, s.firmware, s.station, s.run_id);
+  text += fmt::format("  heading error   peak {:.3f} deg   rms {:.3f} deg   mean {:+.3f} deg   limit {:.3f} deg{}\n",
+                      s.peak_error_deg, s.rms_error_deg, s.mean_error_deg, s.limit_deg,
+                      s.guard_band_deg ? fmt::format("   guard band {:.3f} deg", *s.guard_band_deg) : std::string());
+  if (s.marginal) text += fmt::format("  marginal        {} (it passes and is shipped)\n", s.reason);
   text += fmt::format("                  {} verification positions, {} samples; unit's own heading peak {:.3f} deg\n",
                       s.verification_positions, s.verification_samples, s.unit_heading_peak_error_deg);
   if (!passed) text += fmt::format("  reason          {}\n", s.reason);
@@ -62,6 +64,11 @@ nlohmann::json summary_json(const RunSummary& s) {
                    {"warnings", s.warnings},
                    {"errors", s.errors},
                    {"elapsed_s", s.elapsed_s}};
+  // Only with a guard band, so that the summary of a station without one is what it always was.
+  if (s.guard_band_deg) {
+    j["guard_band_deg"] = *s.guard_band_deg;
+    j["grade"] = s.marginal ? "marginal" : db::to_string(s.verdict);
+  }
   j.update(coefficients_json(s.calibration));
   if (s.verdict != db::Verdict::pass) j["reason"] = s.reason;
   return j;

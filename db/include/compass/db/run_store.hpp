@@ -53,7 +53,7 @@ using CertificateId = std::int64_t;
 using EventId = std::int64_t;
 
 /// Current schema version (PRAGMA user_version) this build writes; older stores are migrated.
-inline constexpr int kSchemaVersion = 3;
+inline constexpr int kSchemaVersion = 4;
 /// PRAGMA application_id of a compass-rig run store ("CMPS").
 inline constexpr std::int32_t kApplicationId = 0x434D5053;
 
@@ -222,7 +222,15 @@ struct Certificate {
   /// Which station key signed: e.g. the lower-case hex SHA-256 of its raw public key; 1 to 128
   /// printable ASCII characters, no spaces.
   std::optional<std::string> key_fingerprint;
+  /// The guard band below the limit this certificate was judged with (deg; none: no guard band
+  /// was configured, or a store before version 4). With it, `marginal` says whether a passing
+  /// unit's peak error lay within the band: PASS, MARGINAL or FAIL (grade()).
+  std::optional<double> guard_band_deg;
+  bool marginal = false;  ///< only with guard_band_deg and verdict pass
 };
+
+/// "pass", "marginal" or "fail": the verdict with the guard band applied (a marginal unit passes).
+const char* grade(const Certificate& certificate) noexcept;
 
 struct Event {
   EventId id = 0;                ///< filled in by the store

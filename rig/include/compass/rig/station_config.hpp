@@ -98,6 +98,15 @@ struct ScheduleConfig {
   std::vector<drivers::AxisAngles> positions;  ///< resolved (load_station_config fills it)
 };
 
+/// The guard band below the heading limit ([limits], configuration.md): a passing unit whose
+/// peak heading error lies within it is MARGINAL (it passes and is shipped, marked).
+struct GuardBandConfig {
+  enum class Kind { none, fixed, predicted };
+  Kind kind = Kind::none;
+  double fixed_deg = 0.0;  ///< Kind::fixed: guard_band_deg
+  double sigmas = 2.0;     ///< Kind::predicted: guard_band_sigmas times the fit's predicted 1-sigma
+};
+
 struct StationConfig {
   std::string station_id = "line1-st1";
   std::string station_description;
@@ -113,6 +122,7 @@ struct StationConfig {
   ScheduleConfig verify;    ///< certification positions, never the calibration ones
 
   double max_heading_error_deg = 0.5;
+  GuardBandConfig guard_band;
   double north_offset_deg = 0.0;
   std::optional<double> field_magnitude_uT;  ///< surveyed site field, if known
 

@@ -26,7 +26,7 @@
 namespace compass::db::pg {
 
 /// Schema version of the line store this build writes; older ones are migrated by writers.
-inline constexpr int kLineSchemaVersion = 1;
+inline constexpr int kLineSchemaVersion = 2;
 /// The application the version table names.
 inline constexpr const char* kLineApplication = "compass-rig line store";
 

@@ -8,6 +8,10 @@
 // limit at every position where it reported one; a unit that reported no heading at all fails
 // (it does not apply what was written). Positions steeper than calib::kMaxHeadingPitchDeg have no
 // defined heading and are left out of both.
+//
+// The guard band (configuration.md, [limits]): a unit that passes with its peak error (the
+// calibration's or its own heading's, whichever is larger) above limit - guard band is
+// MARGINAL. It still passes and is shipped; the certificate records the band and the mark.
 #pragma once
 
 #include <cstddef>
@@ -19,6 +23,7 @@
 #include "compass/calib/calibration.hpp"
 #include "compass/calib/certify.hpp"
 #include "compass/db/run_store.hpp"
+#include "compass/rig/station_config.hpp"
 
 namespace compass::rig {
 
@@ -39,15 +44,25 @@ struct CertificationResult {
   calib::Certificate certificate;  ///< the calibration's own verdict and its statistics
   UnitHeadingStats unit;
   double north_offset_deg = 0.0;
+  std::optional<double> guard_band_deg;  ///< none: no guard band configured
+  bool marginal = false;                 ///< passed, with its peak within the guard band
 
   db::Verdict verdict() const { return pass ? db::Verdict::pass : db::Verdict::fail; }
+  /// "pass", "marginal" or "fail".
+  const char* grade() const noexcept { return !pass ? "fail" : marginal ? "marginal" : "pass"; }
   /// The certificate's detail document (db::Certificate::detail_json).
   nlohmann::json detail() const;
 };
 
 /// `verification` holds the verification positions (positions of other phases are ignored).
 CertificationResult certify_positions(const calib::Calibration& calibration, const std::vector<db::Position>& verification,
-                                      double north_offset_deg, double limit_deg);
+                                      double north_offset_deg, double limit_deg,
+                                      std::optional<double> guard_band_deg = std::nullopt);
+
+/// The guard band for a calibration (deg, at most the limit; none: Kind::none). `predicted`
+/// takes the fit's predicted 1-sigma level heading error from its quality document
+/// (db::Calibration::quality_json, "predicted_heading_sigma_deg"; 0 for a method that predicts none).
+std::optional<double> guard_band_deg(const GuardBandConfig& config, const db::Calibration& calibration, double limit_deg);
 
 /// The certificate row for `result` (verdict, limit, errors, detail, the samples' SHA-256).
 db::Certificate to_db(const CertificationResult& result, db::RunId run, db::CalibrationId calibration,

@@ -44,6 +44,7 @@ struct RunResult {
   int exit_code = kExitError;
   db::RunId run_id = 0;
   std::optional<db::Verdict> verdict;
+  bool marginal = false;  ///< verdict pass within the guard band (exit code kExitPass all the same)
   double peak_error_deg = 0.0;
   double rms_error_deg = 0.0;
   std::string message;  ///< one line: why the run did not end with a verdict (empty otherwise)

@@ -27,6 +27,8 @@ struct RunSummary {
   double rms_error_deg = 0.0;
   double mean_error_deg = 0.0;
   double limit_deg = 0.0;
+  std::optional<double> guard_band_deg;  ///< none: no guard band configured
+  bool marginal = false;                 ///< passed within the guard band
   double unit_heading_peak_error_deg = 0.0;
   std::size_t verification_positions = 0;
   std::size_t verification_samples = 0;
