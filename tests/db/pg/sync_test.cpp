@@ -236,7 +236,8 @@ TEST_F(LineSync, TwoSyncsOfOneStoreAtOnceCopyEachRunOnce) {
 TEST_F(LineSync, AnOlderStoreWithoutAnIdentityIsMigratedAndCopied) {
   const auto a = station("old", 2, 50);
   test::raw_exec(a, "DROP TRIGGER store_identity_no_delete; DROP TRIGGER store_identity_no_update; "
-                    "DROP TABLE store_identity; PRAGMA user_version = 2;");
+                    "DROP TABLE store_identity; ALTER TABLE certificates DROP COLUMN marginal; "
+                    "ALTER TABLE certificates DROP COLUMN guard_band_deg; PRAGMA user_version = 2;");
   EXPECT_EQ(RunStore::open_read_only(a).store_id(), "");
   pg::Replicator replicator(conninfo_);
   const auto report = replicator.sync_once(a);
