@@ -27,6 +27,7 @@ add_library(compass_station
   src/station/run_ledger.cpp
   src/station/position_runner.cpp
   src/station/visit_order.cpp
+  src/station/encoder_track.cpp
   src/station/certification.cpp
   src/station/certificate_signing.cpp
   src/station/unit_serial.cpp

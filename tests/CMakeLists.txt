@@ -98,6 +98,7 @@ compass_add_test(test_rig
     rig/station_engine_test.cpp
     rig/signed_run_test.cpp
     rig/visit_order_test.cpp
+    rig/encoder_track_test.cpp
   LIBS compass::rig compass::drivers compass::db fmt::fmt nlohmann_json::nlohmann_json SQLite::SQLite3
        PkgConfig::libmodbus)
 target_include_directories(test_rig PRIVATE ${PROJECT_SOURCE_DIR}/rig/src ${PROJECT_SOURCE_DIR}/tests/rig
