@@ -174,12 +174,39 @@ std::vector<Position> RunStore::positions(RunId run, std::optional<Phase> phase)
         out.push_back(std::move(p));
       }
     }
-    // The samples in the same (phase, idx, ordinal) order, only their own columns per row.
+    // The samples in the same (phase, idx, ordinal) order, only their own columns per row; a
+    // store before version 4 has no samples of their own truth.
+    const bool has_truth = impl_->schema_version >= 4;
+    if (has_truth) {
+      StatementUse e(impl_->stmt(
+          "SELECT e.position_id, e.host_monotonic_ns, e.heading_deg, e.pitch_deg, e.roll_deg "
+          "FROM positions p JOIN encoder_readings e ON e.position_id = p.id "
+          "WHERE p.run_id = ?1 AND p.phase BETWEEN ?2 AND ?3 ORDER BY p.phase, p.idx, e.ordinal"));
+      e->bind(1, run);
+      e->bind(2, first);
+      e->bind(3, last);
+      std::size_t k = 0;
+      while (e->step()) {
+        const PositionId id = e->column_int(0);
+        while (k < out.size() && out[k].id != id) ++k;
+        if (k == out.size())
+          throw DbError(DbErrorKind::damaged, impl_->file() + ": encoder readings of run " + std::to_string(run) +
+                                                  " out of position order");
+        out[k].encoder_readings.push_back(
+            EncoderSample{e->column_int(1), e->column_double(2), e->column_double(3), e->column_double(4)});
+      }
+    }
     StatementUse s(impl_->stmt(
-        "SELECT s.position_id, s.sequence, s.device_time_ms, s.host_monotonic_ns, s.mag_x_uT, s.mag_y_uT, "
-        "s.mag_z_uT, s.accel_x_mps2, s.accel_y_mps2, s.accel_z_mps2, s.temperature_degC, s.unit_heading_deg "
-        "FROM positions p JOIN samples s ON s.position_id = p.id "
-        "WHERE p.run_id = ?1 AND p.phase BETWEEN ?2 AND ?3 ORDER BY p.phase, p.idx, s.ordinal"));
+        has_truth ? "SELECT s.position_id, s.sequence, s.device_time_ms, s.host_monotonic_ns, s.mag_x_uT, s.mag_y_uT, "
+                    "s.mag_z_uT, s.accel_x_mps2, s.accel_y_mps2, s.accel_z_mps2, s.temperature_degC, "
+                    "s.unit_heading_deg, s.truth_heading_deg, s.truth_pitch_deg, s.truth_roll_deg "
+                    "FROM positions p JOIN samples s ON s.position_id = p.id "
+                    "WHERE p.run_id = ?1 AND p.phase BETWEEN ?2 AND ?3 ORDER BY p.phase, p.idx, s.ordinal"
+                  : "SELECT s.position_id, s.sequence, s.device_time_ms, s.host_monotonic_ns, s.mag_x_uT, s.mag_y_uT, "
+                    "s.mag_z_uT, s.accel_x_mps2, s.accel_y_mps2, s.accel_z_mps2, s.temperature_degC, "
+                    "s.unit_heading_deg "
+                    "FROM positions p JOIN samples s ON s.position_id = p.id "
+                    "WHERE p.run_id = ?1 AND p.phase BETWEEN ?2 AND ?3 ORDER BY p.phase, p.idx, s.ordinal"));
     s->bind(1, run);
     s->bind(2, first);
     s->bind(3, last);
@@ -198,6 +225,12 @@ std::vector<Position> RunStore::positions(RunId run, std::optional<Phase> phase)
       x.accel_raw_mps2 = {s->column_double(7), s->column_double(8), s->column_double(9)};
       x.temperature_degC = s->column_double(10);
       x.unit_heading_deg = s->column_optional_double(11);
+      if (has_truth) {
+        const auto h = s->column_optional_double(12);
+        const auto p = s->column_optional_double(13);
+        const auto r = s->column_optional_double(14);
+        if (h && p && r) x.truth_deg = std::array<double, 3>{*h, *p, *r};
+      }
       out[k].samples.push_back(x);
     }
     return out;

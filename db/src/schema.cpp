@@ -29,6 +29,7 @@ std::vector<std::string> required_tables(int version) {
   std::vector<std::string> tables = {"stations", "units",        "runs",         "positions",
                                      "samples",  "calibrations", "certificates", "events"};
   if (version >= 3) tables.push_back("store_identity");
+  if (version >= 4) tables.push_back("encoder_readings");
   return tables;
 }
 
@@ -221,6 +222,30 @@ CREATE TRIGGER store_identity_no_delete BEFORE DELETE ON store_identity
   BEGIN SELECT RAISE(ABORT, 'a run store keeps its identity'); END;
 )sql";
 
+// Version 4: samples taken on the move (the sweep calibration). Each such sample carries its own
+// truth, the encoder attitude interpolated at its time of validity; the ring's raw encoder
+// readings are kept beside it, so the truths can be recomputed (e.g. with another latency).
+// The columns are nullable: stop-and-go samples, and every row of an older store, take their
+// position's truth.
+constexpr const char* kSchemaV4 = R"sql(
+ALTER TABLE samples ADD COLUMN truth_heading_deg REAL;
+ALTER TABLE samples ADD COLUMN truth_pitch_deg REAL;
+ALTER TABLE samples ADD COLUMN truth_roll_deg REAL;
+CREATE TABLE encoder_readings (
+  position_id INTEGER NOT NULL REFERENCES positions(id),
+  ordinal INTEGER NOT NULL,
+  host_monotonic_ns INTEGER NOT NULL,
+  heading_deg REAL NOT NULL,
+  pitch_deg REAL NOT NULL,
+  roll_deg REAL NOT NULL,
+  PRIMARY KEY (position_id, ordinal)
+) WITHOUT ROWID;
+CREATE TRIGGER encoder_readings_no_update BEFORE UPDATE ON encoder_readings
+  BEGIN SELECT RAISE(ABORT, 'recorded encoder readings are immutable'); END;
+CREATE TRIGGER encoder_readings_no_delete BEFORE DELETE ON encoder_readings
+  BEGIN SELECT RAISE(ABORT, 'recorded encoder readings are immutable'); END;
+)sql";
+
 void migrate_to_v3(const Connection& c) {
   c.exec(kSchemaV3);
   Statement s(c, "INSERT INTO store_identity (id, store_uuid, created_utc_ms) VALUES (1, ?1, ?2)", false);
@@ -237,8 +262,9 @@ void migrate(const Connection& connection, int from_version, int to_version) {
       [](const Connection& c) { c.exec(schema_v1().c_str()); },
       [](const Connection& c) { c.exec(kSchemaV2); },
       [](const Connection& c) { migrate_to_v3(c); },
+      [](const Connection& c) { c.exec(kSchemaV4); },
   };
-  static_assert(kSchemaVersion == 3, "add the migration for the new schema version");
+  static_assert(kSchemaVersion == 4, "add the migration for the new schema version");
   for (int v = from_version; v < to_version; ++v) {
     migrations.at(static_cast<std::size_t>(v))(connection);
     connection.exec(("PRAGMA user_version = " + std::to_string(v + 1)).c_str());

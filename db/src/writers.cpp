@@ -115,6 +115,10 @@ PositionId RunStore::record_position(RunId run, const Position& p) {
     for (double v : s.accel_raw_mps2) require_finite(v, "accel_raw_mps2", file);
     require_finite(s.temperature_degC, "temperature_degC", file);
     if (s.unit_heading_deg) require_finite(*s.unit_heading_deg, "unit_heading_deg", file);
+    if (s.truth_deg) for (double v : *s.truth_deg) require_finite(v, "a sample's truth", file);
+  }
+  for (const auto& e : p.encoder_readings) {
+    for (double v : {e.heading_deg, e.pitch_deg, e.roll_deg}) require_finite(v, "an encoder reading", file);
   }
   if (p.index < 0) throw DbError(DbErrorKind::invalid_argument, file + ": negative position index");
 
@@ -163,7 +167,8 @@ PositionId RunStore::record_position(RunId run, const Position& p) {
     StatementUse s(impl_->stmt(
         "INSERT INTO samples (position_id, ordinal, sequence, device_time_ms, host_monotonic_ns, "
         "mag_x_uT, mag_y_uT, mag_z_uT, accel_x_mps2, accel_y_mps2, accel_z_mps2, temperature_degC, "
-        "unit_heading_deg) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13)"));
+        "unit_heading_deg, truth_heading_deg, truth_pitch_deg, truth_roll_deg) "
+        "VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16)"));
     std::int64_t ordinal = 0;
     for (const auto& sample : p.samples) {
       s->bind(1, position_id);
@@ -175,6 +180,29 @@ PositionId RunStore::record_position(RunId run, const Position& p) {
       for (int k = 0; k < 3; ++k) s->bind(9 + k, sample.accel_raw_mps2[static_cast<std::size_t>(k)]);
       s->bind(12, sample.temperature_degC);
       s->bind(13, sample.unit_heading_deg);
+      for (int k = 0; k < 3; ++k) {
+        if (sample.truth_deg) {
+          s->bind(14 + k, (*sample.truth_deg)[static_cast<std::size_t>(k)]);
+        } else {
+          s->bind_null(14 + k);
+        }
+      }
+      s->run();
+      s->reset();
+    }
+  }
+  if (!p.encoder_readings.empty()) {
+    StatementUse s(impl_->stmt(
+        "INSERT INTO encoder_readings (position_id, ordinal, host_monotonic_ns, heading_deg, pitch_deg, roll_deg) "
+        "VALUES (?1, ?2, ?3, ?4, ?5, ?6)"));
+    std::int64_t ordinal = 0;
+    for (const auto& e : p.encoder_readings) {
+      s->bind(1, position_id);
+      s->bind(2, ordinal++);
+      s->bind(3, e.host_monotonic_ns);
+      s->bind(4, e.heading_deg);
+      s->bind(5, e.pitch_deg);
+      s->bind(6, e.roll_deg);
       s->run();
       s->reset();
     }

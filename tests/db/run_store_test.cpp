@@ -857,3 +857,124 @@ TEST(RunStoreSha256, TheStreamedDigestFollowsWhatTheFileHoldsAfterTampering) {
 
 }  // namespace
 }  // namespace compass::db
+
+namespace compass::db {
+namespace {
+
+// ------------------------------------------------------------------ samples on the move (v4)
+
+Position sweep_ring(std::int32_t index, int samples, int readings) {
+  Position p = test::expected_position(Phase::calibration, index, samples);
+  for (int k = 0; k < samples; ++k) {
+    p.samples[static_cast<std::size_t>(k)].truth_deg = std::array<double, 3>{359.75 * k / samples, -40.0 + 1e-3 * k, 0.0};
+  }
+  for (int k = 0; k < readings; ++k) {
+    p.encoder_readings.push_back({1'000'000'000LL + 20'000'000LL * k, 7.2 * k, -40.0, 0.0});
+  }
+  return p;
+}
+
+TEST(RunStoreSweep, SamplesKeepTheirOwnTruthAndTheRingItsEncoderReadings) {
+  auto store = RunStore::open_memory();
+  const RunId run = test::begin_test_run(store);
+  const Position ring = sweep_ring(0, 40, 50);
+  Position still = test::expected_position(Phase::verification, 0, 5);  // stop-and-go: no truth of its own
+  store.record_position(run, ring);
+  store.record_position(run, still);
+  const auto back = store.positions(run);
+  ASSERT_EQ(back.size(), 2u);
+  ASSERT_EQ(back[0].samples.size(), 40u);
+  for (std::size_t k = 0; k < 40; ++k) EXPECT_TRUE(test::same_sample(back[0].samples[k], ring.samples[k])) << k;
+  ASSERT_EQ(back[0].encoder_readings.size(), 50u);
+  for (std::size_t k = 0; k < 50; ++k) {
+    EXPECT_EQ(back[0].encoder_readings[k].host_monotonic_ns, ring.encoder_readings[k].host_monotonic_ns);
+    EXPECT_EQ(back[0].encoder_readings[k].heading_deg, ring.encoder_readings[k].heading_deg);
+    EXPECT_EQ(back[0].encoder_readings[k].pitch_deg, ring.encoder_readings[k].pitch_deg);
+  }
+  EXPECT_TRUE(back[1].encoder_readings.empty());
+  for (const auto& s : back[1].samples) EXPECT_FALSE(s.truth_deg.has_value());
+}
+
+TEST(RunStoreSweep, ANonFiniteTruthOrEncoderReadingIsRefusedAndNothingStored) {
+  auto store = RunStore::open_memory();
+  const RunId run = test::begin_test_run(store);
+  Position bad_truth = sweep_ring(0, 10, 10);
+  (*bad_truth.samples[3].truth_deg)[1] = std::nan("");
+  EXPECT_THROW(store.record_position(run, bad_truth), DbError);
+  Position bad_reading = sweep_ring(0, 10, 10);
+  bad_reading.encoder_readings[9].heading_deg = INFINITY;
+  EXPECT_THROW(store.record_position(run, bad_reading), DbError);
+  EXPECT_TRUE(store.positions(run).empty());
+  store.record_position(run, sweep_ring(0, 10, 10));  // the index is still free
+  EXPECT_EQ(store.positions(run).size(), 1u);
+}
+
+TEST(RunStoreSweep, EncoderReadingsAreImmutableInTheFile) {
+  TempDir dir;
+  const auto file = dir / "sweep.db";
+  {
+    auto store = RunStore::open(file);
+    const RunId run = test::begin_test_run(store);
+    store.record_position(run, sweep_ring(0, 10, 10));
+  }
+  for (const char* sql : {"UPDATE encoder_readings SET heading_deg = 1", "DELETE FROM encoder_readings",
+                          "UPDATE samples SET truth_heading_deg = 1"}) {
+    sqlite3* db = nullptr;
+    ASSERT_EQ(sqlite3_open(file.c_str(), &db), SQLITE_OK);
+    char* err = nullptr;
+    EXPECT_EQ(sqlite3_exec(db, sql, nullptr, nullptr, &err), SQLITE_CONSTRAINT) << sql;
+    EXPECT_NE(std::string(err ? err : "").find("immutable"), std::string::npos) << sql;
+    sqlite3_free(err);
+    sqlite3_close(db);
+  }
+  EXPECT_EQ(raw_int(file, "SELECT count(*) FROM encoder_readings"), 10);
+}
+
+// A version-3 store (made by the migrations themselves) with a stop-and-go position: read-only
+// it reads as before; opened for writing it is migrated, keeps every sample and takes rings.
+TEST(RunStoreMigration, AVersion3StoreMigratesToSamplesOfTheirOwnTruth) {
+  TempDir dir;
+  const auto file = dir / "v3.db";
+  {
+    detail::Connection c(file.string(), SQLITE_OPEN_READWRITE | SQLITE_OPEN_CREATE);
+    c.exec("PRAGMA journal_mode = WAL");
+    c.exec("BEGIN");
+    detail::migrate(c, 0, 3);
+    c.exec("COMMIT");
+  }
+  test::raw_exec(file,
+                 "INSERT INTO stations (station_id, created_utc_ms) VALUES ('st1', 1);"
+                 "INSERT INTO units (serial, first_seen_utc_ms, last_seen_utc_ms) VALUES ('OLD-1', 1, 1);"
+                 "INSERT INTO runs (unit_id, station_id, state, started_utc_ms, software_version, git_revision, "
+                 "config_text, config_sha256, north_offset_deg, max_heading_error_deg) VALUES "
+                 "(1, 1, 'running', 1, '0.1', 'r', '', '', 0, 0.5);"
+                 "INSERT INTO positions (run_id, phase, idx, commanded_heading_deg, commanded_pitch_deg, "
+                 "commanded_roll_deg, truth_heading_deg, truth_pitch_deg, truth_roll_deg, settle_time_ms, "
+                 "recorded_utc_ms, sample_count) VALUES (1, 'calibration', 0, 10, 0, 0, 10.01, 0, 0, 500, 1, 2);"
+                 "INSERT INTO samples (position_id, ordinal, sequence, device_time_ms, host_monotonic_ns, mag_x_uT, "
+                 "mag_y_uT, mag_z_uT, accel_x_mps2, accel_y_mps2, accel_z_mps2, temperature_degC) VALUES "
+                 "(1, 0, 5, 100, 1000, 20, 1, 40, 0, 0, -9.8, 25), (1, 1, 6, 200, 2000, 20, 1, 40, 0, 0, -9.8, 25);");
+  ASSERT_EQ(raw_int(file, "PRAGMA user_version"), 3);
+  {
+    auto ro = RunStore::open(file, RunStore::Mode::read_only);
+    EXPECT_EQ(ro.schema_version(), 3);
+    const auto positions = ro.positions(1);
+    ASSERT_EQ(positions.size(), 1u);
+    ASSERT_EQ(positions[0].samples.size(), 2u);
+    EXPECT_FALSE(positions[0].samples[0].truth_deg.has_value());
+  }
+  auto store = RunStore::open(file);
+  EXPECT_EQ(store.schema_version(), kSchemaVersion);
+  EXPECT_EQ(store.integrity_check(), "ok");
+  const auto positions = store.positions(1);
+  ASSERT_EQ(positions.size(), 1u);
+  ASSERT_EQ(positions[0].samples.size(), 2u);
+  EXPECT_EQ(positions[0].samples[1].sequence, 6);
+  EXPECT_FALSE(positions[0].samples[1].truth_deg.has_value());
+  store.record_position(1, sweep_ring(1, 5, 5));
+  ASSERT_EQ(store.positions(1).size(), 2u);
+  EXPECT_TRUE(store.positions(1)[1].samples[0].truth_deg.has_value());
+}
+
+}  // namespace
+}  // namespace compass::db

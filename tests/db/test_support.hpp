@@ -48,7 +48,7 @@ inline bool same_sample(const Sample& a, const Sample& b) {
   return a.sequence == b.sequence && a.device_time_ms == b.device_time_ms &&
          a.host_monotonic_ns == b.host_monotonic_ns && a.mag_raw_uT == b.mag_raw_uT &&
          a.accel_raw_mps2 == b.accel_raw_mps2 && a.temperature_degC == b.temperature_degC &&
-         a.unit_heading_deg == b.unit_heading_deg;
+         a.unit_heading_deg == b.unit_heading_deg && a.truth_deg == b.truth_deg;
 }
 
 inline std::string read_bytes(const std::filesystem::path& p) {

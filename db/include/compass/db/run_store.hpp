@@ -53,7 +53,7 @@ using CertificateId = std::int64_t;
 using EventId = std::int64_t;
 
 /// Current schema version (PRAGMA user_version) this build writes; older stores are migrated.
-inline constexpr int kSchemaVersion = 3;
+inline constexpr int kSchemaVersion = 4;
 /// PRAGMA application_id of a compass-rig run store ("CMPS").
 inline constexpr std::int32_t kApplicationId = 0x434D5053;
 
@@ -138,6 +138,18 @@ struct Sample {
   std::array<double, 3> accel_raw_mps2{};  ///< body FRD specific force, m/s^2
   double temperature_degC = 0.0;
   std::optional<double> unit_heading_deg;  ///< heading the unit computed itself, if it has a cal
+  /// A sample taken on the move (a sweep ring): the encoder attitude at its time of validity
+  /// (heading [0, 360), pitch, roll; deg, from the encoder's zero like the position's truth),
+  /// interpolated between the encoder readings around it. Empty: the position's truth applies.
+  std::optional<std::array<double, 3>> truth_deg;
+};
+
+/// One raw encoder reading taken during a sweep ring, on the host's steady clock.
+struct EncoderSample {
+  std::int64_t host_monotonic_ns = 0;  ///< host steady clock when the reply arrived
+  double heading_deg = 0.0;            ///< [0, 360)
+  double pitch_deg = 0.0;
+  double roll_deg = 0.0;
 };
 
 /// One turntable position and every sample taken there. Stored atomically with its samples.
@@ -154,6 +166,9 @@ struct Position {
   double settle_time_ms = 0.0;     ///< time from the move command to in-position and settled
   std::int64_t recorded_utc_ms = 0;  ///< 0: now
   std::vector<Sample> samples;       ///< in the order they were received
+  /// A sweep ring: every encoder reading taken through it, in order (the samples' truths are
+  /// interpolated from them); empty for a stop-and-go position.
+  std::vector<EncoderSample> encoder_readings;
 };
 
 /// Last committed position of each phase of a run: where a resumed run continues.
