@@ -28,6 +28,8 @@ add_library(compass_station
   src/station/position_runner.cpp
   src/station/visit_order.cpp
   src/station/encoder_track.cpp
+  src/station/sweep_runner.cpp
+  src/station/latency_estimate.cpp
   src/station/certification.cpp
   src/station/certificate_signing.cpp
   src/station/unit_serial.cpp

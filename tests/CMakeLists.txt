@@ -99,6 +99,8 @@ compass_add_test(test_rig
     rig/signed_run_test.cpp
     rig/visit_order_test.cpp
     rig/encoder_track_test.cpp
+    rig/sweep_run_test.cpp
+    rig/latency_estimate_test.cpp
   LIBS compass::rig compass::drivers compass::db fmt::fmt nlohmann_json::nlohmann_json SQLite::SQLite3
        PkgConfig::libmodbus)
 target_include_directories(test_rig PRIVATE ${PROJECT_SOURCE_DIR}/rig/src ${PROJECT_SOURCE_DIR}/tests/rig

@@ -49,8 +49,14 @@ std::vector<calib::Sample> to_calib_samples(const std::vector<db::Position>& pos
       calib::Sample c;
       c.mag_raw_uT = {s.mag_raw_uT[0], s.mag_raw_uT[1], s.mag_raw_uT[2]};
       c.accel_raw_mps2 = {s.accel_raw_mps2[0], s.accel_raw_mps2[1], s.accel_raw_mps2[2]};
-      c.truth = truth;
-      c.position_index = p.index;
+      if (s.truth_deg) {  // taken on the move: its own truth, no position to group it with
+        const auto& t = *s.truth_deg;
+        c.truth = calib::Attitude{calib::wrap_deg_360(t[0] + north_offset_deg), t[1], t[2]};
+        c.position_index = -1;
+      } else {
+        c.truth = truth;
+        c.position_index = p.index;
+      }
       out.push_back(c);
     }
   }

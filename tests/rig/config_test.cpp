@@ -320,3 +320,64 @@ TEST(TomlReader, TypedGettersCheckTypesAndRecordKnownKeys) {
 
 }  // namespace
 }  // namespace compass::rig
+
+namespace compass::rig {
+namespace {
+
+TEST(StationConfig, SweepKeysHaveDocumentedDefaultsAndAreWrittenBack) {
+  const StationConfig d = parse_station_config("", "station.toml");
+  EXPECT_EQ(d.schedule.mode, "stop-and-go");
+  EXPECT_FALSE(d.schedule.sweep());
+  EXPECT_EQ(d.schedule.sweep_pitches_deg, (std::vector<double>{-40.0, 0.0, 40.0}));
+  EXPECT_DOUBLE_EQ(d.schedule.sweep_rate_deg_s, 20.0);
+  EXPECT_FALSE(d.compass.latency_ms.has_value());
+
+  const StationConfig c = parse_station_config(
+      "[compass]\nlatency_ms = 25\n[schedule]\nmode = \"sweep\"\nsweep_pitches_deg = [-30, 0, 0, 30.5]\n"
+      "sweep_rate_deg_s = 12.5\n",
+      "station.toml");
+  EXPECT_TRUE(c.schedule.sweep());
+  EXPECT_EQ(c.schedule.sweep_pitches_deg, (std::vector<double>{-30.0, 0.0, 0.0, 30.5}));
+  EXPECT_DOUBLE_EQ(c.schedule.sweep_rate_deg_s, 12.5);
+  ASSERT_TRUE(c.compass.latency_ms.has_value());
+  EXPECT_DOUBLE_EQ(*c.compass.latency_ms, 25.0);
+  const StationConfig back = parse_station_config(to_toml(c), "effective.toml");
+  EXPECT_EQ(back.schedule.mode, "sweep");
+  EXPECT_EQ(back.schedule.sweep_pitches_deg, c.schedule.sweep_pitches_deg);
+  EXPECT_DOUBLE_EQ(back.schedule.sweep_rate_deg_s, 12.5);
+  EXPECT_EQ(back.compass.latency_ms, c.compass.latency_ms);
+
+  // a slower table lowers the default rate with it
+  const StationConfig slow = parse_station_config("[turntable]\nmax_rate_deg_per_s = 8\n", "station.toml");
+  EXPECT_DOUBLE_EQ(slow.schedule.sweep_rate_deg_s, 8.0);
+}
+
+TEST(StationConfig, SweepKeysOutOfBoundsAreOneLineErrorsWithTheirLine) {
+  EXPECT_EQ(error_of("[schedule]\nmode = \"spin\"\n").find("station.toml: [schedule] mode: expected one of"), 0u);
+  EXPECT_EQ(error_of("[schedule]\nsweep_rate_deg_s = 30\n"),
+            "station.toml: [schedule] sweep_rate_deg_s: must be at most the table's heading rate limit (20 deg/s: "
+            "[turntable] max_rate_deg_per_s and heading_rate_deg_per_s), got 30 (line 2)");
+  EXPECT_NE(error_of("[turntable]\nheading_rate_deg_per_s = 10\n[schedule]\nsweep_rate_deg_s = 15\n")
+                .find("heading rate limit (10 deg/s"),
+            std::string::npos);
+  EXPECT_EQ(error_of("[schedule]\nsweep_rate_deg_s = 0\n").find("station.toml: [schedule] sweep_rate_deg_s: expected"), 0u);
+  EXPECT_EQ(error_of("[schedule]\n\nsweep_pitches_deg = [0]\n"),
+            "station.toml: [schedule] sweep_pitches_deg: expected at least 2 rings (the directions alternate, so both "
+            "are turned), got 1 (line 3)");
+  EXPECT_EQ(error_of("[turntable]\npitch_max_deg = 30\n[schedule]\npreset = \"level36\"\nsweep_pitches_deg = [0, 40]\n"
+                     "[verify]\npreset = \"three-axis\"\n"),
+            "station.toml: [schedule] sweep_pitches_deg: ring 2 at pitch 40 is outside the turntable travel: pitch "
+            "-90..30 (line 5)");
+  EXPECT_EQ(error_of("[schedule]\nsweep_pitches_deg = [0, \"a\"]\n").find("station.toml: [schedule] sweep_pitches_deg: "
+                                                                          "expected an array of numbers"),
+            0u);
+  EXPECT_NE(error_of("[turntable]\nheading_min_deg = -270\nheading_max_deg = 270\n[schedule]\nmode = \"sweep\"\n")
+                .find("[schedule] mode: the sweep turns the heading axis through whole turns"),
+            std::string::npos);
+  EXPECT_EQ(error_of("[compass]\nlatency_ms = -1\n").find("station.toml: [compass] latency_ms: expected"), 0u);
+  EXPECT_EQ(error_of("[verify]\nmode = \"sweep\"\n").find("station.toml: [verify] mode: unknown key"), 0u)
+      << error_of("[verify]\nmode = \"sweep\"\n");
+}
+
+}  // namespace
+}  // namespace compass::rig

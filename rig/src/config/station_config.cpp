@@ -45,7 +45,8 @@ void read_link(TomlSection& s, ModbusLinkConfig& link) {
   }
 }
 
-void read_schedule(TomlSection& s, ScheduleConfig& schedule, const std::string& default_preset) {
+void read_schedule(TomlSection& s, ScheduleConfig& schedule, const std::string& default_preset,
+                   const TurntableConfig* sweep_table = nullptr) {
   const std::optional<std::string> preset = s.get_optional_string("preset");
   const std::optional<std::string> file = s.get_optional_string("file");
   if (preset && file) s.fail("file", "give either preset or file, not both");
@@ -67,6 +68,34 @@ void read_schedule(TomlSection& s, ScheduleConfig& schedule, const std::string& 
   schedule.samples_per_position =
       static_cast<int>(s.get_int("samples_per_position", schedule.samples_per_position, 1, 10'000));
   schedule.order = s.get_choice("order", schedule.order, {"optimised", "as-listed"});
+  if (sweep_table == nullptr) return;  // [verify]: always stop-and-go, no sweep keys
+  const TurntableConfig& t = *sweep_table;
+  schedule.mode = s.get_choice("mode", schedule.mode, {"stop-and-go", "sweep"});
+  schedule.sweep_pitches_deg = s.get_double_array("sweep_pitches_deg", schedule.sweep_pitches_deg, -90.0, 90.0);
+  if (schedule.sweep_pitches_deg.size() < 2) {
+    s.fail("sweep_pitches_deg", fmt::format("expected at least 2 rings (the directions alternate, so both are turned), "
+                                            "got {}",
+                                            schedule.sweep_pitches_deg.size()));
+  }
+  for (std::size_t k = 0; k < schedule.sweep_pitches_deg.size(); ++k) {
+    const double p = schedule.sweep_pitches_deg[k];
+    if (p < t.travel.pitch_min_deg || p > t.travel.pitch_max_deg) {
+      s.fail("sweep_pitches_deg", fmt::format("ring {} at pitch {:g} is outside the turntable travel: pitch {:g}..{:g}",
+                                              k + 1, p, t.travel.pitch_min_deg, t.travel.pitch_max_deg));
+    }
+  }
+  const double rate_limit = std::min(t.max_rate_deg_per_s, t.heading_motion.rate_deg_per_s);
+  schedule.sweep_rate_deg_s = s.get_double("sweep_rate_deg_s", std::min(schedule.sweep_rate_deg_s, rate_limit), 0.1, 6553.5);
+  if (schedule.sweep_rate_deg_s > rate_limit) {
+    s.fail("sweep_rate_deg_s", fmt::format("must be at most the table's heading rate limit ({:g} deg/s: [turntable] "
+                                           "max_rate_deg_per_s and heading_rate_deg_per_s), got {:g}",
+                                           rate_limit, schedule.sweep_rate_deg_s));
+  }
+  if (schedule.sweep() && t.heading_min_deg) {
+    s.fail("mode", fmt::format("the sweep turns the heading axis through whole turns and needs a freely turning "
+                               "one, but [turntable] heading_min_deg/heading_max_deg ({:g}..{:g}) wrap its cable",
+                               *t.heading_min_deg, *t.heading_max_deg));
+  }
 }
 
 std::string trim(std::string_view text) {
@@ -307,6 +336,7 @@ StationConfig parse_station_config(std::string_view text, const std::string& sou
     k.reply_timeout_ms = static_cast<int>(s.get_int("reply_timeout_ms", k.reply_timeout_ms, 10, 60'000));
     k.stream_rate_hz = static_cast<int>(s.get_int("stream_rate_hz", k.stream_rate_hz, 1, 1000));
     k.sample_timeout_ms = static_cast<int>(s.get_int("sample_timeout_ms", k.sample_timeout_ms, 10, 600'000));
+    if (s.has("latency_ms")) k.latency_ms = s.get_double("latency_ms", 0.0, 0.0, 1000.0);
     k.reopen_timeout_s = static_cast<int>(s.get_int("reopen_timeout_s", k.reopen_timeout_s, 1, 86'400));
     drivers::PlausibilityLimits& p = k.plausibility;
     p.max_abs_mag_uT = s.get_double("max_abs_mag_uT", p.max_abs_mag_uT, 1.0, 1e6);
@@ -321,7 +351,7 @@ StationConfig parse_station_config(std::string_view text, const std::string& sou
   }
   {
     TomlSection s = doc.section("schedule");
-    read_schedule(s, c.schedule, "paper46");
+    read_schedule(s, c.schedule, "paper46", &c.turntable);
     s.check_unknown();
   }
   {
@@ -409,6 +439,12 @@ void write_schedule(std::ostringstream& out, const ScheduleConfig& s) {
   out << "order = " << config::toml_quote(s.order) << "\n";
 }
 
+void write_sweep(std::ostringstream& out, const ScheduleConfig& s) {
+  out << "mode = " << config::toml_quote(s.mode) << "\nsweep_pitches_deg = [";
+  for (std::size_t k = 0; k < s.sweep_pitches_deg.size(); ++k) out << (k ? ", " : "") << num(s.sweep_pitches_deg[k]);
+  out << "]\nsweep_rate_deg_s = " << num(s.sweep_rate_deg_s) << "\n";
+}
+
 }  // namespace
 
 std::string to_toml(const StationConfig& c) {
@@ -449,8 +485,10 @@ std::string to_toml(const StationConfig& c) {
   const drivers::PlausibilityLimits& p = c.compass.plausibility;
   out << "max_abs_mag_uT = " << num(p.max_abs_mag_uT) << "\nmax_abs_accel_mps2 = " << num(p.max_abs_accel_mps2) << "\n";
   out << "min_temperature_c = " << num(p.min_temperature_c) << "\nmax_temperature_c = " << num(p.max_temperature_c) << "\n";
+  if (c.compass.latency_ms) out << "latency_ms = " << num(*c.compass.latency_ms) << "\n";
   out << "\n[schedule]\n";
   write_schedule(out, c.schedule);
+  write_sweep(out, c.schedule);
   out << "\n[verify]\n";
   write_schedule(out, c.verify);
   out << "\n[limits]\nmax_heading_error_deg = " << num(c.max_heading_error_deg) << "\n";

@@ -6,14 +6,17 @@
 
 #include <boost/asio/dispatch.hpp>
 #include <fmt/format.h>
+#include <nlohmann/json.hpp>
 
 #include "calibration_io.hpp"
 #include "compass/calib/calibration.hpp"
 #include "compass/rig/station/certification.hpp"
 #include "compass/rig/station/heartbeat.hpp"
+#include "compass/rig/station/latency_estimate.hpp"
 #include "compass/rig/station/position_runner.hpp"
 #include "compass/rig/station/run_log.hpp"
 #include "compass/rig/station/run_summary.hpp"
+#include "compass/rig/station/sweep_runner.hpp"
 #include "compass/rig/station/table_link.hpp"
 #include "compass/rig/station/unit_link.hpp"
 #include "records.hpp"
@@ -33,7 +36,8 @@ struct StationEngine::UnitRun {
         heartbeat(e.executor_, e.config_, stop, log),
         unit(e.executor_, e.config_, r.unit_serial, stop, log),
         ledger(e.config_, e.recorder_, log),
-        runner(e.config_, table, unit, e.recorder_, ledger, log, stop) {}
+        runner(e.config_, table, unit, e.recorder_, ledger, log, stop),
+        sweep(e.executor_, e.config_, table, unit, e.recorder_, ledger, log, stop) {}
 
   const UnitRequest& request;
   StopToken stop;
@@ -43,6 +47,7 @@ struct StationEngine::UnitRun {
   UnitLink unit;
   RunLedger ledger;
   PositionRunner runner;
+  SweepRunner sweep;
   std::optional<db::Calibration> calibration;
   RunResult result;
   SteadyClock::time_point started = SteadyClock::now();
@@ -77,7 +82,9 @@ asio::awaitable<RunResult> StationEngine::run_unit(const UnitRequest& request) {
   recorder_.start_run();
   UnitRun run(*this, request);
   run.result.db_path = store_.path();
-  run.log.set_remaining(static_cast<int>(config_.schedule.positions.size() + config_.verify.positions.size()));
+  const std::size_t calibration_count =
+      config_.schedule.sweep() ? config_.schedule.sweep_pitches_deg.size() : config_.schedule.positions.size();
+  run.log.set_remaining(static_cast<int>(calibration_count + config_.verify.positions.size()));
   std::exception_ptr failure;
   try {
     run.log.progress("connecting");
@@ -96,7 +103,11 @@ asio::awaitable<RunResult> StationEngine::run_unit(const UnitRequest& request) {
     }
     co_await run.table.prepare();
     co_await run.unit.start_streaming();
-    co_await run.runner.run_phase(db::Phase::calibration, config_.schedule);
+    if (config_.schedule.sweep()) {
+      co_await run.sweep.run_calibration();
+    } else {
+      co_await run.runner.run_phase(db::Phase::calibration, config_.schedule);
+    }
     co_await calibrate_and_write(run);
     co_await run.runner.run_phase(db::Phase::verification, config_.verify);
     co_await certify_and_finish(run);
@@ -116,6 +127,8 @@ asio::awaitable<void> StationEngine::calibrate_and_write(UnitRun& run) {
     std::optional<db::Calibration> calibration;
     std::string event;    ///< a new calibration was fitted and stored
     std::string failure;  ///< why it could not be fitted
+    std::string latency;  ///< the sweep's latency estimate (event detail)
+    bool latency_estimated = true;
   };
   const db::RunId run_id = run.ledger.run_id();
   const double north_offset_deg = run.ledger.north_offset_deg();
@@ -126,10 +139,30 @@ asio::awaitable<void> StationEngine::calibrate_and_write(UnitRun& run) {
     f.calibration = store.run_calibration(run_id);  // a resumed run keeps the one it wrote
     if (f.calibration) return f;
     const auto positions = store.positions(run_id, db::Phase::calibration);
-    const auto samples = to_calib_samples(positions, north_offset_deg);
-    const calib::Method method = calib::parse_method(config.method).value_or(calib::Method::automatic);
     calib::CalibrationOptions options;
     options.field_magnitude_uT = config.field_magnitude_uT;
+    // A sweep: the truths at the latency the rings themselves give, from the prior on.
+    std::optional<LatencyEstimate> latency;
+    std::vector<calib::Sample> samples;
+    if (config.schedule.sweep()) {
+      const double prior_ms = config.compass.latency_ms.value_or(0.0);
+      latency = estimate_latency(positions, north_offset_deg, prior_ms, options);
+      if (latency->status == calib::FitStatus::ok) {
+        samples = retimed_samples(positions, north_offset_deg, latency->latency_ms);
+        f.latency = fmt::format("sample latency {:.2f} ms (standard error {:.2f} ms, {} rounds from {:g} ms, {} samples)",
+                                latency->latency_ms, latency->standard_error_ms, latency->rounds, prior_ms,
+                                latency->samples);
+      } else {
+        f.latency_estimated = false;
+        f.latency = fmt::format("sample latency not estimated ({}: {}); the truths at {:g} ms are used",
+                                calib::to_string(latency->status), latency->message, prior_ms);
+        latency->latency_ms = prior_ms;
+        samples = to_calib_samples(positions, north_offset_deg);
+      }
+    } else {
+      samples = to_calib_samples(positions, north_offset_deg);
+    }
+    const calib::Method method = calib::parse_method(config.method).value_or(calib::Method::automatic);
     const calib::CalibrationOutcome outcome = calib::calibrate(samples, method, options);
     if (outcome.status != calib::FitStatus::ok) {
       f.failure = fmt::format("calibration ({}) failed: {}: {}", config.method, calib::to_string(outcome.status),
@@ -138,6 +171,18 @@ asio::awaitable<void> StationEngine::calibrate_and_write(UnitRun& run) {
     }
     const calib::Calibration& cal = outcome.calibration;
     db::Calibration d = to_db(cal, outcome.status, run_id, serial, db::Source::run);
+    if (latency) {  // stored with the calibration: its truths rest on it
+      const nlohmann::json entry = {{"latency_ms", latency->latency_ms},
+                                    {"standard_error_ms", latency->standard_error_ms},
+                                    {"estimated", latency->status == calib::FitStatus::ok},
+                                    {"rounds", latency->rounds}};
+      nlohmann::json quality = nlohmann::json::parse(d.quality_json);
+      quality["sample_latency"] = entry;
+      d.quality_json = quality.dump();
+      nlohmann::json doc = nlohmann::json::parse(d.calibration_json);
+      doc["quality"]["sample_latency"] = entry;
+      d.calibration_json = doc.dump(2, ' ', false, nlohmann::json::error_handler_t::replace);
+    }
     d.id = store.store_calibration(d);
     f.calibration = d;
     f.event = fmt::format("method {}: {} samples used, {} rejected, field {:.2f} uT, dip {:.2f} deg", d.method,
@@ -146,6 +191,10 @@ asio::awaitable<void> StationEngine::calibrate_and_write(UnitRun& run) {
     return f;
   });
   if (!fitted.failure.empty()) throw FitFailed(fitted.failure);
+  if (!fitted.latency.empty()) {
+    run.log.event(fitted.latency_estimated ? db::EventLevel::info : db::EventLevel::warning, "sample_latency",
+                  fitted.latency);
+  }
   if (!fitted.event.empty()) run.log.event(db::EventLevel::info, "calibration", fitted.event);
   run.calibration = fitted.calibration;
   run.runner.set_calibration(from_db(*run.calibration));

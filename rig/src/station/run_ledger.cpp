@@ -171,7 +171,9 @@ void RunLedger::mark_committed(db::Phase phase, int index) {
 }
 
 int RunLedger::remaining() const {
-  const int cal_left = static_cast<int>(config_.schedule.positions.size() - resume_.calibration_indices.size());
+  const std::size_t cal_count =
+      config_.schedule.sweep() ? config_.schedule.sweep_pitches_deg.size() : config_.schedule.positions.size();
+  const int cal_left = static_cast<int>(cal_count) - static_cast<int>(resume_.calibration_indices.size());
   const int ver_left = static_cast<int>(config_.verify.positions.size() - resume_.verification_indices.size());
   return std::max(0, cal_left) + std::max(0, ver_left);
 }

@@ -397,6 +397,21 @@ asio::awaitable<double> TableLink::move_and_settle(const AxisAngles& setpoint) {
   }
 }
 
+asio::awaitable<void> TableLink::command_move(const AxisAngles& setpoint) {
+  if (!table_->travel().contains(setpoint)) {
+    throw DeviceFailure(make_error_code(Errc::out_of_travel),
+                        fmt::format("setpoint (heading {:g}, pitch {:g}, roll {:g}) is outside the travel", setpoint.heading_deg,
+                                    setpoint.pitch_deg, setpoint.roll_deg));
+  }
+  const Operation op = [&] { return table_->async_move_to(setpoint); };
+  co_await call(Device::turntable, "move", op, Access::command);
+}
+
+asio::awaitable<void> TableLink::set_max_rate(double rate_deg_per_s) {
+  const Operation op = [&] { return table_->async_set_max_rate(rate_deg_per_s); };
+  co_await call(Device::turntable, "set max rate", op, Access::command);
+}
+
 asio::awaitable<std::error_code> TableLink::stop() { co_return co_await table_->async_stop(); }
 
 }  // namespace compass::rig

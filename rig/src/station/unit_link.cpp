@@ -137,6 +137,38 @@ asio::awaitable<std::vector<db::Sample>> UnitLink::collect_samples(int count) {
   co_return samples;
 }
 
+asio::awaitable<void> UnitLink::collect_until(const bool& done, std::vector<db::Sample>& out) {
+  co_await unit_->async_discard_pending();
+  const auto started = SteadyClock::now();
+  const std::uint64_t epoch = serial_epoch_;
+  while (!done) {
+    stop_.check();
+    auto r = co_await unit_->async_next_sample(milliseconds{config_.compass.sample_timeout_ms});
+    if (!r) {
+      if (!drivers::is_retryable(r.error) && r.error != Errc::open_failed) {
+        throw DeviceFailure(r.error, fmt::format("unit on {}: {}", config_.compass.port, r.error.message()));
+      }
+      const std::string why = r.error == Errc::timeout
+                                  ? fmt::format("no sample from the unit for {} ms", config_.compass.sample_timeout_ms)
+                                  : fmt::format("serial link: {}", r.error.message());
+      co_await reopen(why);
+    }
+    if (serial_epoch_ != epoch) throw RestartPosition{"serial port reopened while sweeping"};
+    if (!r) continue;
+    const drivers::CompassSample& s = r.value;
+    if (s.host_time < started) continue;
+    db::Sample d;
+    d.sequence = static_cast<std::int64_t>(s.sequence);
+    d.device_time_ms = static_cast<std::int64_t>(s.device_time_ms);
+    d.host_monotonic_ns = steady_ns(s.host_time);
+    d.mag_raw_uT = s.mag_raw_uT;
+    d.accel_raw_mps2 = s.accel_raw_mps2;
+    d.temperature_degC = s.temperature_c;
+    d.unit_heading_deg = s.unit_heading_deg;
+    out.push_back(d);
+  }
+}
+
 asio::awaitable<void> UnitLink::write_calibration(const drivers::UnitCalibration& wanted) {
   Backoff backoff(unit_policy(config_.compass));
   for (;;) {

@@ -85,6 +85,9 @@ struct CompassConfig {
   /// Samples with a value outside these are dropped and counted, never recorded
   /// (docs/serial-protocol.md#plausibility); for drivers::CompassLinkConfig::plausibility.
   drivers::PlausibilityLimits plausibility;
+  /// A prior for the unit's sample latency (ms: its time of validity before its arrival at the
+  /// host, transport included); the sweep estimates it from its own data and starts there.
+  std::optional<double> latency_ms;
 };
 
 /// A schedule: a preset name or a positions CSV (heading_deg,pitch_deg,roll_deg).
@@ -96,6 +99,19 @@ struct ScheduleConfig {
   /// "as-listed": in the schedule's own order.
   std::string order = "optimised";
   std::vector<drivers::AxisAngles> positions;  ///< resolved (load_station_config fills it)
+  /// "stop-and-go": position by position; "sweep" ([schedule] only): the calibration phase
+  /// turns the heading axis continuously through one ring per sweep_pitches_deg entry.
+  std::string mode = "stop-and-go";
+  /// The sweep's rings, one full heading turn each at its pitch, taken in this order with the
+  /// direction alternating (clockwise first), so a latency shows as opposite biases.
+  std::vector<double> sweep_pitches_deg = kDefaultSweepPitchesDeg;
+  double sweep_rate_deg_s = 20.0;  ///< heading rate through a ring
+
+  /// Chosen with the fit's covariance (docs/calibration.md, "Sweep"): of three-ring sets at
+  /// pitches -p, 0, p, the bound on the level RMS heading error is flat for p = 20..40 deg and
+  /// rises beyond; 40 keeps the tilted rings off the verification's 30 deg tilt.
+  static inline const std::vector<double> kDefaultSweepPitchesDeg = {-40.0, 0.0, 40.0};
+  bool sweep() const { return mode == "sweep"; }
 };
 
 struct StationConfig {

@@ -91,6 +91,12 @@ class TableLink {
   /// until the encoder has stayed inside the in-position window for the settle time; returns
   /// the time from the command to settled (ms). A reconnect meanwhile commands it again.
   boost::asio::awaitable<double> move_and_settle(const drivers::AxisAngles& setpoint);
+  /// Commands `setpoint` without waiting for it (a sweep's next waypoint; the table goes on at
+  /// its rate); refused before anything is sent when outside the travel.
+  boost::asio::awaitable<void> command_move(const drivers::AxisAngles& setpoint);
+  /// Writes the table's max rate (deg/s): a sweep's rate, and back to [turntable]
+  /// max_rate_deg_per_s after it.
+  boost::asio::awaitable<void> set_max_rate(double rate_deg_per_s);
   /// One stop command, no retries (the run is ending or a position is repeated).
   boost::asio::awaitable<std::error_code> stop();
 

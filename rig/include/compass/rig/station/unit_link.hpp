@@ -46,6 +46,10 @@ class UnitLink {
   /// Drops what arrived before, then collects `count` samples; throws RestartPosition when the
   /// port had to be reopened meanwhile.
   boost::asio::awaitable<std::vector<db::Sample>> collect_samples(int count);
+  /// Every sample that arrives from now on, appended to `out` in order, until `done` is set
+  /// (checked at each sample); samples that arrived before the call are discarded. Throws
+  /// RestartPosition when the port is reopened meanwhile (the samples since are incomplete).
+  boost::asio::awaitable<void> collect_until(const bool& done, std::vector<db::Sample>& out);
   /// Writes the calibration and reads it back (written again after a read-back that differs).
   boost::asio::awaitable<void> write_calibration(const drivers::UnitCalibration& calibration);
 
