@@ -63,9 +63,16 @@ asio::awaitable<void> RunLedger::begin(const drivers::UnitIdentity& identity, co
       out.north_offset_deg = unfinished->north_offset_deg;
       out.limit_deg = unfinished->max_heading_error_deg;
       out.resume = store.resume_point(out.run_id);
-      // The schedule must be the one the run was started with.
+      // The schedule must be the one the run was started with. A sweep's calibration positions
+      // are its rings, each stored at its start (heading 0, the ring's pitch).
+      std::vector<drivers::AxisAngles> rings;
+      if (config.schedule.sweep()) {
+        for (double pitch_deg : config.schedule.sweep_pitches_deg) rings.push_back({0.0, pitch_deg, 0.0});
+      }
       for (const db::Position& p : store.positions(out.run_id)) {
-        const auto& list = p.phase == db::Phase::calibration ? config.schedule.positions : config.verify.positions;
+        const auto& list = p.phase == db::Phase::verification ? config.verify.positions
+                           : config.schedule.sweep()          ? rings
+                                                              : config.schedule.positions;
         if (p.index < 0 || static_cast<std::size_t>(p.index) >= list.size() ||
             !same_setpoint(list[static_cast<std::size_t>(p.index)], p)) {
           out.schedule_mismatch = fmt::format(
