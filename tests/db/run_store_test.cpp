@@ -773,7 +773,7 @@ TEST(RunStoreMigration, AVersion3StoreMigratesToVersion4ItsCertificatesHaveNoGua
     EXPECT_FALSE(store.run_certificate(2)->guard_band_deg);
   }
   auto store = RunStore::open(file);
-  EXPECT_EQ(store.schema_version(), 4);
+  EXPECT_EQ(store.schema_version(), kSchemaVersion);  // through version 4 (the guard band) and on
   EXPECT_EQ(store.integrity_check(), "ok");
   for (const auto& c : store.certificates(2)) {
     EXPECT_FALSE(c.guard_band_deg);

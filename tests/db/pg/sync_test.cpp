@@ -237,7 +237,10 @@ TEST_F(LineSync, AnOlderStoreWithoutAnIdentityIsMigratedAndCopied) {
   const auto a = station("old", 2, 50);
   test::raw_exec(a, "DROP TRIGGER store_identity_no_delete; DROP TRIGGER store_identity_no_update; "
                     "DROP TABLE store_identity; ALTER TABLE certificates DROP COLUMN marginal; "
-                    "ALTER TABLE certificates DROP COLUMN guard_band_deg; PRAGMA user_version = 2;");
+                    "ALTER TABLE certificates DROP COLUMN guard_band_deg; DROP TRIGGER encoder_readings_no_update; "
+                    "DROP TRIGGER encoder_readings_no_delete; DROP TABLE encoder_readings; "
+                    "ALTER TABLE samples DROP COLUMN truth_heading_deg; ALTER TABLE samples DROP COLUMN truth_pitch_deg; "
+                    "ALTER TABLE samples DROP COLUMN truth_roll_deg; PRAGMA user_version = 2;");
   EXPECT_EQ(RunStore::open_read_only(a).store_id(), "");
   pg::Replicator replicator(conninfo_);
   const auto report = replicator.sync_once(a);
