@@ -102,6 +102,34 @@ asio::awaitable<void> UnitLink::start_streaming() {
   if (ec) co_await reopen(why);
 }
 
+asio::awaitable<std::optional<db::Sample>> UnitLink::next_sample(SteadyClock::time_point started, std::uint64_t epoch,
+                                                                 const char* activity) {
+  stop_.check();
+  auto r = co_await unit_->async_next_sample(milliseconds{config_.compass.sample_timeout_ms});
+  if (!r) {
+    if (!drivers::is_retryable(r.error) && r.error != Errc::open_failed) {
+      throw DeviceFailure(r.error, fmt::format("unit on {}: {}", config_.compass.port, r.error.message()));
+    }
+    const std::string why = r.error == Errc::timeout
+                                ? fmt::format("no sample from the unit for {} ms", config_.compass.sample_timeout_ms)
+                                : fmt::format("serial link: {}", r.error.message());
+    co_await reopen(why);
+  }
+  if (serial_epoch_ != epoch) throw RestartPosition{fmt::format("serial port reopened while {}", activity)};
+  if (!r) co_return std::nullopt;
+  const drivers::CompassSample& s = r.value;
+  if (s.host_time < started) co_return std::nullopt;
+  db::Sample d;
+  d.sequence = static_cast<std::int64_t>(s.sequence);
+  d.device_time_ms = static_cast<std::int64_t>(s.device_time_ms);
+  d.host_monotonic_ns = steady_ns(s.host_time);
+  d.mag_raw_uT = s.mag_raw_uT;
+  d.accel_raw_mps2 = s.accel_raw_mps2;
+  d.temperature_degC = s.temperature_c;
+  d.unit_heading_deg = s.unit_heading_deg;
+  co_return d;
+}
+
 asio::awaitable<std::vector<db::Sample>> UnitLink::collect_samples(int count) {
   std::vector<db::Sample> samples;
   co_await unit_->async_discard_pending();
@@ -109,30 +137,7 @@ asio::awaitable<std::vector<db::Sample>> UnitLink::collect_samples(int count) {
   const std::uint64_t epoch = serial_epoch_;
   log_.progress("sampling");
   while (static_cast<int>(samples.size()) < count) {
-    stop_.check();
-    auto r = co_await unit_->async_next_sample(milliseconds{config_.compass.sample_timeout_ms});
-    if (!r) {
-      if (!drivers::is_retryable(r.error) && r.error != Errc::open_failed) {
-        throw DeviceFailure(r.error, fmt::format("unit on {}: {}", config_.compass.port, r.error.message()));
-      }
-      const std::string why = r.error == Errc::timeout
-                                  ? fmt::format("no sample from the unit for {} ms", config_.compass.sample_timeout_ms)
-                                  : fmt::format("serial link: {}", r.error.message());
-      co_await reopen(why);
-    }
-    if (serial_epoch_ != epoch) throw RestartPosition{"serial port reopened while sampling"};
-    if (!r) continue;
-    const drivers::CompassSample& s = r.value;
-    if (s.host_time < started) continue;
-    db::Sample d;
-    d.sequence = static_cast<std::int64_t>(s.sequence);
-    d.device_time_ms = static_cast<std::int64_t>(s.device_time_ms);
-    d.host_monotonic_ns = steady_ns(s.host_time);
-    d.mag_raw_uT = s.mag_raw_uT;
-    d.accel_raw_mps2 = s.accel_raw_mps2;
-    d.temperature_degC = s.temperature_c;
-    d.unit_heading_deg = s.unit_heading_deg;
-    samples.push_back(d);
+    if (auto d = co_await next_sample(started, epoch, "sampling")) samples.push_back(*d);
   }
   co_return samples;
 }
@@ -142,30 +147,7 @@ asio::awaitable<void> UnitLink::collect_until(const bool& done, std::vector<db::
   const auto started = SteadyClock::now();
   const std::uint64_t epoch = serial_epoch_;
   while (!done) {
-    stop_.check();
-    auto r = co_await unit_->async_next_sample(milliseconds{config_.compass.sample_timeout_ms});
-    if (!r) {
-      if (!drivers::is_retryable(r.error) && r.error != Errc::open_failed) {
-        throw DeviceFailure(r.error, fmt::format("unit on {}: {}", config_.compass.port, r.error.message()));
-      }
-      const std::string why = r.error == Errc::timeout
-                                  ? fmt::format("no sample from the unit for {} ms", config_.compass.sample_timeout_ms)
-                                  : fmt::format("serial link: {}", r.error.message());
-      co_await reopen(why);
-    }
-    if (serial_epoch_ != epoch) throw RestartPosition{"serial port reopened while sweeping"};
-    if (!r) continue;
-    const drivers::CompassSample& s = r.value;
-    if (s.host_time < started) continue;
-    db::Sample d;
-    d.sequence = static_cast<std::int64_t>(s.sequence);
-    d.device_time_ms = static_cast<std::int64_t>(s.device_time_ms);
-    d.host_monotonic_ns = steady_ns(s.host_time);
-    d.mag_raw_uT = s.mag_raw_uT;
-    d.accel_raw_mps2 = s.accel_raw_mps2;
-    d.temperature_degC = s.temperature_c;
-    d.unit_heading_deg = s.unit_heading_deg;
-    out.push_back(d);
+    if (auto d = co_await next_sample(started, epoch, "sweeping")) out.push_back(*d);
   }
 }
 

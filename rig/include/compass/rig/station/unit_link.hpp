@@ -12,6 +12,7 @@
 
 #include <cstdint>
 #include <memory>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -62,6 +63,11 @@ class UnitLink {
  private:
   boost::asio::awaitable<void> identify(bool initial);
   boost::asio::awaitable<void> reopen(const std::string& why);
+  /// One reading of the stream for collect_samples / collect_until: a sample that arrived since
+  /// `started`, or none (an older one, or a link error the port was reopened for); throws
+  /// RestartPosition when the port was reopened since `epoch` ("... while <activity>").
+  boost::asio::awaitable<std::optional<db::Sample>> next_sample(SteadyClock::time_point started, std::uint64_t epoch,
+                                                                const char* activity);
 
   boost::asio::any_io_executor executor_;
   const StationConfig& config_;
