@@ -122,18 +122,7 @@ void RunStore::import_run(const RunRecord& r) {
     StatementUse s(impl_->stmt(calibration_sql));
     s->bind(1, c.id);
     s->bind(2, r.run.id);
-    s->bind(3, c.method);
-    s->bind(4, c.fit_status);
-    int n = 5;
-    for (double v : c.mag_matrix) s->bind(n++, v);
-    for (double v : c.mag_offset_uT) s->bind(n++, v);
-    for (double v : c.accel_matrix) s->bind(n++, v);
-    for (double v : c.accel_offset_mps2) s->bind(n++, v);
-    s->bind(n++, c.lambda);
-    s->bind(n++, c.quality_json);
-    s->bind(n++, c.calibration_json);
-    s->bind(n++, to_string(c.source));
-    s->bind(n++, c.created_utc_ms);
+    detail::bind_calibration_columns(*s, 3, c, c.created_utc_ms);
     s->run();
   }
   for (const auto& c : r.certificates) {

@@ -39,6 +39,11 @@ inline FileStamp stamp_of(const std::string& path) {
   return {true, st.st_dev, st.st_ino, static_cast<std::uint64_t>(st.st_size), ns(st.st_mtim), ns(st.st_ctim)};
 }
 
+/// Binds a calibration's columns from `method` on (method, fit_status, the 24 coefficients,
+/// lambda, quality_json, calibration_json, source, created_utc_ms) from parameter `first`:
+/// the same order for a new calibration (writers.cpp) and a copied one (run_record.cpp).
+void bind_calibration_columns(Statement& s, int first, const Calibration& c, std::int64_t created_utc_ms);
+
 }  // namespace detail
 
 struct RunStore::Impl {

@@ -35,6 +35,25 @@ std::int64_t id_of(Statement& s, std::string_view key) {
 
 }  // namespace
 
+namespace detail {
+
+void bind_calibration_columns(Statement& s, int first, const Calibration& c, std::int64_t created_utc_ms) {
+  int n = first;
+  s.bind(n++, c.method);
+  s.bind(n++, c.fit_status);
+  for (double v : c.mag_matrix) s.bind(n++, v);
+  for (double v : c.mag_offset_uT) s.bind(n++, v);
+  for (double v : c.accel_matrix) s.bind(n++, v);
+  for (double v : c.accel_offset_mps2) s.bind(n++, v);
+  s.bind(n++, c.lambda);
+  s.bind(n++, c.quality_json);
+  s.bind(n++, c.calibration_json);
+  s.bind(n++, to_string(c.source));
+  s.bind(n++, created_utc_ms);
+}
+
+}  // namespace detail
+
 void RunStore::upsert_station(const Station& station) {
   Transaction tx(*this);
   StatementUse s(impl_->stmt(
@@ -266,18 +285,7 @@ CalibrationId RunStore::store_calibration(const Calibration& c) {
   }
   StatementUse s(impl_->stmt(sql));
   s->bind(1, c.run_id);
-  s->bind(2, c.method);
-  s->bind(3, c.fit_status);
-  int n = 4;
-  for (double v : c.mag_matrix) s->bind(n++, v);
-  for (double v : c.mag_offset_uT) s->bind(n++, v);
-  for (double v : c.accel_matrix) s->bind(n++, v);
-  for (double v : c.accel_offset_mps2) s->bind(n++, v);
-  s->bind(n++, c.lambda);
-  s->bind(n++, c.quality_json);
-  s->bind(n++, c.calibration_json);
-  s->bind(n++, to_string(c.source));
-  s->bind(n++, or_now(c.created_utc_ms));
+  detail::bind_calibration_columns(*s, 2, c, or_now(c.created_utc_ms));
   try {
     s->run();
   } catch (const DbError& e) {
