@@ -54,9 +54,12 @@ head -6 good.csv > too-few-rows.csv
 head -c 3000 /dev/zero | tr '\0' '\377' > binary.csv
 mkdir -p a-directory.csv out-dir
 
-# Station configurations: the example station's, with one thing wrong in each.
+# Station configurations: the example station's, with one thing wrong in each. Its positions
+# file is copied here: the cases run as nobody read it, and the checkout's own directory (e.g. a
+# mktemp -d clone, mode 0700) need not be readable by nobody.
+cp "$root/docs/examples/verify-positions.csv" verify-positions.csv
 station() {  # station NAME [sed-expression] : the example station, edited
-  sed -e "s|^file = \"verify-positions.csv\"|file = \"$root/docs/examples/verify-positions.csv\"|" \
+  sed -e "s|^file = \"verify-positions.csv\"|file = \"$DIR/verify-positions.csv\"|" \
       -e "s|^db = \"station.db\"|db = \"$DIR/station.db\"|" -e 's|^report_dir = "reports"|report_dir = ""|' \
       ${2:+-e "$2"} "$root/docs/examples/station.toml" > "$1"
 }
