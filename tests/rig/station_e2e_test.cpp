@@ -1,5 +1,6 @@
 // End to end on the simulated rig through the real drivers (Modbus TCP on loopback, a pty),
 // with real SQLite files in a temporary directory.
+#include <cmath>
 #include <fstream>
 #include <future>
 #include <iterator>
@@ -283,6 +284,34 @@ TEST(StationRun, APersistentDeviceFailureAbortsResumableAndTheRunResumes) {
   EXPECT_EQ(r.exit_code, kExitAborted) << r.message << "\n" << log.str();
   EXPECT_NE(r.message.find("device failure (Modbus exception 4) after 2 retries"), std::string::npos) << r.message;
   EXPECT_NE(r.message.find("can be continued with --resume"), std::string::npos) << r.message;
+  std::size_t samples_before = 0;
+  std::size_t positions_before = 0;
+  {
+    db::RunStore store = db::RunStore::open(t.config.db_path, db::RunStore::Mode::read_only);
+    samples_before = store.sample_count(r.run_id);
+    positions_before = store.positions(r.run_id).size();
+    ASSERT_GT(positions_before, 0u);
+  }
+  // A resume under another schedule is refused before the table moves, and leaves the run as
+  // it was: its stored positions would not be the schedule's.
+  StationConfig other = t.config;
+  for (drivers::AxisAngles& p : other.schedule.positions) p.heading_deg = std::fmod(p.heading_deg + 7.0, 360.0);
+  const std::uint64_t commands_before = t.rig->world().commands_taken();
+  std::ostringstream refused_log;
+  const RunResult refused = run_quietly(other, "SIM-0001", refused_log, true);
+  EXPECT_EQ(refused.exit_code, kExitError) << refused.message;
+  EXPECT_NE(refused.message.find("cannot resume run " + std::to_string(r.run_id)), std::string::npos)
+      << refused.message;
+  EXPECT_NE(refused.message.find("schedule differs"), std::string::npos) << refused.message;
+  EXPECT_NE(refused.message.find("can be continued with --resume"), std::string::npos) << refused.message;
+  EXPECT_EQ(t.rig->world().commands_taken(), commands_before) << "the table was commanded";
+  {
+    db::RunStore store = db::RunStore::open(t.config.db_path, db::RunStore::Mode::read_only);
+    EXPECT_EQ(store.run(r.run_id)->state, db::RunState::interrupted);
+    EXPECT_EQ(store.sample_count(r.run_id), samples_before);
+    EXPECT_EQ(store.positions(r.run_id).size(), positions_before);
+    EXPECT_TRUE(store.calibrations(r.run_id).empty());
+  }
   std::ostringstream again;
   const RunResult resumed = run_quietly(t.config, "SIM-0001", again, true);
   ASSERT_EQ(resumed.exit_code, kExitPass) << resumed.message << "\n" << again.str();

@@ -157,7 +157,8 @@ void expect_whole_ring(const SweepRig& t, const db::Position& ring) {
 
 // The table stalls while the second ring turns (the first committed): the ring faults at every
 // attempt, the run stops resumable with the first ring alone stored, whole; --resume turns the
-// second and third rings, not the first again, and the run completes.
+// second and third rings, not the first again, and the run completes. A resume under other
+// rings is refused first.
 TEST(SweepRun, ARingInterruptedWhileTurningIsTurnedAgainOnResumeAndOnlyWholeRingsAreStored) {
   SweepRig t;
   std::ostringstream log;
@@ -199,6 +200,19 @@ TEST(SweepRun, ARingInterruptedWhileTurningIsTurnedAgainOnResumeAndOnlyWholeRing
     EXPECT_TRUE(store.calibrations(r.run_id).empty());
     EXPECT_TRUE(store.certificates(r.run_id).empty());
     first_ring = rings[0].samples;
+  }
+
+  // Other rings are another schedule: the resume is refused and the run left as it was.
+  StationConfig other = t.config;
+  other.schedule.sweep_pitches_deg = {-30.0, 0.0, 30.0};
+  std::ostringstream refused_log;
+  const RunResult refused = run_quietly(other, "SIM-0001", refused_log, true);
+  EXPECT_EQ(refused.exit_code, kExitError) << refused.message;
+  EXPECT_NE(refused.message.find("schedule differs"), std::string::npos) << refused.message;
+  {
+    db::RunStore store = db::RunStore::open(t.config.db_path, db::RunStore::Mode::read_only);
+    EXPECT_EQ(store.run(r.run_id)->state, db::RunState::interrupted);
+    EXPECT_EQ(store.sample_count(r.run_id), first_ring.size());
   }
 
   std::ostringstream again;
