@@ -34,6 +34,8 @@
 #include <fcntl.h>
 #include <unistd.h>
 
+#include <CLI/CLI.hpp>
+
 #include "compass/calib/sensor_model.hpp"
 #include "compass/db/record_writer.hpp"
 #include "compass/db/run_store.hpp"
@@ -249,34 +251,19 @@ void bench_hashing(const fs::path& file) {
 
 int main(int argc, char** argv) {
   std::setvbuf(stdout, nullptr, _IOLBF, 0);  // figures survive an interrupted run
-  fs::path dir = fs::temp_directory_path() / ("compass-db-bench-" + std::to_string(::getpid()));
-  int units = 10000;
-  int samples_per_position = 10;
+  db::bench::GeneratedStoreOptions o;
   int insert_samples = 100000;
-  bool keep = false;
-  bool reuse = false;
-  for (int i = 1; i < argc; ++i) {
-    const std::string a = argv[i];
-    auto next = [&]() -> std::string {
-      if (i + 1 >= argc) {
-        std::fprintf(stderr, "db_benchmark: %s needs a value\n", a.c_str());
-        std::exit(2);
-      }
-      return argv[++i];
-    };
-    if (a == "--dir") dir = next();
-    else if (a == "--units") units = std::stoi(next());
-    else if (a == "--samples-per-position") samples_per_position = std::stoi(next());
-    else if (a == "--insert-samples") insert_samples = std::stoi(next());
-    else if (a == "--keep") keep = true;
-    else if (a == "--reuse") reuse = true;
-    else {
-      std::fprintf(stderr,
-                   "usage: db_benchmark [--dir DIR] [--units N] [--samples-per-position K] [--insert-samples N] "
-                   "[--keep] [--reuse]\n");
-      return 2;
-    }
-  }
+  CLI::App app{"db_benchmark: the store's insert, hashing and integrity figures"};
+  db::bench::add_generated_store_options(app, o, "compass-db-bench");
+  app.add_option("--insert-samples", insert_samples, "samples inserted one position at a time")
+      ->capture_default_str()
+      ->check(CLI::Range(0, 1000000000));
+  CLI11_PARSE(app, argc, argv);
+  const fs::path& dir = o.dir;
+  const int units = o.units;
+  const int samples_per_position = o.samples_per_position;
+  const bool keep = o.keep;
+  const bool reuse = o.reuse;
   try {
     fs::create_directories(dir);
     std::printf("directory %s\n", dir.c_str());

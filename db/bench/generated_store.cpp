@@ -7,6 +7,10 @@
 #include <string>
 #include <vector>
 
+#include <unistd.h>
+
+#include <CLI/CLI.hpp>
+
 #include "compass/calib/calibration.hpp"
 #include "compass/calib/certify.hpp"
 #include "compass/calib/schedule.hpp"
@@ -151,6 +155,17 @@ void generate_store(const fs::path& file, int units, int samples_per_position, c
   std::printf("generated %d units%s, %zu samples (%zu positions x %d samples per unit) in %.1f s; file %.0f MB\n",
               units, key != nullptr ? " (certificates signed)" : "", samples, cal_schedule.size() + ver_schedule.size(), samples_per_position, s,
               static_cast<double>(fs::file_size(file)) / 1e6);
+}
+
+void add_generated_store_options(CLI::App& app, GeneratedStoreOptions& options, const std::string& default_dir_stem) {
+  options.dir = std::filesystem::temp_directory_path() / (default_dir_stem + "-" + std::to_string(::getpid()));
+  app.add_option("--dir", options.dir, "directory of the generated store")->capture_default_str();
+  app.add_option("--units", options.units, "units in the generated store")->capture_default_str()->check(CLI::Range(0, 1000000000));
+  app.add_option("--samples-per-position", options.samples_per_position, "readings per position")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 1000000000));
+  app.add_flag("--keep", options.keep, "leave the directory for a later --reuse");
+  app.add_flag("--reuse", options.reuse, "take the store already in --dir instead of generating one");
 }
 
 }  // namespace compass::db::bench

@@ -13,7 +13,24 @@
 #include "compass/db/run_store.hpp"
 #include "compass/db/signing.hpp"
 
+namespace CLI {
+class App;
+}
+
 namespace compass::db::bench {
+
+/// What every benchmark over a generated store is asked on its command line.
+struct GeneratedStoreOptions {
+  std::filesystem::path dir;     ///< where the store goes; default a fresh directory under the temp dir
+  int units = 10000;             ///< units in the generated store
+  int samples_per_position = 10;
+  bool keep = false;             ///< leave the directory for a later --reuse
+  bool reuse = false;            ///< take the store already in --dir instead of generating one
+};
+
+/// Adds --dir, --units, --samples-per-position, --keep and --reuse to `app`; `dir` defaults to
+/// "<temp>/<default_dir_stem>-<pid>".
+void add_generated_store_options(CLI::App& app, GeneratedStoreOptions& options, const std::string& default_dir_stem);
 
 /// One position of `samples` readings at `truth`, from `model` (sequence numbers continue from
 /// `sequence`).

@@ -14,7 +14,7 @@ target_link_libraries(line_store_benchmark PRIVATE compass::rig compass::db_pg c
 # Benchmark program (prints figures; not a test): whole runs on the simulated table against
 # their stop-and-go lower bound, in the listed and the optimised visiting order.
 add_executable(cycle_time_benchmark cycle_time_benchmark.cpp)
-target_link_libraries(cycle_time_benchmark PRIVATE compass::station nlohmann_json::nlohmann_json fmt::fmt compass_warnings)
+target_link_libraries(cycle_time_benchmark PRIVATE compass::station CLI11::CLI11 nlohmann_json::nlohmann_json fmt::fmt compass_warnings)
 target_compile_options(cycle_time_benchmark PRIVATE -Wno-mismatched-new-delete)
 
 # Benchmark program (prints figures; not a test): N simulated stations in one `compass-rig serve`

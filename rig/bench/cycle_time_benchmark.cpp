@@ -39,6 +39,8 @@
 #include <fmt/format.h>
 #include <nlohmann/json.hpp>
 
+#include <CLI/CLI.hpp>
+
 #include "compass/calib/heading_bound.hpp"
 #include "compass/db/run_store.hpp"
 #include "compass/drivers/sim/sim_rig.hpp"
@@ -234,34 +236,17 @@ int main(int argc, char** argv) {
   int units = 1;
   int latency_ms = 0;
   std::string only;
-  for (int i = 1; i < argc; ++i) {
-    const std::string a = argv[i];
-    auto next = [&]() -> std::string {
-      if (i + 1 >= argc) {
-        std::fprintf(stderr, "cycle_time_benchmark: %s needs a value\n", a.c_str());
-        std::exit(2);
-      }
-      return argv[++i];
-    };
-    if (a == "--time-scale") time_scale = std::stod(next());
-    else if (a == "--samples-per-position") samples = std::stoi(next());
-    else if (a == "--only") only = next();
-    else if (a == "--units") units = std::stoi(next());
-    else if (a == "--latency-ms") latency_ms = std::stoi(next());
-    else {
-      std::fprintf(stderr, "usage: cycle_time_benchmark [--time-scale X] [--only listed|optimised|sweep] "
-                           "[--samples-per-position K] [--units N] [--latency-ms L]\n");
-      return 2;
-    }
-  }
-  if (units < 1 || latency_ms < 0) {
-    std::fprintf(stderr, "cycle_time_benchmark: --units must be >= 1 and --latency-ms >= 0\n");
-    return 2;
-  }
-  if (!(time_scale >= 1.0) || samples < 1) {
-    std::fprintf(stderr, "cycle_time_benchmark: --time-scale must be >= 1 and --samples-per-position >= 1\n");
-    return 2;
-  }
+  CLI::App app{"cycle_time_benchmark: whole runs on the simulated table against their stop-and-go lower bound"};
+  app.add_option("--time-scale", time_scale, "table seconds per wall second")->capture_default_str()->check(CLI::Range(1.0, 1000.0));
+  app.add_option("--samples-per-position", samples, "readings per position")->capture_default_str()->check(CLI::Range(1, 1000000000));
+  app.add_option("--only", only, "one scenario")->check(CLI::IsMember({"listed", "optimised", "sweep"}));
+  app.add_option("--units", units, "simulated units, each in every scenario, all at once")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 1000000000));
+  app.add_option("--latency-ms", latency_ms, "the simulated unit's sample latency")
+      ->capture_default_str()
+      ->check(CLI::Range(0, 1000000000));
+  CLI11_PARSE(app, argc, argv);
   std::vector<Scenario> scenarios;
   for (int u = 1; u <= units; ++u) {
     const std::uint64_t seed = units > 1 ? static_cast<std::uint64_t>(u) : 0;

@@ -42,6 +42,8 @@
 #include <fmt/format.h>
 #include <nlohmann/json.hpp>
 
+#include <CLI/CLI.hpp>
+
 #include "compass/db/run_store.hpp"
 #include "compass/drivers/sim/sim_rig.hpp"
 #include "compass/rig/demo.hpp"
@@ -174,28 +176,13 @@ int main(int argc, char** argv) {
   bool shared_store = false;
   int lone_runs = 1;
   fs::path dir;
-  for (int i = 1; i < argc; ++i) {
-    const std::string a = argv[i];
-    if (a == "--stations" && i + 1 < argc) {
-      stations = std::atoi(argv[++i]);
-    } else if (a == "--time-scale" && i + 1 < argc) {
-      time_scale = std::atof(argv[++i]);
-    } else if (a == "--lone-runs" && i + 1 < argc) {
-      lone_runs = std::atoi(argv[++i]);
-    } else if (a == "--shared-store") {
-      shared_store = true;
-    } else if (a == "--dir" && i + 1 < argc) {
-      dir = argv[++i];
-    } else {
-      std::fprintf(stderr,
-                   "usage: line_service_benchmark [--stations N] [--time-scale X] [--lone-runs K] [--shared-store] [--dir DIR]\n");
-      return 2;
-    }
-  }
-  if (stations < 1 || stations > 64 || !(time_scale > 0.0) || lone_runs < 1) {
-    std::fprintf(stderr, "line_service_benchmark: --stations 1..64, --time-scale > 0, --lone-runs >= 1\n");
-    return 2;
-  }
+  CLI::App app{"line_service_benchmark: N simulated stations in one compass-rig serve against a lone compass-rig run"};
+  app.add_option("--stations", stations, "stations in the one serve")->capture_default_str()->check(CLI::Range(1, 64));
+  app.add_option("--time-scale", time_scale, "table seconds per wall second")->capture_default_str()->check(CLI::Range(0.01, 1000.0));
+  app.add_option("--lone-runs", lone_runs, "lone runs to average")->capture_default_str()->check(CLI::Range(1, 1000000000));
+  app.add_flag("--shared-store", shared_store, "all stations in one store");
+  app.add_option("--dir", dir, "working directory (kept); default a fresh one under the temp dir, removed");
+  CLI11_PARSE(app, argc, argv);
   const bool own_dir = dir.empty();
   if (own_dir) dir = fs::temp_directory_path() / fmt::format("compass-line-bench-{}", ::getpid());
   fs::remove_all(dir);

@@ -17,36 +17,23 @@
 
 #include <unistd.h>
 
+#include <CLI/CLI.hpp>
+
 #include "compass/rig/cli.hpp"
 #include "generated_store.hpp"
 
 int main(int argc, char** argv) {
   namespace fs = std::filesystem;
   std::setvbuf(stdout, nullptr, _IOLBF, 0);
-  fs::path dir = fs::temp_directory_path() / ("compass-replay-bench-" + std::to_string(::getpid()));
-  int units = 10000;
-  int samples_per_position = 10;
-  bool keep = false;
-  bool reuse = false;
-  for (int i = 1; i < argc; ++i) {
-    const std::string a = argv[i];
-    auto next = [&]() -> std::string {
-      if (i + 1 >= argc) {
-        std::fprintf(stderr, "replay_benchmark: %s needs a value\n", a.c_str());
-        std::exit(2);
-      }
-      return argv[++i];
-    };
-    if (a == "--dir") dir = next();
-    else if (a == "--units") units = std::stoi(next());
-    else if (a == "--samples-per-position") samples_per_position = std::stoi(next());
-    else if (a == "--keep") keep = true;
-    else if (a == "--reuse") reuse = true;
-    else {
-      std::fprintf(stderr, "usage: replay_benchmark [--dir DIR] [--units N] [--samples-per-position K] [--keep] [--reuse]\n");
-      return 2;
-    }
-  }
+  compass::db::bench::GeneratedStoreOptions o;
+  CLI::App app{"replay_benchmark: compass-rig replay over a generated store"};
+  compass::db::bench::add_generated_store_options(app, o, "compass-replay-bench");
+  CLI11_PARSE(app, argc, argv);
+  const fs::path& dir = o.dir;
+  const int units = o.units;
+  const int samples_per_position = o.samples_per_position;
+  const bool keep = o.keep;
+  const bool reuse = o.reuse;
   try {
     fs::create_directories(dir);
     const fs::path file = dir / "replay.db";

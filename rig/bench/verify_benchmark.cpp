@@ -26,6 +26,8 @@
 #include <string>
 #include <vector>
 
+#include <CLI/CLI.hpp>
+
 #include "compass/db/run_store.hpp"
 #include "compass/db/signing.hpp"
 #include "compass/rig/cli.hpp"
@@ -76,30 +78,15 @@ int run_cli_to(std::vector<std::string> args, const fs::path& out) {
 int main(int argc, char** argv) {
   using namespace compass;
   std::setvbuf(stdout, nullptr, _IOLBF, 0);
-  fs::path dir = fs::temp_directory_path() / ("compass-verify-bench-" + std::to_string(::getpid()));
-  int units = 10000;
-  int samples_per_position = 10;
-  bool keep = false;
-  bool reuse = false;
-  for (int i = 1; i < argc; ++i) {
-    const std::string a = argv[i];
-    auto next = [&]() -> std::string {
-      if (i + 1 >= argc) {
-        std::fprintf(stderr, "verify_benchmark: %s needs a value\n", a.c_str());
-        std::exit(2);
-      }
-      return argv[++i];
-    };
-    if (a == "--dir") dir = next();
-    else if (a == "--units") units = std::stoi(next());
-    else if (a == "--samples-per-position") samples_per_position = std::stoi(next());
-    else if (a == "--keep") keep = true;
-    else if (a == "--reuse") reuse = true;
-    else {
-      std::fprintf(stderr, "usage: verify_benchmark [--dir DIR] [--units N] [--samples-per-position K] [--keep] [--reuse]\n");
-      return 2;
-    }
-  }
+  db::bench::GeneratedStoreOptions o;
+  CLI::App app{"verify_benchmark: compass-rig verify --trust over a generated store of signed certificates"};
+  db::bench::add_generated_store_options(app, o, "compass-verify-bench");
+  CLI11_PARSE(app, argc, argv);
+  const fs::path& dir = o.dir;
+  const int units = o.units;
+  const int samples_per_position = o.samples_per_position;
+  const bool keep = o.keep;
+  const bool reuse = o.reuse;
   try {
     fs::create_directories(dir);
     const fs::path file = dir / "signed.db", key_file = dir / "bench.key", pub_file = dir / "bench.pub";
