@@ -259,22 +259,17 @@ int main(int argc, char** argv) {
       ->capture_default_str()
       ->check(CLI::Range(0, 1000000000));
   CLI11_PARSE(app, argc, argv);
-  const fs::path& dir = o.dir;
-  const int units = o.units;
-  const int samples_per_position = o.samples_per_position;
-  const bool keep = o.keep;
-  const bool reuse = o.reuse;
   try {
-    fs::create_directories(dir);
-    std::printf("directory %s\n", dir.c_str());
-    std::printf("fdatasync latency on this file system: %.3f ms\n", fsync_latency_ms(dir));
-    if (insert_samples > 0) bench_inserts(dir, insert_samples);
-    if (units > 0) {
-      const fs::path file = dir / "replay.db";
-      if (!(reuse && fs::exists(file))) db::bench::generate_store(file, units, samples_per_position);
+    fs::create_directories(o.dir);
+    std::printf("directory %s\n", o.dir.c_str());
+    std::printf("fdatasync latency on this file system: %.3f ms\n", fsync_latency_ms(o.dir));
+    if (insert_samples > 0) bench_inserts(o.dir, insert_samples);
+    if (o.units > 0) {
+      const fs::path file = o.dir / "replay.db";
+      if (!(o.reuse && fs::exists(file))) db::bench::generate_store(file, o.units, o.samples_per_position);
       bench_hashing(file);
     }
-    if (!keep) fs::remove_all(dir);
+    if (!o.keep) fs::remove_all(o.dir);
   } catch (const std::exception& e) {
     std::fprintf(stderr, "db_benchmark: %s\n", e.what());
     return 1;

@@ -29,16 +29,11 @@ int main(int argc, char** argv) {
   CLI::App app{"replay_benchmark: compass-rig replay over a generated store"};
   compass::db::bench::add_generated_store_options(app, o, "compass-replay-bench");
   CLI11_PARSE(app, argc, argv);
-  const fs::path& dir = o.dir;
-  const int units = o.units;
-  const int samples_per_position = o.samples_per_position;
-  const bool keep = o.keep;
-  const bool reuse = o.reuse;
   try {
-    fs::create_directories(dir);
-    const fs::path file = dir / "replay.db";
-    std::printf("directory %s\n", dir.c_str());
-    if (!(reuse && fs::exists(file))) compass::db::bench::generate_store(file, units, samples_per_position);
+    fs::create_directories(o.dir);
+    const fs::path file = o.dir / "replay.db";
+    std::printf("directory %s\n", o.dir.c_str());
+    if (!(o.reuse && fs::exists(file))) compass::db::bench::generate_store(file, o.units, o.samples_per_position);
     std::string db = file.string();
     std::vector<std::string> args = {"compass-rig", "replay", "--db", db};
     std::vector<char*> cargs;
@@ -46,8 +41,8 @@ int main(int argc, char** argv) {
     const auto t0 = std::chrono::steady_clock::now();
     const int rc = compass::rig::run_cli(static_cast<int>(cargs.size()), cargs.data());
     const double s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-    std::printf("replay of %d units: %.2f s, %.0f units/s (exit %d)\n", units, s, units / s, rc);
-    if (!keep && !reuse) fs::remove_all(dir);
+    std::printf("replay of %d units: %.2f s, %.0f units/s (exit %d)\n", o.units, s, o.units / s, rc);
+    if (!o.keep && !o.reuse) fs::remove_all(o.dir);
   } catch (const std::exception& e) {
     std::fprintf(stderr, "replay_benchmark: %s\n", e.what());
     return 1;

@@ -82,20 +82,15 @@ int main(int argc, char** argv) {
   CLI::App app{"verify_benchmark: compass-rig verify --trust over a generated store of signed certificates"};
   db::bench::add_generated_store_options(app, o, "compass-verify-bench");
   CLI11_PARSE(app, argc, argv);
-  const fs::path& dir = o.dir;
-  const int units = o.units;
-  const int samples_per_position = o.samples_per_position;
-  const bool keep = o.keep;
-  const bool reuse = o.reuse;
   try {
-    fs::create_directories(dir);
-    const fs::path file = dir / "signed.db", key_file = dir / "bench.key", pub_file = dir / "bench.pub";
-    std::printf("directory %s\n", dir.c_str());
-    if (!(reuse && fs::exists(file) && fs::exists(key_file))) {
+    fs::create_directories(o.dir);
+    const fs::path file = o.dir / "signed.db", key_file = o.dir / "bench.key", pub_file = o.dir / "bench.pub";
+    std::printf("directory %s\n", o.dir.c_str());
+    if (!(o.reuse && fs::exists(file) && fs::exists(key_file))) {
       const db::SigningKey key = db::SigningKey::generate();
       std::ofstream(key_file) << key.pem();
       std::ofstream(pub_file) << key.public_key().pem();
-      db::bench::generate_store(file, units, samples_per_position, &key);
+      db::bench::generate_store(file, o.units, o.samples_per_position, &key);
     }
     const db::SigningKey key = db::SigningKey::load(key_file);
 
@@ -124,7 +119,7 @@ int main(int argc, char** argv) {
                 runs.size(), hashing, hashing_cpu, kSignatures, payload.size(), ed25519, ed25519_cpu,
                 1e6 * ed25519_cpu / kSignatures, good);
 
-    const fs::path out = dir / "verify.out";
+    const fs::path out = o.dir / "verify.out";
     t0 = Clock::now();
     c0 = cpu_seconds();
     const int rc = run_cli_to({"compass-rig", "verify", "--db", file.string(), "--trust", pub_file.string()}, out);
@@ -136,7 +131,7 @@ int main(int argc, char** argv) {
                 "(all threads); exit %d\n  %s",
                 runs.size(), s, static_cast<double>(runs.size()) / s, s_cpu, rc, summary.c_str());
     if (rc != 0) std::fprintf(stderr, "verify_benchmark: verify did not find every certificate OK (see %s)\n", out.c_str());
-    if (!keep && !reuse) fs::remove_all(dir);
+    if (!o.keep && !o.reuse) fs::remove_all(o.dir);
     return rc == 0 ? 0 : 1;
   } catch (const std::exception& e) {
     std::fprintf(stderr, "verify_benchmark: %s\n", e.what());
