@@ -1,6 +1,7 @@
 // The line store's connection and readers: the line view's rows, a unit's whole run, the
 // samples hash of a copied run and the completeness check, all from PostgreSQL with binary
 // results (exact doubles, no text parsing).
+#include <array>
 #include <algorithm>
 #include <cctype>
 #include <string>
@@ -237,8 +238,8 @@ std::optional<RunRecord> LineStore::unit_run(std::string_view serial, std::optio
     }
     const Result s = c.query_binary(
         "SELECT phase, idx, sequence, device_time_ms, host_monotonic_ns, mag_x_ut, mag_y_ut, mag_z_ut, accel_x_mps2, "
-        "accel_y_mps2, accel_z_mps2, temperature_degc, unit_heading_deg FROM samples WHERE run_id = $1 "
-        "ORDER BY phase, idx, ordinal",
+        "accel_y_mps2, accel_z_mps2, temperature_degc, unit_heading_deg, truth_heading_deg, truth_pitch_deg, "
+        "truth_roll_deg FROM samples WHERE run_id = $1 ORDER BY phase, idx, ordinal",
         Params().integer(id));
     std::size_t k = 0;
     for (int i = 0; i < s.rows(); ++i) {
@@ -256,7 +257,31 @@ std::optional<RunRecord> LineStore::unit_run(std::string_view serial, std::optio
       for (double& v : x.accel_raw_mps2) v = row.f64();
       x.temperature_degC = row.f64();
       x.unit_heading_deg = row.opt_f64();
+      const auto h = row.opt_f64();
+      const auto p = row.opt_f64();
+      const auto r = row.opt_f64();
+      if (h && p && r) x.truth_deg = std::array<double, 3>{*h, *p, *r};
       rec.positions[k].samples.push_back(x);
+    }
+    const Result e = c.query_binary(
+        "SELECT phase, idx, host_monotonic_ns, heading_deg, pitch_deg, roll_deg FROM encoder_readings "
+        "WHERE run_id = $1 ORDER BY phase, idx, ordinal",
+        Params().integer(id));
+    k = 0;
+    for (int i = 0; i < e.rows(); ++i) {
+      RowReader row(e, i);
+      const Phase phase = phase_from_string(row.text());
+      const std::int32_t index = row.i32();
+      while (k < rec.positions.size() && (rec.positions[k].phase != phase || rec.positions[k].index != index)) ++k;
+      if (k == rec.positions.size())
+        throw PgError(PgErrorKind::server,
+                      fmt::format("{}: encoder readings of line run {} without their position", name(), id));
+      EncoderSample x;
+      x.host_monotonic_ns = row.i64();
+      x.heading_deg = row.f64();
+      x.pitch_deg = row.f64();
+      x.roll_deg = row.f64();
+      rec.positions[k].encoder_readings.push_back(x);
     }
   }
   {
@@ -416,15 +441,17 @@ std::vector<CertifiedRun> LineStore::certified_runs(std::string_view unit_serial
 std::vector<IncompleteRun> LineStore::incomplete_runs() const {
   const Result r = impl_->conn.query(
       "SELECT r.id, s.store_uuid, r.local_run_id, r.position_count, coalesce(p.n, 0), r.sample_count, "
-      "coalesce(x.n, 0) FROM runs r JOIN stores s ON s.id = r.store_id "
+      "coalesce(x.n, 0), r.encoder_reading_count, coalesce(e.n, 0) FROM runs r JOIN stores s ON s.id = r.store_id "
       "LEFT JOIN (SELECT run_id, count(*) AS n FROM positions GROUP BY run_id) p ON p.run_id = r.id "
       "LEFT JOIN (SELECT run_id, count(*) AS n FROM samples GROUP BY run_id) x ON x.run_id = r.id "
-      "WHERE r.position_count <> coalesce(p.n, 0) OR r.sample_count <> coalesce(x.n, 0) ORDER BY r.id",
+      "LEFT JOIN (SELECT run_id, count(*) AS n FROM encoder_readings GROUP BY run_id) e ON e.run_id = r.id "
+      "WHERE r.position_count <> coalesce(p.n, 0) OR r.sample_count <> coalesce(x.n, 0) "
+      "OR r.encoder_reading_count <> coalesce(e.n, 0) ORDER BY r.id",
       Params());
   std::vector<IncompleteRun> out;
   for (int i = 0; i < r.rows(); ++i)
     out.push_back({r.integer(i, 0), r.text(i, 1), r.integer(i, 2), r.integer(i, 3), r.integer(i, 4), r.integer(i, 5),
-                   r.integer(i, 6)});
+                   r.integer(i, 6), r.integer(i, 7), r.integer(i, 8)});
   return out;
 }
 

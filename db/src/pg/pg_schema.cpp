@@ -193,15 +193,47 @@ ALTER TABLE certificates ADD COLUMN guard_band_deg double precision;
 ALTER TABLE certificates ADD COLUMN marginal boolean;
 )sql";
 
+// Version 3: a sweep run's samples with their own truths and its rings' encoder readings (as
+// the station store's version 5), and the samples' primary key replaced by a BRIN index on the
+// run. A run's rows are written only by the one transaction that inserted its run row (the
+// run's key, unique, decides), so rows of a run cannot be copied twice and need no key of their
+// own; the unique index cost nearly half of the server's time per sample. Runs are copied in
+// the order of their line run numbers and rows are never deleted, so a run's samples sit in
+// few block ranges and the BRIN index finds them; it costs next to nothing to maintain.
+constexpr const char* kSchemaV3 = R"sql(
+ALTER TABLE samples ADD COLUMN truth_heading_deg double precision;
+ALTER TABLE samples ADD COLUMN truth_pitch_deg double precision;
+ALTER TABLE samples ADD COLUMN truth_roll_deg double precision;
+ALTER TABLE samples DROP CONSTRAINT samples_pkey;
+CREATE INDEX samples_by_run ON samples USING brin (run_id) WITH (pages_per_range = 16);
+CREATE TABLE encoder_readings (
+  run_id bigint NOT NULL REFERENCES runs(id),
+  phase phase NOT NULL,
+  idx integer NOT NULL,
+  ordinal integer NOT NULL,
+  host_monotonic_ns bigint NOT NULL,
+  heading_deg double precision NOT NULL,
+  pitch_deg double precision NOT NULL,
+  roll_deg double precision NOT NULL
+);
+CREATE INDEX encoder_readings_by_run ON encoder_readings USING brin (run_id) WITH (pages_per_range = 16);
+ALTER TABLE runs ADD COLUMN encoder_reading_count bigint NOT NULL DEFAULT 0;
+CREATE TRIGGER encoder_readings_immutable BEFORE UPDATE OR DELETE ON encoder_readings FOR EACH ROW
+  EXECUTE FUNCTION compass_refuse_change();
+CREATE TRIGGER encoder_readings_no_truncate BEFORE TRUNCATE ON encoder_readings FOR EACH STATEMENT
+  EXECUTE FUNCTION compass_refuse_change();
+)sql";
+
 void migrate(Connection& c, int from) {
   // migrations[i] takes the schema from version i to i + 1.
-  static_assert(kLineSchemaVersion == 2, "add the migration for the new line schema version");
+  static_assert(kLineSchemaVersion == 3, "add the migration for the new line schema version");
   for (int v = from; v < kLineSchemaVersion; ++v) {
     if (v == 0) {
       c.exec(kSchemaV1);
       c.exec(immutability_triggers().c_str());
     }
     if (v == 1) c.exec(kSchemaV2);
+    if (v == 2) c.exec(kSchemaV3);
   }
   c.exec("CREATE TABLE IF NOT EXISTS compass_line_store (application text NOT NULL, version integer NOT NULL, "
          "migrated_utc_ms bigint NOT NULL)");

@@ -225,12 +225,22 @@ void insert_event(Connection& c, std::int64_t store, std::optional<std::int64_t>
 
 /// Copies one run in one transaction; false if another sync committed it first.
 bool copy_run(Connection& c, std::int64_t store, const RunRecord& r, CopiedRun& out) {
-  std::size_t samples = 0;
-  for (const auto& p : r.positions) samples += p.samples.size();
-  // Three round trips in all: BEGIN with the run's row (one pipeline), the two COPY streams,
-  // then its calibrations, certificates, events and COMMIT (one pipeline).
+  std::size_t samples = 0, encoder_readings = 0;
+  for (const auto& p : r.positions) {
+    samples += p.samples.size();
+    encoder_readings += p.encoder_readings.size();
+  }
+  // Three round trips in all: BEGIN with the run's row (one pipeline), the COPY streams, then
+  // its calibrations, certificates, events and COMMIT (one pipeline).
+  //
+  // The commit does not wait for the server's WAL flush (synchronous_commit off, this
+  // transaction only): the station store stays the journal, so a commit the server loses in a
+  // crash (the last few hundred milliseconds of them) only means the run is not there, and the
+  // next sync copies it again. PostgreSQL never loses part of a transaction, nor a commit while
+  // keeping a later one.
   const Params none;
-  std::vector<Connection::Statement> head{{nullptr, "BEGIN", &none}};
+  std::vector<Connection::Statement> head{{nullptr, "BEGIN", &none},
+                                          {nullptr, "SET LOCAL synchronous_commit = off", &none}};
   try {
     const Params station_params = Params().text(r.station.station_id).text(r.station.description);
     head.push_back({"upsert_station",
@@ -278,13 +288,15 @@ bool copy_run(Connection& c, std::int64_t store, const RunRecord& r, CopiedRun& 
             .real(run.max_heading_error_deg)
             .integer(static_cast<std::int64_t>(r.positions.size()))
             .integer(static_cast<std::int64_t>(samples))
-            .integer(now_utc_ms());
+            .integer(now_utc_ms())
+            .integer(static_cast<std::int64_t>(encoder_readings));
     head.push_back({
         "insert_run",
         "INSERT INTO runs (store_id, local_run_id, unit_serial, station_id, state, state_detail, started_utc_ms, "
         "ended_utc_ms, software_version, git_revision, config_text, config_sha256, operator_name, method, "
-        "north_offset_deg, max_heading_error_deg, position_count, sample_count, synced_utc_ms) VALUES "
-        "($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19) "
+        "north_offset_deg, max_heading_error_deg, position_count, sample_count, synced_utc_ms, "
+        "encoder_reading_count) VALUES "
+        "($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19, $20) "
         "ON CONFLICT (store_id, local_run_id) DO NOTHING RETURNING id",
         &run_params});
     const std::vector<Result> started = c.pipeline(head);
@@ -314,12 +326,12 @@ bool copy_run(Connection& c, std::int64_t store, const RunRecord& r, CopiedRun& 
     }
     {
       BinaryCopy copy;
-      copy.reserve(samples * 150 + 64);
+      copy.reserve(samples * 190 + 64);
       for (const auto& p : r.positions) {
         const char* phase = to_string(p.phase);
         std::int32_t ordinal = 0;
         for (const auto& s : p.samples) {
-          copy.row(15);
+          copy.row(18);
           copy.i64(line_run);
           copy.text(phase);
           copy.i32(p.index);
@@ -331,13 +343,37 @@ bool copy_run(Connection& c, std::int64_t store, const RunRecord& r, CopiedRun& 
           for (double v : s.accel_raw_mps2) copy.f64(v);
           copy.f64(s.temperature_degC);
           copy.opt_f64(s.unit_heading_deg);
+          for (std::size_t k = 0; k < 3; ++k)
+            copy.opt_f64(s.truth_deg ? std::optional<double>((*s.truth_deg)[k]) : std::nullopt);
         }
       }
       if (samples > 0)
         c.copy_in("COPY samples (run_id, phase, idx, ordinal, sequence, device_time_ms, host_monotonic_ns, mag_x_ut, "
-                  "mag_y_ut, mag_z_ut, accel_x_mps2, accel_y_mps2, accel_z_mps2, temperature_degc, unit_heading_deg) "
-                  "FROM STDIN (FORMAT binary)",
+                  "mag_y_ut, mag_z_ut, accel_x_mps2, accel_y_mps2, accel_z_mps2, temperature_degc, unit_heading_deg, "
+                  "truth_heading_deg, truth_pitch_deg, truth_roll_deg) FROM STDIN (FORMAT binary)",
                   copy.finish());
+    }
+    if (encoder_readings > 0) {  // a sweep run's rings
+      BinaryCopy copy;
+      copy.reserve(encoder_readings * 90 + 64);
+      for (const auto& p : r.positions) {
+        const char* phase = to_string(p.phase);
+        std::int32_t ordinal = 0;
+        for (const auto& e : p.encoder_readings) {
+          copy.row(8);
+          copy.i64(line_run);
+          copy.text(phase);
+          copy.i32(p.index);
+          copy.i32(ordinal++);
+          copy.i64(e.host_monotonic_ns);
+          copy.f64(e.heading_deg);
+          copy.f64(e.pitch_deg);
+          copy.f64(e.roll_deg);
+        }
+      }
+      c.copy_in("COPY encoder_readings (run_id, phase, idx, ordinal, host_monotonic_ns, heading_deg, pitch_deg, "
+                "roll_deg) FROM STDIN (FORMAT binary)",
+                copy.finish());
     }
     std::deque<Params> rows;  // stable addresses for the pipeline
     std::vector<Connection::Statement> tail;

@@ -177,9 +177,13 @@ int verify_line_store(const VerifyOptions& options) {
   const auto line = db::pg::LineStore::connect(options.pg, db::pg::LineStore::Mode::read_only);
   const auto incomplete = line.incomplete_runs();
   for (const auto& r : incomplete)
-    std::cout << fmt::format("INCOMPLETE  line run {} (store {} run {}): {} of {} positions, {} of {} samples\n", r.line_run_id,
-                             r.store_id, r.run_id, r.positions_found, r.positions_expected, r.samples_found,
-                             r.samples_expected);
+    std::cout << fmt::format("INCOMPLETE  line run {} (store {} run {}): {} of {} positions, {} of {} samples{}\n",
+                             r.line_run_id, r.store_id, r.run_id, r.positions_found, r.positions_expected,
+                             r.samples_found, r.samples_expected,
+                             r.encoder_readings_expected == r.encoder_readings_found
+                                 ? std::string()
+                                 : fmt::format(", {} of {} encoder readings", r.encoder_readings_found,
+                                               r.encoder_readings_expected));
   Tally tally;
   for (auto& run : line.certified_runs(options.unit_serial)) {
     RunWork w{std::move(run.run), std::move(run.certificates), std::move(run.calibrations), {}, {},

@@ -111,6 +111,10 @@ std::int64_t check_consistent(const std::string& conninfo, const std::vector<std
   }
   const auto& line = *connected;
   EXPECT_TRUE(line.incomplete_runs().empty());
+  // Samples have no key of their own (the run's key guards them): none is there twice.
+  EXPECT_EQ(test::pg_exec(conninfo, "SELECT count(*) FROM (SELECT 1 FROM samples GROUP BY run_id, phase, idx, ordinal "
+                                    "HAVING count(*) > 1) d"),
+            "0");
   std::map<std::string, const std::filesystem::path*> by_id;
   std::vector<RunStore> open;
   for (const auto& s : stores) open.push_back(RunStore::open_read_only(s));

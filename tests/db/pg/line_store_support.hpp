@@ -49,6 +49,14 @@ inline void expect_same_record(const RunRecord& a, const RunRecord& b) {
     EXPECT_EQ(p.recorded_utc_ms, q.recorded_utc_ms);
     ASSERT_EQ(p.samples.size(), q.samples.size());
     for (std::size_t k = 0; k < p.samples.size(); ++k) EXPECT_TRUE(same_sample(p.samples[k], q.samples[k])) << i << "/" << k;
+    ASSERT_EQ(p.encoder_readings.size(), q.encoder_readings.size()) << i;
+    for (std::size_t k = 0; k < p.encoder_readings.size(); ++k) {
+      const auto& x = p.encoder_readings[k];
+      const auto& y = q.encoder_readings[k];
+      EXPECT_TRUE(x.host_monotonic_ns == y.host_monotonic_ns && x.heading_deg == y.heading_deg &&
+                  x.pitch_deg == y.pitch_deg && x.roll_deg == y.roll_deg)
+          << i << "/" << k;
+    }
   }
   ASSERT_EQ(a.calibrations.size(), b.calibrations.size());
   for (std::size_t i = 0; i < a.calibrations.size(); ++i) {

@@ -37,6 +37,9 @@ struct UnitRun {
   std::array<double, 3> mag_offset_uT{1.0, 2.0, 3.0};
   std::uint64_t seed = 1;
   const SigningKey* key = nullptr;  ///< signs a signed_certificate; null: station_test_key()
+  /// Recorded as a sweep run is (station store schema 5): every calibration sample with a truth
+  /// of its own, between the position's and the next degree, and the encoder readings around it.
+  bool sweep = false;
 };
 
 /// Records one completed run of `u` at `station` into `store`, with its calibration, certificate
@@ -82,6 +85,15 @@ inline RunId record_station_run(RunStore& store, const std::string& station, con
         s.accel_raw_mps2 = {r.accel_mps2.x(), r.accel_mps2.y(), r.accel_mps2.z()};
         s.temperature_degC = 25.0 + 0.01 * k;
         if (k % 2 == 1) s.unit_heading_deg = schedule[i].heading_deg + 0.3;
+        if (u.sweep && phase == Phase::calibration) {
+          const double along = static_cast<double>(k) / u.samples_per_position;
+          s.truth_deg = std::array<double, 3>{calib::wrap_deg_360(p.truth_heading_deg + along + 1e-9 * seq),
+                                              p.truth_pitch_deg - 0.01 * along, p.truth_roll_deg + 0.003};
+          for (int e = 0; e < 2; ++e)
+            p.encoder_readings.push_back(EncoderSample{s.host_monotonic_ns - 5'000'000 + e * 9'999'991,
+                                                       calib::wrap_deg_360(p.truth_heading_deg + along + 0.37 * e),
+                                                       p.truth_pitch_deg + 0.001 * e, p.truth_roll_deg - 1e-7 * seq});
+        }
         p.samples.push_back(s);
       }
       store.record_position(run, p);

@@ -117,24 +117,134 @@ TEST_F(LineSync, SeveralStationStoresArrivedWithEveryRowAndNoUnfinishedRun) {
 }
 
 TEST_F(LineSync, EachRunIsWrittenInOneTransactionOfItsOwn) {
-  const auto a = station("st-a", 4, 15);
+  const auto a = station("st-a", 3, 15);
+  {
+    auto store = RunStore::open(a);
+    UnitRun u;
+    u.serial = "SWEPT";
+    u.sweep = true;
+    test::record_station_run(store, "st-a", u);
+  }
   const auto b = station("st-b", 2, 25);
   pg::Replicator replicator(conninfo_);
   ASSERT_EQ(replicator.sync_once(a).copied.size(), 4u);
+  ASSERT_NE(sql("SELECT count(*) FROM encoder_readings"), "0");
   ASSERT_EQ(cli({"sync", "--db", b.string(), "--pg", conninfo_}).exit_code, 0);
   // xmin is the transaction that inserted a row: every row of a run (the run, its positions,
   // samples, calibrations, certificates and events) has its run's, and no two runs share one.
   const std::string per_run = sql(
       "WITH r AS (SELECT id AS run_id, xmin::text AS x FROM runs UNION ALL SELECT run_id, xmin::text FROM positions "
       "UNION ALL SELECT run_id, xmin::text FROM samples UNION ALL SELECT run_id, xmin::text FROM calibrations "
-      "UNION ALL SELECT run_id, xmin::text FROM certificates UNION ALL SELECT run_id, xmin::text FROM events "
-      "WHERE run_id IS NOT NULL) "
+      "UNION ALL SELECT run_id, xmin::text FROM certificates UNION ALL SELECT run_id, xmin::text FROM encoder_readings "
+      "UNION ALL SELECT run_id, xmin::text FROM events WHERE run_id IS NOT NULL) "
       "SELECT string_agg(n::text, ',' ORDER BY run_id) FROM (SELECT run_id, count(DISTINCT x) AS n FROM r GROUP BY run_id) k");
   EXPECT_EQ(per_run, "1,1,1,1,1,1");
   EXPECT_EQ(sql("SELECT count(DISTINCT xmin::text) FROM runs"), "6");
   EXPECT_EQ(sql("SELECT count(*) FROM runs r WHERE EXISTS (SELECT 1 FROM samples s WHERE s.run_id = r.id "
                 "AND s.xmin::text <> r.xmin::text)"),
             "0");
+}
+
+/// (unit, certificate id) -> the status verify printed for it (below).
+std::map<std::pair<std::string, std::string>, std::string> statuses(const std::string& out);
+
+TEST_F(LineSync, ASweepRunArrivesWithItsOwnTruthsAndEncoderReadingsAndItsCertificateVerifies) {
+  const auto file = dir_ / "sweep.db";
+  RunId swept = 0;
+  std::size_t own_truths = 0, readings = 0;
+  {
+    auto store = RunStore::open(file);
+    test::record_station_run(store, "st-s", UnitRun{"STOPGO", Verdict::pass, 0.1, true, 2, {1, 2, 3}, 140, nullptr});
+    UnitRun u;
+    u.serial = "SWEPT";
+    u.seed = 141;
+    u.samples_per_position = 4;
+    u.signed_certificate = true;
+    u.sweep = true;
+    swept = test::record_station_run(store, "st-s", u);
+    for (const auto& p : store.positions(swept)) {
+      readings += p.encoder_readings.size();
+      for (const auto& s : p.samples) own_truths += s.truth_deg ? 1 : 0;
+    }
+  }
+  ASSERT_GT(own_truths, 0u);
+  ASSERT_GT(readings, 0u);
+  const auto synced = cli({"sync", "--db", file.string(), "--pg", conninfo_});
+  ASSERT_EQ(synced.exit_code, 0) << synced.out << synced.err;
+
+  const auto store = RunStore::open_read_only(file);
+  const auto line = pg::LineStore::connect(conninfo_);
+  const auto here = line.unit_run("SWEPT");
+  ASSERT_TRUE(here);
+  test::expect_same_record(read_run_record(store, swept), *here);  // truths and encoder readings exactly
+  EXPECT_EQ(sql("SELECT count(*) FROM samples WHERE truth_heading_deg IS NOT NULL"), std::to_string(own_truths));
+  EXPECT_EQ(sql("SELECT count(*) FROM samples WHERE (truth_heading_deg IS NULL) <> (truth_roll_deg IS NULL)"), "0");
+  EXPECT_EQ(sql("SELECT count(*) FROM encoder_readings"), std::to_string(readings));
+  EXPECT_EQ(sql("SELECT sum(encoder_reading_count) FROM runs"), std::to_string(readings));
+  // The stop-and-go run has no truths of its own and no readings.
+  const auto stop_go = line.unit_run("STOPGO");
+  ASSERT_TRUE(stop_go);
+  for (const auto& p : stop_go->positions) {
+    EXPECT_TRUE(p.encoder_readings.empty());
+    for (const auto& s : p.samples) EXPECT_FALSE(s.truth_deg);
+  }
+
+  const auto pub = dir_ / "st-s.pub";
+  test::write_bytes(pub, test::station_test_key().public_key().pem());
+  const auto verified = cli({"verify", "--pg", conninfo_, "--unit", "SWEPT", "--trust", pub.string()});
+  EXPECT_EQ(verified.exit_code, 0) << verified.out << verified.err;
+  const std::pair<std::string, std::string> key{"SWEPT", std::to_string(store.run_certificate(swept)->id)};
+  EXPECT_EQ(statuses(verified.out)[key], "OK") << verified.out;
+  const auto page = cli({"report", "--pg", conninfo_, "--unit", "SWEPT", "--output", (dir_ / "SWEPT.html").string()});
+  EXPECT_EQ(page.exit_code, 0) << page.err;
+
+  // A reading lost behind the line store's back: the run is incomplete.
+  sql("ALTER TABLE encoder_readings DISABLE TRIGGER USER; DELETE FROM encoder_readings WHERE ctid = "
+      "(SELECT min(ctid) FROM encoder_readings)");
+  const auto incomplete = cli({"verify", "--pg", conninfo_});
+  EXPECT_EQ(incomplete.exit_code, 3) << incomplete.out;
+  EXPECT_NE(incomplete.out.find(fmt::format("{} of {} encoder readings", readings - 1, readings)), std::string::npos)
+      << incomplete.out;
+}
+
+TEST_F(LineSync, AVersionTwoLineStoreIsMigratedAndKeepsItsRuns) {
+  const auto a = station("st-a", 2, 150);
+  ASSERT_EQ(cli({"sync", "--db", a.string(), "--pg", conninfo_}).exit_code, 0);
+  // Back to version 2 as it was: the samples keyed by their position and ordinal, no truths of
+  // their own, no encoder readings.
+  sql("DROP TABLE encoder_readings; ALTER TABLE runs DROP COLUMN encoder_reading_count; DROP INDEX samples_by_run; "
+      "ALTER TABLE samples DROP COLUMN truth_heading_deg, DROP COLUMN truth_pitch_deg, DROP COLUMN truth_roll_deg; "
+      "ALTER TABLE samples ADD PRIMARY KEY (run_id, phase, idx, ordinal); UPDATE compass_line_store SET version = 2");
+  const auto reader = cli({"verify", "--pg", conninfo_});
+  EXPECT_EQ(reader.exit_code, 1);
+  EXPECT_NE(reader.err.find("compass-rig sync migrates it"), std::string::npos) << reader.err;
+  {
+    auto store = RunStore::open(a);
+    UnitRun u;
+    u.serial = "SWEPT-LATER";
+    u.seed = 152;
+    u.sweep = true;
+    test::record_station_run(store, "st-a", u);
+  }
+  const auto r = cli({"sync", "--db", a.string(), "--pg", conninfo_});
+  ASSERT_EQ(r.exit_code, 0) << r.err;
+  EXPECT_EQ(lines_starting(r.out, "copied "), 1u) << r.out;
+  EXPECT_EQ(sql("SELECT version FROM compass_line_store"), std::to_string(pg::kLineSchemaVersion));
+  EXPECT_EQ(sql("SELECT count(*) FROM pg_constraint WHERE conrelid = 'samples'::regclass AND contype = 'p'"), "0");
+  EXPECT_EQ(sql("SELECT am.amname FROM pg_class i JOIN pg_am am ON am.oid = i.relam WHERE i.relname = 'samples_by_run'"),
+            "brin");
+  EXPECT_EQ(sql("SELECT count(*) FROM runs WHERE encoder_reading_count > 0"), "1");
+  EXPECT_EQ(sql("SELECT count(DISTINCT run_id) FROM samples WHERE truth_heading_deg IS NOT NULL"), "1");
+  const auto store = RunStore::open_read_only(a);
+  const auto line = pg::LineStore::connect(conninfo_);
+  for (const db::Run& run : store.runs()) {
+    const auto here = line.unit_run(run.unit_serial);
+    ASSERT_TRUE(here) << run.unit_serial;
+    test::expect_same_record(read_run_record(store, run.id), *here);
+  }
+  const auto verified = cli({"verify", "--pg", conninfo_});
+  EXPECT_EQ(verified.exit_code, 0) << verified.out << verified.err;
+  EXPECT_TRUE(line.incomplete_runs().empty());
 }
 
 TEST_F(LineSync, ARerunCopiesNothingTwiceAndARunThatEndedSinceFollows) {
@@ -323,10 +433,19 @@ TEST_F(LineSync, AReaderOnAnEmptyDatabaseSaysSoAndCreatesNothing) {
 
 TEST_F(LineSync, RecordedRowsCannotBeChangedInTheLineStore) {
   const auto a = station("st-a", 1, 90);
-  ASSERT_EQ(pg::Replicator(conninfo_).sync_once(a).copied.size(), 1u);
+  {
+    auto store = RunStore::open(a);
+    UnitRun u;
+    u.serial = "SWEPT";
+    u.sweep = true;
+    test::record_station_run(store, "st-a", u);
+  }
+  ASSERT_EQ(pg::Replicator(conninfo_).sync_once(a).copied.size(), 2u);
   for (const char* change : {"UPDATE samples SET mag_x_ut = 0", "DELETE FROM positions", "UPDATE runs SET state = 'failed'",
                              "DELETE FROM certificates", "UPDATE calibrations SET mag_m00 = 2", "DELETE FROM events",
-                             "TRUNCATE samples", "TRUNCATE runs CASCADE"}) {
+                             "UPDATE samples SET truth_heading_deg = 0", "UPDATE encoder_readings SET heading_deg = 0",
+                             "DELETE FROM encoder_readings", "TRUNCATE encoder_readings", "TRUNCATE samples",
+                             "TRUNCATE runs CASCADE"}) {
     try {
       sql(change);
       ADD_FAILURE() << change << " was allowed";

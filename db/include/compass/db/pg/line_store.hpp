@@ -26,7 +26,7 @@
 namespace compass::db::pg {
 
 /// Schema version of the line store this build writes; older ones are migrated by writers.
-inline constexpr int kLineSchemaVersion = 2;
+inline constexpr int kLineSchemaVersion = 3;
 /// The application the version table names.
 inline constexpr const char* kLineApplication = "compass-rig line store";
 
@@ -42,6 +42,7 @@ struct IncompleteRun {
   std::string store_id;
   RunId run_id = 0;
   std::int64_t positions_expected = 0, positions_found = 0, samples_expected = 0, samples_found = 0;
+  std::int64_t encoder_readings_expected = 0, encoder_readings_found = 0;  ///< a sweep run's rings
 };
 
 /// A copied run with every certificate it has and what they rest on (verify --pg).
