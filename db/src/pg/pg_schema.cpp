@@ -194,18 +194,20 @@ ALTER TABLE certificates ADD COLUMN marginal boolean;
 )sql";
 
 // Version 3: a sweep run's samples with their own truths and its rings' encoder readings (as
-// the station store's version 5), and the samples' primary key replaced by a BRIN index on the
+// the station store's version 5), and the samples' primary key replaced by a plain index on the
 // run. A run's rows are written only by the one transaction that inserted its run row (the
 // run's key, unique, decides), so rows of a run cannot be copied twice and need no key of their
-// own; the unique index cost nearly half of the server's time per sample. Runs are copied in
-// the order of their line run numbers and rows are never deleted, so a run's samples sit in
-// few block ranges and the BRIN index finds them; it costs next to nothing to maintain.
+// own; the unique four-column index cost nearly half of the server's time per sample. A run's
+// rows are read by run (the unit page, verify --pg): a B-tree on run_id alone, whose equal keys
+// PostgreSQL stores once per leaf page. (A BRIN index is cheaper still to keep, but the block
+// ranges a bulk copy fills stay unsummarized until a vacuum, and an unsummarized range matches
+// every run: right after a sync, reading one run scanned the whole table.)
 constexpr const char* kSchemaV3 = R"sql(
 ALTER TABLE samples ADD COLUMN truth_heading_deg double precision;
 ALTER TABLE samples ADD COLUMN truth_pitch_deg double precision;
 ALTER TABLE samples ADD COLUMN truth_roll_deg double precision;
 ALTER TABLE samples DROP CONSTRAINT samples_pkey;
-CREATE INDEX samples_by_run ON samples USING brin (run_id) WITH (pages_per_range = 16);
+CREATE INDEX samples_by_run ON samples (run_id);
 CREATE TABLE encoder_readings (
   run_id bigint NOT NULL REFERENCES runs(id),
   phase phase NOT NULL,
@@ -216,7 +218,7 @@ CREATE TABLE encoder_readings (
   pitch_deg double precision NOT NULL,
   roll_deg double precision NOT NULL
 );
-CREATE INDEX encoder_readings_by_run ON encoder_readings USING brin (run_id) WITH (pages_per_range = 16);
+CREATE INDEX encoder_readings_by_run ON encoder_readings (run_id);
 ALTER TABLE runs ADD COLUMN encoder_reading_count bigint NOT NULL DEFAULT 0;
 CREATE TRIGGER encoder_readings_immutable BEFORE UPDATE OR DELETE ON encoder_readings FOR EACH ROW
   EXECUTE FUNCTION compass_refuse_change();

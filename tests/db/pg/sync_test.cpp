@@ -231,8 +231,9 @@ TEST_F(LineSync, AVersionTwoLineStoreIsMigratedAndKeepsItsRuns) {
   EXPECT_EQ(lines_starting(r.out, "copied "), 1u) << r.out;
   EXPECT_EQ(sql("SELECT version FROM compass_line_store"), std::to_string(pg::kLineSchemaVersion));
   EXPECT_EQ(sql("SELECT count(*) FROM pg_constraint WHERE conrelid = 'samples'::regclass AND contype = 'p'"), "0");
-  EXPECT_EQ(sql("SELECT am.amname FROM pg_class i JOIN pg_am am ON am.oid = i.relam WHERE i.relname = 'samples_by_run'"),
-            "brin");
+  EXPECT_EQ(sql("SELECT am.amname || ' ' || pg_get_indexdef(i.oid) FROM pg_class i JOIN pg_am am ON am.oid = i.relam "
+                "WHERE i.relname = 'samples_by_run'"),
+            "btree CREATE INDEX samples_by_run ON public.samples USING btree (run_id)");
   EXPECT_EQ(sql("SELECT count(*) FROM runs WHERE encoder_reading_count > 0"), "1");
   EXPECT_EQ(sql("SELECT count(DISTINCT run_id) FROM samples WHERE truth_heading_deg IS NOT NULL"), "1");
   const auto store = RunStore::open_read_only(a);
