@@ -53,6 +53,8 @@ add_library(compass_station
   src/calibration_io.cpp
   src/records.cpp
   src/report.cpp
+  src/report_charts.cpp
+  src/report_sections.cpp
   src/certificate_check.cpp
   src/line_figures.cpp
   ${COMPASS_GIT_REVISION_CPP}

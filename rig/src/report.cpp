@@ -20,6 +20,8 @@
 #include "compass/db/signing.hpp"
 #include "line_figures.hpp"
 #include "records.hpp"
+#include "report_charts.hpp"
+#include "report_sections.hpp"
 
 namespace compass::rig {
 
@@ -51,11 +53,6 @@ std::string utc(std::optional<std::int64_t> ms) {
   return buf;
 }
 
-std::string now_utc() {
-  using namespace std::chrono;
-  return utc(duration_cast<milliseconds>(system_clock::now().time_since_epoch()).count());
-}
-
 constexpr const char* kStyle = R"css(
 body { font-family: system-ui, sans-serif; margin: 2em; color: #222; max-width: 70em; }
 h1 { margin-bottom: 0.2em; } h2 { margin-top: 1.6em; border-bottom: 1px solid #ccc; }
@@ -70,11 +67,13 @@ code { font-size: 0.9em; word-break: break-all; }
 .meta { color: #555; }
 )css";
 
-std::string page(const std::string& title, const std::string& body) {
+/// The whole page. Nothing in it depends on when it is rendered: the same store gives the same
+/// bytes (the page says what it was made from, not when).
+std::string page(const std::string& title, const std::string& body, const std::string& printed_header) {
   return fmt::format(
-      "<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n<title>{}</title>\n<style>{}</style>\n"
-      "</head>\n<body>\n{}<p class=\"meta\">compass-rig report, generated {}</p>\n</body>\n</html>\n",
-      escape(title), kStyle, body, now_utc());
+      "<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n<title>{}</title>\n<style>{}{}{}</style>\n"
+      "</head>\n<body>\n{}<p class=\"meta\">compass-rig report, from the records in the run store</p>\n</body>\n</html>\n",
+      escape(title), kStyle, kPrintStyle, page_rule(printed_header), body);
 }
 
 std::string row(const std::string& key, const std::string& value_html) {
@@ -146,45 +145,6 @@ std::vector<PositionRow> position_rows(const std::vector<db::Position>& position
     rows.push_back(r);
   }
   return rows;
-}
-
-/// Heading error against truth heading, one dot per position (colour by pitch), +-limit dashed.
-std::string error_chart(const std::vector<PositionRow>& rows, double limit_deg) {
-  double span = std::max(limit_deg, 1e-3) * 1.25;
-  for (const auto& r : rows)
-    if (r.error_deg) span = std::max(span, std::abs(*r.error_deg) * 1.1);
-  constexpr double kW = 720, kH = 260, kLeft = 60, kRight = 20, kTop = 15, kBottom = 35;
-  const double pw = kW - kLeft - kRight, ph = kH - kTop - kBottom;
-  auto x = [&](double heading_deg) { return kLeft + pw * calib::wrap_deg_360(heading_deg) / 360.0; };
-  auto y = [&](double error_deg) { return kTop + ph * (0.5 - error_deg / (2.0 * span)); };
-  std::string svg = fmt::format(
-      "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{0}\" height=\"{1}\" viewBox=\"0 0 {0} {1}\" role=\"img\" "
-      "aria-label=\"heading error per verification position\">\n"
-      "<rect x=\"{2}\" y=\"{3}\" width=\"{4}\" height=\"{5}\" fill=\"#fafafa\" stroke=\"#999\"/>\n",
-      kW, kH, kLeft, kTop, pw, ph);
-  for (double lim : {limit_deg, -limit_deg})
-    svg += fmt::format("<line x1=\"{0}\" x2=\"{1}\" y1=\"{2:.1f}\" y2=\"{2:.1f}\" stroke=\"#cf222e\" stroke-dasharray=\"6 4\"/>\n",
-                       kLeft, kLeft + pw, y(lim));
-  svg += fmt::format("<line x1=\"{0}\" x2=\"{1}\" y1=\"{2:.1f}\" y2=\"{2:.1f}\" stroke=\"#999\"/>\n", kLeft, kLeft + pw, y(0.0));
-  for (int h = 0; h <= 360; h += 90)
-    svg += fmt::format("<text x=\"{:.1f}\" y=\"{:.1f}\" font-size=\"11\" text-anchor=\"middle\">{}</text>\n",
-                       kLeft + pw * h / 360.0, kH - kBottom + 14, h);
-  svg += fmt::format("<text x=\"{:.1f}\" y=\"{:.1f}\" font-size=\"11\" text-anchor=\"middle\">truth heading (deg)</text>\n",
-                     kLeft + pw / 2, kH - 4);
-  for (double v : {span, limit_deg, 0.0, -limit_deg, -span})
-    svg += fmt::format("<text x=\"{:.1f}\" y=\"{:.1f}\" font-size=\"11\" text-anchor=\"end\">{:+.3f}</text>\n", kLeft - 4,
-                       y(v) + 4, v);
-  for (const auto& r : rows) {
-    if (!r.error_deg) continue;
-    const double pitch = r.position->truth_pitch_deg;
-    const char* colour = std::abs(pitch) < 1.0 ? "#0969da" : pitch > 0 ? "#bf8700" : "#8250df";
-    svg += fmt::format("<circle cx=\"{:.1f}\" cy=\"{:.1f}\" r=\"3.5\" fill=\"{}\"><title>position {}: heading {:.2f}, "
-                       "pitch {:.2f}: error {:+.4f} deg</title></circle>\n",
-                       x(r.position->truth_heading_deg), y(*r.error_deg), colour, r.position->index + 1,
-                       r.position->truth_heading_deg, pitch, *r.error_deg);
-  }
-  svg += "</svg>\n<p class=\"meta\">blue: level, ochre: pitched up, violet: pitched down; dashed: the limit</p>\n";
-  return svg;
 }
 
 /// What a person reads for each figure of a calibration's quality document (calibration_io.cpp):
@@ -414,10 +374,9 @@ std::string unit_report_html(const db::RunStore& store, const std::string& seria
   if (rows.empty()) {
     b += "<p>No verification position was recorded.</p>\n";
   } else {
-    b += error_chart(rows, certificate ? certificate->limit_deg : run->max_heading_error_deg);
-    b += "<table>\n<tr><th class=\"num\">position</th><th class=\"num\">heading (deg)</th><th class=\"num\">pitch (deg)</th>"
+    b += "<table>\n<thead><tr><th class=\"num\">position</th><th class=\"num\">heading (deg)</th><th class=\"num\">pitch (deg)</th>"
          "<th class=\"num\">roll (deg)</th><th class=\"num\">samples</th><th class=\"num\">heading error (deg)</th>"
-         "<th class=\"num\">peak sample |error| (deg)</th><th class=\"num\">unit's own heading error (deg)</th></tr>\n";
+         "<th class=\"num\">peak sample |error| (deg)</th><th class=\"num\">unit's own heading error (deg)</th></tr></thead>\n";
     const double limit = certificate ? certificate->limit_deg : run->max_heading_error_deg;
     for (const auto& r : rows) {
       const bool over = r.error_deg && std::abs(*r.error_deg) > limit;
@@ -433,12 +392,16 @@ std::string unit_report_html(const db::RunStore& store, const std::string& seria
          "north offset. Positions steeper than the heading's pitch limit carry no error.</p>\n";
   }
 
+  const double chart_limit = certificate ? certificate->limit_deg : run->max_heading_error_deg;
+  b += before_after_section(verification, *run, chart_methods(store, calibration, certificates), chart_limit);
+  b += field_planes_section(store.positions(run->id), calibration);
+
   std::vector<db::Certificate> replays;
   for (const auto& c : certificates)
     if (c.source == db::Source::replay) replays.push_back(c);
   if (!replays.empty()) {
-    b += "<h2>Replays</h2>\n<table>\n<tr><th>when</th><th>verdict</th><th class=\"num\">peak (deg)</th>"
-         "<th class=\"num\">RMS (deg)</th><th>samples SHA-256</th><th>signature</th></tr>\n";
+    b += "<h2>Replays</h2>\n<table>\n<thead><tr><th>when</th><th>verdict</th><th class=\"num\">peak (deg)</th>"
+         "<th class=\"num\">RMS (deg)</th><th>samples SHA-256</th><th>signature</th></tr></thead>\n";
     for (const auto& c : replays)
       b += fmt::format("<tr><td>{}</td><td class=\"{}\">{}</td><td class=\"num\">{:.4f}</td><td class=\"num\">{:.4f}</td>"
                        "<td><code>{}</code></td><td>{}</td></tr>\n",
@@ -450,130 +413,47 @@ std::string unit_report_html(const db::RunStore& store, const std::string& seria
   const auto events = store.events(run->id);
   b += fmt::format("<h2>Events ({})</h2>\n", events.size());
   if (!events.empty()) {
-    b += "<table>\n<tr><th>time</th><th>level</th><th>kind</th><th>detail</th></tr>\n";
+    b += "<table class=\"events\">\n<thead><tr><th>time</th><th>level</th><th>kind</th><th>detail</th></tr></thead>\n";
     for (const auto& e : events)
       b += fmt::format("<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>\n", escape(utc(e.time_utc_ms)),
                        db::to_string(e.level), escape(e.kind), escape(e.detail));
     b += "</table>\n";
   }
-  return page("compass unit " + unit->serial + ": " + verdict_text(certificate), b);
+  b += traceability_section(store, *run, certificate, store_name);
+  b += signoff_block();
+  return page("compass unit " + unit->serial + ": " + verdict_text(certificate), b,
+              fmt::format("compass unit {}, run {}: {}", unit->serial, run->id, verdict_text(certificate)));
 }
 
 namespace {
 
-/// Peak errors of the certified units against the limit: 20 bins up to the largest of
-/// 1.5 x the largest limit and the largest peak.
+/// Peak errors of the certified runs against the limit: bins limit/k wide, so that one edge lies
+/// at the limit, up to the largest of 1.5 x the limit and the largest peak.
 std::string histogram(const std::vector<double>& peaks, double limit_deg) {
   if (peaks.empty()) return {};
-  constexpr int kBins = 20;
-  double top = 1.5 * limit_deg;
-  for (double p : peaks) top = std::max(top, p);
-  if (!(top > 0.0)) top = 1.0;
-  std::vector<int> counts(kBins, 0);
-  for (double p : peaks) ++counts[static_cast<std::size_t>(std::min(kBins - 1, static_cast<int>(p / top * kBins)))];
-  const int most = *std::max_element(counts.begin(), counts.end());
-  constexpr double kW = 720, kH = 200, kLeft = 40, kBottom = 30, kTop = 10;
-  const double pw = kW - kLeft - 30, ph = kH - kTop - kBottom, bw = pw / kBins;
-  std::string svg = fmt::format("<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{0}\" height=\"{1}\" viewBox=\"0 0 {0} {1}\" "
-                                "role=\"img\" aria-label=\"histogram of peak heading errors\">\n",
-                                kW, kH);
-  for (int k = 0; k < kBins; ++k) {
-    const double h = ph * counts[static_cast<std::size_t>(k)] / std::max(1, most);
-    const bool over = (k + 0.5) * top / kBins > limit_deg;
-    svg += fmt::format("<rect x=\"{:.1f}\" y=\"{:.1f}\" width=\"{:.1f}\" height=\"{:.1f}\" fill=\"{}\"><title>{:.3f}-{:.3f} deg: "
-                       "{} unit(s)</title></rect>\n",
-                       kLeft + k * bw + 1, kTop + ph - h, bw - 2, h, over ? "#cf222e" : "#1a7f37", k * top / kBins,
-                       (k + 1) * top / kBins, counts[static_cast<std::size_t>(k)]);
-  }
-  const double xl = kLeft + pw * limit_deg / top;
-  svg += fmt::format("<line x1=\"{0:.1f}\" x2=\"{0:.1f}\" y1=\"{1}\" y2=\"{2}\" stroke=\"#222\" stroke-dasharray=\"6 4\"/>\n", xl,
-                     kTop, kTop + ph);
-  for (int t = 0; t <= 4; ++t)
-    svg += fmt::format("<text x=\"{:.1f}\" y=\"{:.1f}\" font-size=\"11\" text-anchor=\"middle\">{:.2f}</text>\n",
-                       kLeft + pw * t / 4.0, kH - kBottom + 14, top * t / 4.0);
-  svg += fmt::format("<text x=\"{:.1f}\" y=\"{:.1f}\" font-size=\"11\" text-anchor=\"middle\">peak heading error (deg); "
-                     "dashed: limit {:.3f}</text>\n</svg>\n",
-                     kLeft + pw / 2, kH - 2, limit_deg);
-  return svg;
+  return histogram_svg(peaks, limit_deg, "peak heading error (deg)", "runs", "peak-errors");
 }
 
-}  // namespace
-
-namespace {
-
-/// Any non-negative quantity: 20 bins from 0 to its largest value.
+/// Any non-negative quantity: about 20 bins of a round width from 0.
 std::string value_histogram(const std::vector<double>& values, const std::string& label, const std::string& id) {
-  if (values.empty()) return "<p class=\"meta\">no values</p>\n";
-  constexpr int kBins = 20;
-  double top = 0.0;
-  for (double v : values) top = std::max(top, v);
-  if (!(top > 0.0)) top = 1.0;
-  std::vector<int> counts(kBins, 0);
-  for (double v : values)
-    ++counts[static_cast<std::size_t>(std::clamp(static_cast<int>(v / top * kBins), 0, kBins - 1))];
-  const int most = *std::max_element(counts.begin(), counts.end());
-  constexpr double kW = 360, kH = 160, kLeft = 30, kBottom = 30, kTop = 10;
-  const double pw = kW - kLeft - 10, ph = kH - kTop - kBottom, bw = pw / kBins;
-  std::string svg = fmt::format("<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{0}\" height=\"{1}\" viewBox=\"0 0 {0} {1}\" "
-                                "role=\"img\" aria-label=\"histogram of {2}\" id=\"{3}\">\n",
-                                kW, kH, escape(label), id);
-  for (int k = 0; k < kBins; ++k) {
-    const double h = ph * counts[static_cast<std::size_t>(k)] / std::max(1, most);
-    svg += fmt::format("<rect x=\"{:.1f}\" y=\"{:.1f}\" width=\"{:.1f}\" height=\"{:.1f}\" fill=\"#0969da\"><title>{:.4g}-{:.4g}: "
-                       "{} run(s)</title></rect>\n",
-                       kLeft + k * bw + 1, kTop + ph - h, bw - 2, h, k * top / kBins, (k + 1) * top / kBins,
-                       counts[static_cast<std::size_t>(k)]);
-  }
-  for (int t = 0; t <= 2; ++t)
-    svg += fmt::format("<text x=\"{:.1f}\" y=\"{:.1f}\" font-size=\"10\" text-anchor=\"middle\">{:.3g}</text>\n",
-                       kLeft + pw * t / 2.0, kH - kBottom + 12, top * t / 2.0);
-  svg += fmt::format("<text x=\"{:.1f}\" y=\"{:.1f}\" font-size=\"11\" text-anchor=\"middle\">{}</text>\n</svg>\n",
-                     kLeft + pw / 2, kH - 4, escape(label));
-  return svg;
+  return histogram_svg(values, std::nullopt, label, "runs", id, 360, 200);
 }
 
 /// A station's peak errors over time, the baseline mean and its -+3 sigma limits; points beyond a
 /// limit in red.
 std::string run_chart_svg(const RunChart& c) {
-  constexpr double kW = 720, kH = 170, kLeft = 50, kRight = 10, kTop = 10, kBottom = 25;
-  const double pw = kW - kLeft - kRight, ph = kH - kTop - kBottom;
-  double lo = 0.0, hi = 0.0;
-  for (const auto& p : c.points) hi = std::max(hi, p.peak_error_deg);
-  if (c.upper_limit_deg) hi = std::max(hi, *c.upper_limit_deg);
-  if (c.lower_limit_deg) lo = std::min(lo, *c.lower_limit_deg);
-  if (!(hi > lo)) hi = lo + 1.0;
-  hi += 0.05 * (hi - lo);
-  const std::size_t n = c.points.size();
-  auto x = [&](std::size_t i) { return kLeft + (n > 1 ? pw * static_cast<double>(i) / static_cast<double>(n - 1) : pw / 2); };
-  auto y = [&](double v) { return kTop + ph * (hi - v) / (hi - lo); };
-  std::string svg = fmt::format("<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{0}\" height=\"{1}\" viewBox=\"0 0 {0} {1}\" "
-                                "role=\"img\" aria-label=\"run chart of station {2}\">\n"
-                                "<rect x=\"{3}\" y=\"{4}\" width=\"{5}\" height=\"{6}\" fill=\"#fafafa\" stroke=\"#999\"/>\n",
-                                kW, kH, escape(c.station_id), kLeft, kTop, pw, ph);
-  if (c.mean_deg) {
-    svg += fmt::format("<line x1=\"{0}\" x2=\"{1}\" y1=\"{2:.1f}\" y2=\"{2:.1f}\" stroke=\"#555\"/>\n", kLeft, kLeft + pw, y(*c.mean_deg));
-    for (double lim : {*c.lower_limit_deg, *c.upper_limit_deg})
-      svg += fmt::format("<line x1=\"{0}\" x2=\"{1}\" y1=\"{2:.1f}\" y2=\"{2:.1f}\" stroke=\"#cf222e\" stroke-dasharray=\"6 4\"/>\n",
-                         kLeft, kLeft + pw, y(lim));
-    if (c.baseline > 0 && n > 1)
-      svg += fmt::format("<line x1=\"{0:.1f}\" x2=\"{0:.1f}\" y1=\"{1}\" y2=\"{2}\" stroke=\"#bbb\"/>\n",
-                         (x(static_cast<std::size_t>(c.baseline - 1)) + x(std::min<std::size_t>(n - 1, static_cast<std::size_t>(c.baseline)))) / 2,
-                         kTop, kTop + ph);
-  }
-  for (double v : {lo, hi})
-    svg += fmt::format("<text x=\"{:.1f}\" y=\"{:.1f}\" font-size=\"10\" text-anchor=\"end\">{:.3f}</text>\n", kLeft - 4, y(v) + 4, v);
-  for (std::size_t i = 0; i < n; ++i) {
-    const auto& p = c.points[i];
-    svg += fmt::format("<circle cx=\"{:.1f}\" cy=\"{:.1f}\" r=\"2.5\" fill=\"{}\"{}><title>{} {}: {:.4f} deg</title></circle>\n", x(i),
-                       y(p.peak_error_deg), p.out_of_limits ? "#cf222e" : "#0969da", p.out_of_limits ? " class=\"out\"" : "",
-                       escape(utc(p.time_utc_ms)), escape(p.unit_serial), p.peak_error_deg);
-  }
-  if (n > 0)
-    svg += fmt::format("<text x=\"{:.1f}\" y=\"{:.1f}\" font-size=\"10\">{}</text><text x=\"{:.1f}\" y=\"{:.1f}\" font-size=\"10\" "
-                       "text-anchor=\"end\">{}</text>\n",
-                       kLeft, kH - 8, escape(utc(c.points.front().time_utc_ms)), kLeft + pw, kH - 8,
+  std::vector<RunChartPoint> points;
+  for (const auto& p : c.points)
+    points.push_back({p.peak_error_deg, p.out_of_limits, fmt::format("{} {}: {:.4f} deg", utc(p.time_utc_ms), p.unit_serial,
+                                                                     p.peak_error_deg)});
+  std::string svg = rig::run_chart_svg(points, c.mean_deg, c.lower_limit_deg, c.upper_limit_deg,
+                                       c.baseline > 0 ? std::optional<std::size_t>(static_cast<std::size_t>(c.baseline))
+                                                      : std::nullopt,
+                                       "station " + c.station_id);
+  if (!c.points.empty())
+    svg += fmt::format("<p class=\"meta\">runs from {} to {}</p>\n", escape(utc(c.points.front().time_utc_ms)),
                        escape(utc(c.points.back().time_utc_ms)));
-  return svg + "</svg>\n";
+  return svg;
 }
 
 std::string percent(const std::optional<double>& v) { return v ? fmt::format("{:.1f} %", 100.0 * *v) : "-"; }
@@ -718,7 +598,7 @@ std::string line_view_html(const db::LineData& data) {
   b += "</table>\n<p class=\"meta\">Each unit's latest completed run (else its latest run) and that run's own "
        "certificate. A serial links to <code>SERIAL.html</code> beside this page: <code>compass-rig report --unit SERIAL "
        "--output SERIAL.html</code> (with the same <code>--db</code> or <code>--pg</code>) writes it.</p>\n";
-  return page("compass-rig line view", b);
+  return page("compass-rig line view", b, "compass-rig line view: " + data.source);
 }
 
 std::string line_view_html(const db::RunStore& store, const std::string& store_name) {
