@@ -44,7 +44,10 @@ compass_add_test(test_db_cli
   SOURCES
     db/export_replay_test.cpp
     db/report_test.cpp
-  LIBS compass::rig compass::db compass::calib SQLite::SQLite3 nlohmann_json::nlohmann_json)
+    db/report_content_test.cpp
+  LIBS compass::rig compass::db compass::calib SQLite::SQLite3 nlohmann_json::nlohmann_json fmt::fmt
+       tomlplusplus::tomlplusplus)
+target_include_directories(test_db_cli PRIVATE ${PROJECT_SOURCE_DIR}/rig/src)
 
 compass_add_test(test_drivers_compass
   SOURCES

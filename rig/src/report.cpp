@@ -431,7 +431,8 @@ namespace {
 /// at the limit, up to the largest of 1.5 x the limit and the largest peak.
 std::string histogram(const std::vector<double>& peaks, double limit_deg) {
   if (peaks.empty()) return {};
-  return histogram_svg(peaks, limit_deg, "peak heading error (deg)", "runs", "peak-errors");
+  return histogram_svg(peaks, limit_deg, "peak heading error (deg)", "runs", "peak-errors", 720, 220,
+                       "histogram of peak heading errors");
 }
 
 /// Any non-negative quantity: about 20 bins of a round width from 0.

@@ -247,7 +247,8 @@ std::vector<double> histogram_edges(const std::vector<double>& values, std::opti
 }
 
 std::string histogram_svg(const std::vector<double>& values, std::optional<double> limit_deg, const std::string& x_title,
-                          const std::string& count_noun, const std::string& id, double width, double height) {
+                          const std::string& count_noun, const std::string& id, double width, double height,
+                          const std::string& aria_label) {
   if (values.empty()) return "<p class=\"meta\">no values</p>\n";
   const std::vector<double> edges = histogram_edges(values, limit_deg);
   const std::size_t bins = edges.size() - 1;
@@ -261,7 +262,7 @@ std::string histogram_svg(const std::vector<double>& values, std::optional<doubl
   const Ticks yt = nice_ticks(0, most, 4);
   const Ticks xt = nice_ticks(0, edges.back(), 6);
   const Plot plot(width, height, 0.0, std::max(edges.back(), xt.values.back()), 0.0, yt.values.back());
-  std::string s = plot.open("histogram", "histogram of " + x_title, "");
+  std::string s = plot.open("histogram", aria_label.empty() ? "histogram of " + x_title : aria_label, "");
   s.insert(s.find(" class=\"chart"), fmt::format(" id=\"{}\"", esc(id)));
   s += plot.axes(xt.values, xt.step, yt.values, yt.step, x_title, count_noun);
   for (std::size_t k = 0; k < bins; ++k) {

@@ -59,7 +59,8 @@ std::string plane_svg(const std::vector<PlaneSeries>& series, const std::string&
 /// exactly at the limit), those above it red, the limit dashed; without one, the bin width is a
 /// round step. `count_noun` names what is counted ("units", "runs").
 std::string histogram_svg(const std::vector<double>& values, std::optional<double> limit_deg, const std::string& x_title,
-                          const std::string& count_noun, const std::string& id, double width = 720, double height = 220);
+                          const std::string& count_noun, const std::string& id, double width = 720, double height = 220,
+                          const std::string& aria_label = "");
 
 /// Edges of the histogram's bins (exposed for tests): multiples of the bin width from 0.
 std::vector<double> histogram_edges(const std::vector<double>& values, std::optional<double> limit);

@@ -117,7 +117,7 @@ std::string before_after_section(const std::vector<db::Position>& verification, 
   std::string b = "<h2 id=\"before-and-after\">Before and after</h2>\n";
   const auto sweeps = sweeps_of(verification);
   if (sweeps.empty()) return b + "<p>No verification position was recorded.</p>\n";
-  b += fmt::format("<p class=\"meta\">Heading error against encoder truth (+ the north offset) at every verification "
+  b += fmt::format("<p class=\"meta lead\">Heading error against encoder truth (+ the north offset) at every verification "
                    "position: one chart per ring of the verification schedule ({}) and per calibration ({}). A dot is the "
                    "mean over the position's samples, the band behind it runs from its smallest to its largest single-sample "
                    "error; red: beyond the {:.3g} deg limit (the mean or any sample).</p>\n",
@@ -182,7 +182,7 @@ std::string field_planes_section(const std::vector<db::Position>& positions,
     }
   const std::optional<double> radius =
       magnitude_count > 0 ? std::optional<double>(magnitude_sum / static_cast<double>(magnitude_count)) : std::nullopt;
-  b += fmt::format("<p class=\"meta\">The magnetometer readings of every position, calibration and verification ({} samples{}) on the three "
+  b += fmt::format("<p class=\"meta lead\">The magnetometer readings of every position, calibration and verification ({} samples{}) on the three "
                    "body-frame planes, in uT: raw (an offset, tilted ellipse) and calibrated{} (centred on the origin; on a "
                    "sphere of the field's magnitude, dashed: {}).</p>\n<div class=\"charts\">\n",
                    total, every > 1 ? fmt::format(", every {}th shown", every) : "",
@@ -308,6 +308,7 @@ svg.chart { max-width: 100%; height: auto; }
   tr, svg, .signoff { break-inside: avoid; page-break-inside: avoid; }
   h1, h2, h3, h4 { break-after: avoid; page-break-after: avoid; }
   h2 + p, h3 + p { break-before: avoid; }
+  p.lead { break-after: avoid; page-break-after: avoid; }
   a { color: inherit; text-decoration: none; }
 }
 )css";

@@ -58,10 +58,11 @@ TEST_F(Report, UnitReportShowsVerdictFiguresEvidenceCalibrationAndEveryVerificat
   EXPECT_NE(html.find("ellipsoid (fit ok)"), std::string::npos);
   EXPECT_NE(html.find("[1.0000, 2.0000, 3.0000]"), std::string::npos);
   EXPECT_NE(html.find("12.500 deg"), std::string::npos);  // north offset
-  // One table row and one chart point per verification position (level36 + tilt30).
+  // One table row per verification position (level36 + tilt30).
   const std::size_t positions = calib::level36_tilt30_schedule().size();
   EXPECT_EQ(count_of(html, "<tr class=\"position\">"), positions);
-  EXPECT_EQ(count_of(html, "<circle "), positions);
+  // One dot per position in the before-and-after charts: uncalibrated and the certificate's.
+  EXPECT_EQ(count_of(html, "<title>position "), 2 * positions);
   EXPECT_EQ(html.find("<script"), std::string::npos);
   EXPECT_EQ(html.find("http://"), html.find("http://www.w3.org/2000/svg"));  // nothing fetched
 }
