@@ -77,19 +77,31 @@ if [ "$docs" = 1 ]; then
     echo "screenshot: $rig is not built (cmake --build build --target compass-rig)" >&2
     exit 1
   fi
-  "$rig" demo --db "$scratch/demo.db" --unit SIM-0001 >/dev/null
-  "$rig" replay --db "$scratch/demo.db" --unit SIM-0001 --method ellipsoid >/dev/null
-  "$rig" report --db "$scratch/demo.db" --unit SIM-0001 --output "$scratch/unit.html"
-  "$rig" report --db "$scratch/demo.db" --output "$scratch/line.html"
+  # A small line: SIM-0001 tested twice (the second run signed), two more units, a replay of
+  # SIM-0001's last run with the ellipsoid method; the store named as the station names it.
+  (
+    cd "$scratch"
+    "$rig" keygen --out st1 >/dev/null
+    "$rig" demo --db line1.db --unit SIM-0001 --time-scale 200 -q >/dev/null 2>&1
+    "$rig" demo --db line1.db --unit SIM-0001 --time-scale 200 -q --signing-key st1.key >/dev/null
+    "$rig" demo --db line1.db --unit SIM-0002 --time-scale 200 -q --signing-key st1.key >/dev/null
+    "$rig" demo --db line1.db --unit SIM-0003 --time-scale 200 -q --signing-key st1.key >/dev/null
+    "$rig" replay --db line1.db --unit SIM-0001 --method ellipsoid >/dev/null
+    "$rig" report --db line1.db --unit SIM-0001 --output unit.html
+    "$rig" report --db line1.db --output line.html
+  )
   images="$root/docs/images"
   # The top of the page (badge, result, limits), the before-and-after charts, the ellipse to
-  # circle and the traceability tables: each a window of the same page, found by its heading.
+  # circle and the traceability tables: each the page from that heading on (a style hides what
+  # comes before it), cut to the window's height.
+  height=1000
   render "$scratch/unit.html" "$images/report-unit.png"
   for part in before-and-after ellipse-to-circle traceability; do
-    sed "s|</body>|<script>document.getElementById('$part').scrollIntoView()</script></body>|" \
+    sed "s|</head>|<style>body > :not(#$part):not(#$part ~ *) { display: none; }</style></head>|" \
       "$scratch/unit.html" >"$scratch/$part.html"
-    height=1100 render "$scratch/$part.html" "$images/report-$part.png"
+    render "$scratch/$part.html" "$images/report-$part.png"
   done
+  height=1400
   render "$scratch/line.html" "$images/report-line.png"
   exit 0
 fi

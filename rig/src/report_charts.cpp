@@ -259,7 +259,12 @@ std::string histogram_svg(const std::vector<double>& values, std::optional<doubl
     ++counts[std::min(k, bins - 1)];
   }
   const int most = *std::max_element(counts.begin(), counts.end());
-  const Ticks yt = nice_ticks(0, most, 4);
+  Ticks yt = nice_ticks(0, most, 4);
+  if (yt.step < 1.0) {  // counts: whole numbers only
+    yt.step = 1.0;
+    yt.values.clear();
+    for (int k = 0; k <= std::max(1, most); ++k) yt.values.push_back(k);
+  }
   const Ticks xt = nice_ticks(0, edges.back(), 6);
   const Plot plot(width, height, 0.0, std::max(edges.back(), xt.values.back()), 0.0, yt.values.back());
   std::string s = plot.open("histogram", aria_label.empty() ? "histogram of " + x_title : aria_label, "");
