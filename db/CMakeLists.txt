@@ -18,7 +18,8 @@ add_library(compass_db
 )
 add_library(compass::db ALIAS compass_db)
 target_include_directories(compass_db PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
-target_link_libraries(compass_db PUBLIC Threads::Threads PRIVATE SQLite::SQLite3 OpenSSL::Crypto compass_warnings)
+target_link_libraries(compass_db PUBLIC Threads::Threads PRIVATE SQLite::SQLite3 OpenSSL::Crypto nlohmann_json::nlohmann_json
+  compass_warnings)
 
 
 # db/pg: the line-wide PostgreSQL store (schema, migrations, sync, readers). libpq is loaded at

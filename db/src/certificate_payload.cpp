@@ -182,6 +182,17 @@ std::string certificate_payload(const PayloadRecords& r) {
     certificate.emplace_back("guard_band_deg", Json::number(*cert.guard_band_deg));
     certificate.emplace_back("grade", Json::string(grade(cert)));
   }
+  // Likewise the limits beyond the peak: only a certificate judged on some states them.
+  if (const std::vector<LimitOutcome> limits = limit_outcomes(cert); !limits.empty()) {
+    std::vector<Json> items;
+    for (const LimitOutcome& l : limits) {
+      std::vector<std::pair<std::string, Json>> item = {{"key", Json::string(l.key)}, {"limit", Json::number(l.limit)}};
+      if (l.value) item.emplace_back("value", Json::number(*l.value));
+      item.emplace_back("pass", Json::scalar(l.pass ? "true" : "false"));
+      items.push_back(Json::object(std::move(item)));
+    }
+    certificate.emplace_back("limits", Json::array(std::move(items)));
+  }
   const Json doc = Json::object({
       {"format", Json::string(kCertificatePayloadFormat)},
       {"unit",

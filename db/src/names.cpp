@@ -5,6 +5,8 @@
 #include <string>
 #include <string_view>
 
+#include <nlohmann/json.hpp>
+
 #include "compass/db/run_store.hpp"
 
 namespace compass::db {
@@ -63,6 +65,26 @@ Verdict verdict_from_string(std::string_view n) { return from_name(n, kVerdicts,
 const char* grade(const Certificate& c) noexcept {
   if (c.verdict != Verdict::pass) return "fail";
   return c.guard_band_deg && c.marginal ? "marginal" : "pass";
+}
+
+std::vector<LimitOutcome> limit_outcomes(const Certificate& c) {
+  std::vector<LimitOutcome> out;
+  const nlohmann::json detail = nlohmann::json::parse(c.detail_json, nullptr, false);
+  if (!detail.is_object() || !detail.contains("limits") || !detail["limits"].is_array()) return out;
+  for (const nlohmann::json& l : detail["limits"]) {
+    if (!l.is_object() || !l.contains("key") || !l["key"].is_string() || !l.contains("limit") ||
+        !l["limit"].is_number() || !l.contains("pass") || !l["pass"].is_boolean())
+      continue;
+    LimitOutcome o;
+    o.key = l["key"].get<std::string>();
+    if (l.contains("name") && l["name"].is_string()) o.name = l["name"].get<std::string>();
+    if (l.contains("unit") && l["unit"].is_string()) o.unit = l["unit"].get<std::string>();
+    o.limit = l["limit"].get<double>();
+    if (l.contains("value") && l["value"].is_number()) o.value = l["value"].get<double>();
+    o.pass = l["pass"].get<bool>();
+    out.push_back(std::move(o));
+  }
+  return out;
 }
 
 std::int64_t now_utc_ms() {

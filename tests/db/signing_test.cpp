@@ -240,6 +240,42 @@ TEST(CertificatePayload, AGuardBandAndTheGradeAppearOnlyInACertificateJudgedWith
   EXPECT_NE(certificate_payload(e.records).find("\"grade\":\"fail\""), std::string::npos);
 }
 
+TEST(CertificatePayload, LimitsBeyondThePeakAppearOnlyInACertificateJudgedOnThemAndEarlierOnesRebuildByteForByte) {
+  ExampleRecords e;
+  const std::string documented = certificate_payload(e.records);
+  // The detail document of an earlier certificate: everything but limits. Its payload is the
+  // documented one, byte for byte, so its stored signature still verifies.
+  e.certificate.detail_json =
+      R"({"reason":"peak heading error 0.188 deg within limit 0.500 deg","positions":18,"samples":54,)"
+      R"("excluded_samples":0,"sample_peak_abs_deg":0.4,"sample_rms_deg":0.1,"north_offset_deg":12.5,)"
+      R"("unit_heading":{"positions":18,"samples":54,"missing":0,"peak_abs_deg":0.2,"rms_deg":0.1}})";
+  EXPECT_EQ(certificate_payload(e.records), documented);
+  EXPECT_TRUE(limit_outcomes(e.certificate).empty());
+
+  e.certificate.detail_json =
+      R"({"reason":"x","limits":[{"key":"max_rms_error_deg","name":"RMS heading error (per-position means)",)"
+      R"("unit":"deg","limit":0.25,"value":0.09375,"pass":true},{"key":"max_dip_spread_deg","name":"dip angle spread (sd)",)"
+      R"("unit":"deg","limit":1.0,"value":null,"pass":false}]})";
+  const auto outcomes = limit_outcomes(e.certificate);
+  ASSERT_EQ(outcomes.size(), 2u);
+  EXPECT_EQ(outcomes[0].key, "max_rms_error_deg");
+  EXPECT_EQ(outcomes[0].unit, "deg");
+  EXPECT_EQ(outcomes[0].value, 0.09375);
+  EXPECT_TRUE(outcomes[0].pass);
+  EXPECT_FALSE(outcomes[1].value.has_value());
+  EXPECT_FALSE(outcomes[1].pass);
+  const std::string judged = certificate_payload(e.records);
+  EXPECT_NE(judged.find("\"limit_deg\":0.5,\"limits\":[{\"key\":\"max_rms_error_deg\",\"limit\":0.25,\"pass\":true,"
+                        "\"value\":0.09375},{\"key\":\"max_dip_spread_deg\",\"limit\":1,\"pass\":false}],"
+                        "\"mean_error_deg\":"),
+            std::string::npos)
+      << judged;
+  // A changed outcome changes the bytes (so a signature over the other no longer holds).
+  const std::string flipped = std::string(e.certificate.detail_json).replace(e.certificate.detail_json.find("true"), 4, "false");
+  e.certificate.detail_json = flipped;
+  EXPECT_NE(certificate_payload(e.records), judged);
+}
+
 /// Whether every object of `j` (parsed in document order) has its keys in ascending byte order.
 bool keys_sorted(const nlohmann::ordered_json& j) {
   if (j.is_object()) {

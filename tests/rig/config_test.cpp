@@ -153,6 +153,47 @@ TEST(StationConfig, AGuardBandIsFixedOrPredictedAndOnlyEverOneOfThem) {
             "station.toml: [limits] guard_band_sigmas: applies only with guard_band = \"predicted\" (line 2)");
 }
 
+TEST(StationConfig, LimitsBeyondThePeakAreOptionalAndRecordedInTheEffectiveConfigurationOnlyWhenSet) {
+  const StationConfig none = parse_station_config("", "s.toml");
+  EXPECT_FALSE(none.limits.any());
+  EXPECT_EQ(to_toml(none).find("max_rms_error_deg"), std::string::npos);
+  EXPECT_EQ(to_toml(none).find("max_hard_iron_uT"), std::string::npos);
+  const StationConfig c = parse_station_config("[limits]\nmax_rms_error_deg = 0.2\nmax_sample_error_deg = 1.5\n"
+                                               "max_field_residual_uT = 0.4\nmax_dip_spread_deg = 0.3\nmax_hard_iron_uT = 40\n",
+                                               "s.toml");
+  EXPECT_EQ(c.limits.max_rms_error_deg, 0.2);
+  EXPECT_EQ(c.limits.max_sample_error_deg, 1.5);
+  EXPECT_EQ(c.limits.max_field_residual_uT, 0.4);
+  EXPECT_EQ(c.limits.max_dip_spread_deg, 0.3);
+  EXPECT_EQ(c.limits.max_hard_iron_uT, 40.0);
+  const StationConfig again = parse_station_config(to_toml(c), "s.toml");
+  EXPECT_EQ(again.limits.max_rms_error_deg, 0.2);
+  EXPECT_EQ(again.limits.max_sample_error_deg, 1.5);
+  EXPECT_EQ(again.limits.max_field_residual_uT, 0.4);
+  EXPECT_EQ(again.limits.max_dip_spread_deg, 0.3);
+  EXPECT_EQ(again.limits.max_hard_iron_uT, 40.0);
+  const StationConfig one = parse_station_config("[limits]\nmax_dip_spread_deg = 0.3\n", "s.toml");
+  EXPECT_TRUE(one.limits.any());
+  EXPECT_FALSE(one.limits.max_rms_error_deg.has_value());
+  EXPECT_FALSE(one.limits.max_hard_iron_uT.has_value());
+
+  EXPECT_TRUE(starts_with(error_of("[limits]\nmax_dip_spread_deg = -1\n"),
+                          "station.toml: [limits] max_dip_spread_deg: expected a number in 0..90, got -1"));
+  EXPECT_TRUE(starts_with(error_of("[limits]\nmax_rms_error_deg = 200\n"),
+                          "station.toml: [limits] max_rms_error_deg: expected a number in 0..180, got 200"));
+  EXPECT_TRUE(starts_with(error_of("[limits]\nmax_sample_error_deg = \"big\"\n"),
+                          "station.toml: [limits] max_sample_error_deg: expected a number"));
+  EXPECT_TRUE(starts_with(error_of("[limits]\nmax_field_residual_uT = nan\n"),
+                          "station.toml: [limits] max_field_residual_uT: expected a number in 0..1000"));
+  EXPECT_TRUE(starts_with(error_of("[limits]\nmax_hard_iron_uT = 1e9\n"),
+                          "station.toml: [limits] max_hard_iron_uT: expected a number in 0..10000, got "));
+  for (const char* bad : {"[limits]\nmax_dip_spread_deg = -1\n", "[limits]\nmax_hard_iron_uT = [1]\n"}) {
+    const std::string e = error_of(bad);
+    EXPECT_EQ(e.find('\n'), std::string::npos) << e;
+  }
+  EXPECT_TRUE(starts_with(error_of("[limits]\nmax_rms_error_dg = 0.2\n"), "station.toml: [limits] max_rms_error_dg: unknown key"));
+}
+
 TEST(StationConfig, UnknownKeysAndSectionsAreErrors) {
   const std::string key = error_of("[turntable]\nprot = 1502\n");
   EXPECT_TRUE(starts_with(key, "station.toml: [turntable] prot: unknown key")) << key;

@@ -112,6 +112,8 @@ TEST(LineService, TwoStationsRunAtOnceAndBothPassWithProgressAndEventsOfEach) {
     const std::string id = fmt::format("line1-st{}", i + 1);
     const Json s = station(line.port, id);
     EXPECT_EQ(s["verdict"], "pass") << s.dump();
+    EXPECT_TRUE(s["reason"].is_null()) << s.dump();
+    EXPECT_EQ(s["limits"], Json::array());  // none configured
     EXPECT_EQ(s["done"], s["total"]);
     EXPECT_LT(s["peak_error_deg"].get<double>(), s["limit_deg"].get<double>());
     const db::RunId run_id = s["run_id"].get<db::RunId>();
@@ -203,6 +205,28 @@ TEST(LineService, ATableDroppedOnOneStationLeavesTheOtherToFinish) {
   EXPECT_EQ(other["verdict"], "pass") << other.dump();
   expect_complete_run(line.rigs[1]->config.db_path, other["run_id"].get<db::RunId>(), line.rigs[1]->config);
   EXPECT_FALSE(has_event(line.rigs[1]->config.db_path, other["run_id"].get<db::RunId>(), "connection_lost"));
+}
+
+TEST(LineService, AUnitOverALimitBeyondThePeakFailsAndTheStatusGivesTheReasonAndEachLimit) {
+  TestLine line(1, "", [](StationConfig& c) {
+    c.limits.max_rms_error_deg = 180.0;
+    c.limits.max_hard_iron_uT = 1e-6;  // any real hard iron is over it
+  });
+  ASSERT_EQ(line.start("line1-st1", "SIM-0001").status, 202);
+  ASSERT_TRUE(line.wait_state("line1-st1", "finished")) << station(line.port, "line1-st1").dump();
+  const Json s = station(line.port, "line1-st1");
+  EXPECT_EQ(s["verdict"], "fail") << s.dump();
+  ASSERT_TRUE(s["reason"].is_string()) << s.dump();
+  EXPECT_EQ(s["reason"].get<std::string>().rfind("hard-iron offset magnitude ", 0), 0u) << s.dump();
+  EXPECT_NE(s["reason"].get<std::string>().find("over the limit 1e-06 uT"), std::string::npos) << s.dump();
+  ASSERT_EQ(s["limits"].size(), 2u) << s.dump();
+  EXPECT_EQ(s["limits"][0]["key"], "max_rms_error_deg");
+  EXPECT_EQ(s["limits"][0]["pass"], true);
+  EXPECT_EQ(s["limits"][1]["key"], "max_hard_iron_uT");
+  EXPECT_EQ(s["limits"][1]["unit"], "uT");
+  EXPECT_EQ(s["limits"][1]["limit"], 1e-6);
+  EXPECT_GT(s["limits"][1]["value"].get<double>(), 1e-6);
+  EXPECT_EQ(s["limits"][1]["pass"], false);
 }
 
 TEST(LineService, BadRequestsGetTheirStatusAndOneLineReason) {

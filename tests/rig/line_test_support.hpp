@@ -3,6 +3,7 @@
 #pragma once
 
 #include <chrono>
+#include <functional>
 #include <memory>
 #include <string>
 #include <thread>
@@ -79,7 +80,10 @@ struct TestLine {
   int port = 0;
   std::string token;
 
-  explicit TestLine(int stations, const std::string& token_text = "") : token(token_text) {
+  /// `tweak` changes each station's configuration before it is written.
+  explicit TestLine(int stations, const std::string& token_text = "",
+                    const std::function<void(StationConfig&)>& tweak = {})
+      : token(token_text) {
     std::string line = "[serve]\nlisten = \"127.0.0.1:0\"\n";
     if (!token.empty()) {
       dir.write("line.token", token + "\n");
@@ -88,6 +92,7 @@ struct TestLine {
     for (int i = 0; i < stations; ++i) {
       auto rig = std::make_unique<TestRig>(fmt::format("SIM-000{}", i + 1));
       rig->config.station_id = fmt::format("line1-st{}", i + 1);
+      if (tweak) tweak(rig->config);
       dir.write(fmt::format("st{}.toml", i + 1), to_toml(rig->config));
       line += fmt::format("[[station]]\nconfig = \"st{}.toml\"\n", i + 1);
       rigs.push_back(std::move(rig));

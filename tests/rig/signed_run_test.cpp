@@ -144,6 +144,90 @@ TEST(SignedRun, AUnitWhosePeakLiesInTheGuardBandIsMarginalPassesAndItsSignedCert
   EXPECT_NE(line_page.find("<td class=\"marginal\">MARGINAL</td>"), std::string::npos);
 }
 
+TEST(SignedRun, AUnitOverEachLimitBeyondThePeakFailsWithItsReasonAndEverySignedCertificateVerifies) {
+  TestRig t;
+  const KeyPair keys(t.dir.path);
+  t.config.signing_key = keys.private_file;
+  struct Case {
+    const char* key;
+    const char* name;
+    std::optional<double> ExtraLimitsConfig::*limit;
+  };
+  const Case cases[] = {
+      {"max_rms_error_deg", "RMS heading error (per-position means)", &ExtraLimitsConfig::max_rms_error_deg},
+      {"max_sample_error_deg", "largest single-sample heading error", &ExtraLimitsConfig::max_sample_error_deg},
+      {"max_field_residual_uT", "calibrated field magnitude spread (sd)", &ExtraLimitsConfig::max_field_residual_uT},
+      {"max_dip_spread_deg", "dip angle spread (sd)", &ExtraLimitsConfig::max_dip_spread_deg},
+      {"max_hard_iron_uT", "hard-iron offset magnitude", &ExtraLimitsConfig::max_hard_iron_uT},
+  };
+  std::vector<db::RunId> failed_runs;
+  for (const Case& k : cases) {
+    SCOPED_TRACE(k.key);
+    StationConfig config = t.config;
+    config.limits.*k.limit = 1e-6;  // a real unit's figure is always over it
+    std::ostringstream log;
+    const RunResult r = run_quietly(config, "SIM-0001", log);
+    ASSERT_EQ(r.exit_code, kExitFail) << r.message << "\n" << log.str();
+    failed_runs.push_back(r.run_id);
+    EXPECT_NE(log.str().find(fmt::format("reason          {} ", k.name)), std::string::npos) << log.str();
+    EXPECT_NE(log.str().find(fmt::format("over the limit 1e-06")), std::string::npos) << log.str();
+    EXPECT_NE(log.str().find(fmt::format("  limit           {} ", k.name)), std::string::npos) << log.str();
+
+    const auto store = db::RunStore::open_read_only(t.config.db_path);
+    const db::Certificate c = store.run_certificate(r.run_id).value();
+    EXPECT_EQ(c.verdict, db::Verdict::fail);
+    const auto outcomes = db::limit_outcomes(c);
+    ASSERT_EQ(outcomes.size(), 1u);
+    EXPECT_EQ(outcomes[0].key, k.key);
+    EXPECT_FALSE(outcomes[0].pass);
+    ASSERT_TRUE(outcomes[0].value.has_value());
+    EXPECT_GT(*outcomes[0].value, 1e-6);
+    ASSERT_TRUE(c.payload && c.signature);
+    const auto payload = nlohmann::json::parse(*c.payload);
+    ASSERT_EQ(payload["certificate"]["limits"].size(), 1u);
+    EXPECT_EQ(payload["certificate"]["limits"][0]["key"], k.key);
+    EXPECT_EQ(payload["certificate"]["limits"][0]["pass"], false);
+    EXPECT_EQ(payload["certificate"]["limits"][0]["value"].get<double>(), *outcomes[0].value);
+  }
+
+  // Every limit set and generous: the unit passes, each limit is recorded with its outcome.
+  StationConfig config = t.config;
+  config.limits = {180.0, 180.0, 1000.0, 90.0, 10000.0};
+  std::ostringstream log;
+  const RunResult passed = run_quietly(config, "SIM-0001", log);
+  ASSERT_EQ(passed.exit_code, kExitPass) << passed.message << "\n" << log.str();
+  {
+    const auto store = db::RunStore::open_read_only(t.config.db_path);
+    const auto outcomes = db::limit_outcomes(store.run_certificate(passed.run_id).value());
+    ASSERT_EQ(outcomes.size(), 5u);
+    for (std::size_t i = 0; i < 5; ++i) {
+      EXPECT_EQ(outcomes[i].key, cases[i].key);
+      EXPECT_TRUE(outcomes[i].pass);
+    }
+  }
+
+  // verify checks each signed payload, limits included, and shows the limits of each.
+  const Result v = cli({"verify", "--db", t.config.db_path.string(), "--trust", keys.public_file.string()});
+  EXPECT_EQ(v.exit_code, 0) << v.out << v.err;
+  EXPECT_NE(v.out.find("6 certificate(s) checked: 6 OK"), std::string::npos) << v.out;
+  EXPECT_NE(v.out.find("limits: max_hard_iron_uT "), std::string::npos) << v.out;
+  EXPECT_NE(v.out.find(" FAIL"), std::string::npos) << v.out;
+
+  // The report's limits table: each limit with its value, limit and outcome.
+  const auto html = t.dir.path / "unit.html";
+  ASSERT_EQ(cli({"report", "--db", t.config.db_path.string(), "--unit", "SIM-0001", "--run",
+                 std::to_string(failed_runs.back()), "--output", html.string()})
+                .exit_code,
+            0);
+  const std::string page = slurp(html);
+  EXPECT_NE(page.find("<span class=\"verdict fail\">FAIL</span>"), std::string::npos);
+  const auto at = page.find("<tr><td>hard-iron offset magnitude</td>");
+  ASSERT_NE(at, std::string::npos) << page;
+  EXPECT_NE(page.substr(at, 300).find("<td class=\"num\">0.0000</td><td>uT</td><td class=\"fail\">FAIL</td>"),
+            std::string::npos)
+      << page.substr(at, 300);
+}
+
 TEST(SignedRun, AnUnsignedRunSaysSoOnceAndInItsSummary) {
   TestRig t;
   std::ostringstream log;

@@ -1,7 +1,9 @@
 // The station engine's pieces on their own: the retry schedule, the cooperative stop, the
 // classification of what ends a run, the recorder's store access off the I/O thread, and the
 // certification rule (including the unit's own heading).
+#include <array>
 #include <chrono>
+#include <cmath>
 #include <random>
 #include <stdexcept>
 #include <thread>
@@ -13,10 +15,13 @@
 #include <boost/asio/io_context.hpp>
 #include <boost/asio/steady_timer.hpp>
 #include <boost/asio/use_awaitable.hpp>
+#include <Eigen/Geometry>
+#include <fmt/format.h>
 #include <gtest/gtest.h>
 
 #include "compass/calib/attitude.hpp"
 #include "compass/calib/sensor_model.hpp"
+#include "compass/db/certificate_payload.hpp"
 #include "compass/db/record_writer.hpp"
 #include "compass/rig/station/backoff.hpp"
 #include "compass/rig/station/certification.hpp"
@@ -416,6 +421,142 @@ TEST(Certification, TheGuardBandIsFixedOrTheFitsPredictedSigmaTimesAFactorAndNev
   EXPECT_EQ(guard_band_deg(g, c, 0.1), 0.1);
   c.quality_json = R"({"mag_residual_rms": 0.1})";  // a method that predicts nothing: no band
   EXPECT_EQ(guard_band_deg(g, c, 0.5), 0.0);
+}
+
+// ---- limits beyond the peak ----
+
+/// A calibration whose magnetometer matrix turns the field by `deg` about the body z axis: level
+/// headings off by that much, well within the 0.5 deg peak limit for small angles.
+calib::Calibration turned_calibration(double deg) {
+  calib::Calibration c = identity_calibration();
+  c.mag.matrix = Eigen::AngleAxisd(deg * M_PI / 180.0, Eigen::Vector3d::UnitZ()).toRotationMatrix();
+  return c;
+}
+
+db::Calibration fit_record(std::array<double, 3> offset_uT, const char* quality_json) {
+  db::Calibration c;
+  c.mag_offset_uT = offset_uT;
+  c.quality_json = quality_json;
+  return c;
+}
+
+TEST(Certification, EachLimitBeyondThePeakFailsAPassingUnitWithItsReasonAndValue) {
+  const auto positions = ideal_positions(0.0, 0.0);
+  const db::Calibration fit = fit_record({3.0, 4.0, 0.0}, R"({"field_magnitude_std_uT": 0.25, "dip_std_deg": 0.05})");
+  const CertificationResult base = certify_positions(turned_calibration(0.3), positions, 0.0, 0.5);
+  ASSERT_TRUE(base.pass) << base.reason;
+  const double rms = base.certificate.errors.rms_deg;
+  const double sample_peak = base.certificate.errors.sample_peak_abs_deg;
+  ASSERT_GT(rms, 0.2);
+  ASSERT_LT(base.certificate.errors.peak_abs_deg, 0.5);
+
+  struct Case {
+    const char* key;
+    void (*set)(ExtraLimitsConfig&, double);
+    double limit;
+    double value;
+  };
+  const Case cases[] = {
+      {"max_rms_error_deg", [](ExtraLimitsConfig& l, double v) { l.max_rms_error_deg = v; }, 0.2, rms},
+      {"max_sample_error_deg", [](ExtraLimitsConfig& l, double v) { l.max_sample_error_deg = v; }, 0.2, sample_peak},
+      {"max_field_residual_uT", [](ExtraLimitsConfig& l, double v) { l.max_field_residual_uT = v; }, 0.2, 0.25},
+      {"max_dip_spread_deg", [](ExtraLimitsConfig& l, double v) { l.max_dip_spread_deg = v; }, 0.04, 0.05},
+      {"max_hard_iron_uT", [](ExtraLimitsConfig& l, double v) { l.max_hard_iron_uT = v; }, 4.5, 5.0},
+  };
+  for (const Case& k : cases) {
+    SCOPED_TRACE(k.key);
+    // Just over: the unit fails, the reason names the limit; a limit at the value passes.
+    for (const bool over : {true, false}) {
+      CertificationResult r = certify_positions(turned_calibration(0.3), positions, 0.0, 0.5, over ? 0.01 : 0.4);
+      ExtraLimitsConfig limits;
+      k.set(limits, over ? k.limit : k.value);
+      apply_extra_limits(r, limits, fit);
+      ASSERT_EQ(r.limits.size(), 1u);
+      EXPECT_EQ(r.limits[0].key, k.key);
+      ASSERT_TRUE(r.limits[0].value.has_value());
+      EXPECT_NEAR(*r.limits[0].value, k.value, 1e-9);
+      EXPECT_EQ(r.limits[0].pass, !over);
+      EXPECT_EQ(r.pass, !over) << r.reason;
+      if (over) {
+        EXPECT_FALSE(r.marginal);
+        EXPECT_STREQ(r.grade(), "fail");
+        EXPECT_NE(r.reason.find(r.limits[0].name + " "), std::string::npos) << r.reason;
+        EXPECT_NE(r.reason.find(fmt::format("over the limit {:.4g}", k.limit)), std::string::npos) << r.reason;
+      } else {
+        // The guard band still applies to the peak: a 0.4 deg band makes this unit marginal.
+        EXPECT_TRUE(r.marginal);
+        EXPECT_STREQ(r.grade(), "marginal");
+      }
+      const db::Certificate d = to_db(r, 7, 3, "abc", db::Source::run);
+      EXPECT_EQ(d.verdict, over ? db::Verdict::fail : db::Verdict::pass);
+      const auto stored = db::limit_outcomes(d);
+      ASSERT_EQ(stored.size(), 1u);
+      EXPECT_EQ(stored[0].key, k.key);
+      EXPECT_EQ(stored[0].limit, over ? k.limit : k.value);
+      EXPECT_EQ(stored[0].value, r.limits[0].value);
+      EXPECT_EQ(stored[0].pass, !over);
+    }
+  }
+}
+
+TEST(Certification, AUnitOverSeveralLimitsNamesEachAndAFailedPeakKeepsItsReasonFirst) {
+  const db::Calibration fit = fit_record({30.0, 40.0, 0.0}, R"({"field_magnitude_std_uT": 0.25})");
+  ExtraLimitsConfig limits;
+  limits.max_hard_iron_uT = 10.0;
+  limits.max_field_residual_uT = 0.1;
+  limits.max_dip_spread_deg = 1.0;  // not in the quality document: not reported, fails
+  CertificationResult r = certify_positions(identity_calibration(), ideal_positions(0.0, 0.0), 0.0, 0.5);
+  ASSERT_TRUE(r.pass);
+  apply_extra_limits(r, limits, fit);
+  EXPECT_FALSE(r.pass);
+  EXPECT_EQ(r.reason,
+            "calibrated field magnitude spread (sd) 0.25 uT over the limit 0.1 uT; dip angle spread (sd) not reported by "
+            "the fit (limit 1 deg); hard-iron offset magnitude 50 uT over the limit 10 uT");
+  ASSERT_EQ(r.limits.size(), 3u);
+  EXPECT_FALSE(r.limits[1].value.has_value());
+  EXPECT_TRUE(r.detail().at("limits").at(1).at("value").is_null());
+
+  CertificationResult failed = certify_positions(identity_calibration(), ideal_positions(0.0, 0.8), 0.0, 0.5);
+  const std::string peak_reason = failed.reason;
+  ExtraLimitsConfig hard;
+  hard.max_hard_iron_uT = 10.0;
+  apply_extra_limits(failed, hard, fit);
+  EXPECT_EQ(failed.reason, peak_reason + "; hard-iron offset magnitude 50 uT over the limit 10 uT");
+}
+
+TEST(Certification, WithoutLimitsBeyondThePeakTheDetailAndThePayloadAreWhatTheyWere) {
+  const db::Calibration fit = fit_record({3.0, 4.0, 0.0}, R"({"field_magnitude_std_uT": 0.25, "dip_std_deg": 0.05})");
+  CertificationResult r = certify_positions(turned_calibration(0.3), ideal_positions(0.0, 0.0), 0.0, 0.5);
+  const std::string before = r.detail().dump();
+  const std::string reason = r.reason;
+  apply_extra_limits(r, ExtraLimitsConfig{}, fit);
+  EXPECT_TRUE(r.pass);
+  EXPECT_EQ(r.reason, reason);
+  EXPECT_TRUE(r.limits.empty());
+  EXPECT_EQ(r.detail().dump(), before);
+  EXPECT_FALSE(r.detail().contains("limits"));
+
+  db::Run run;
+  run.id = 1;
+  db::Calibration cal = fit;
+  cal.id = 3;
+  const db::Certificate plain = to_db(r, 1, 3, "abc", db::Source::run);
+  EXPECT_TRUE(db::limit_outcomes(plain).empty());
+  const std::string plain_payload = db::certificate_payload({"SN", "M", "F", &run, &cal, &plain, {}});
+  EXPECT_EQ(plain_payload.find("\"limits\""), std::string::npos);
+
+  ExtraLimitsConfig limits;
+  limits.max_rms_error_deg = 0.2;
+  limits.max_hard_iron_uT = 6.0;
+  apply_extra_limits(r, limits, fit);
+  const db::Certificate judged = to_db(r, 1, 3, "abc", db::Source::run);
+  const std::string payload = db::certificate_payload({"SN", "M", "F", &run, &cal, &judged, {}});
+  EXPECT_NE(payload.find(fmt::format("\"limits\":[{{\"key\":\"max_rms_error_deg\",\"limit\":0.20000000000000001,"
+                                     "\"pass\":false,\"value\":{}}},{{\"key\":\"max_hard_iron_uT\",\"limit\":6,"
+                                     "\"pass\":true,\"value\":5}}]",
+                                     db::canonical_json_number(r.limits[0].value.value()))),
+            std::string::npos)
+      << payload;
 }
 
 }  // namespace

@@ -88,11 +88,17 @@ struct Tally {
       const std::string signer = certificate.signature
                                      ? "key " + certificate.key_fingerprint.value_or("?").substr(0, 16)
                                      : std::string("unsigned");
-      std::cout << terminal_safe(fmt::format("{:<17}  unit {}  run {}{}  certificate {} ({}, {})  {}{}",
+      std::string limits;  // the limits beyond the peak it was judged on, when any
+      for (const db::LimitOutcome& l : db::limit_outcomes(certificate))
+        limits += fmt::format("{}{} {}", limits.empty() ? "  limits: " : ", ", l.key,
+                              !l.value ? fmt::format("not reported (limit {:.4g}) FAIL", l.limit)
+                              : l.pass ? fmt::format("{:.4g} <= {:.4g}", *l.value, l.limit)
+                                       : fmt::format("{:.4g} over {:.4g} FAIL", *l.value, l.limit));
+      std::cout << terminal_safe(fmt::format("{:<17}  unit {}  run {}{}  certificate {} ({}, {})  {}{}{}",
                                              to_string(check.status), w.run.unit_serial, w.run.id, w.where,
                                              certificate.id, db::grade(certificate),
                                              db::to_string(certificate.source), signer,
-                                             check.detail.empty() ? "" : ": " + check.detail))
+                                             check.detail.empty() ? "" : ": " + check.detail, limits))
                 << '\n';
     }
   }

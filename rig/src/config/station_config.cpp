@@ -371,6 +371,14 @@ StationConfig parse_station_config(std::string_view text, const std::string& sou
     }
     if (named && s.get_choice("guard_band", "predicted", {"predicted"}) == "predicted")
       c.guard_band.kind = GuardBandConfig::Kind::predicted;
+    const auto optional_limit = [&s](const char* key, std::optional<double>& out, double max_value) {
+      if (s.has(key)) out = s.get_double(key, 0.0, 0.0, max_value);
+    };
+    optional_limit("max_rms_error_deg", c.limits.max_rms_error_deg, 180.0);
+    optional_limit("max_sample_error_deg", c.limits.max_sample_error_deg, 180.0);
+    optional_limit("max_field_residual_uT", c.limits.max_field_residual_uT, 1000.0);
+    optional_limit("max_dip_spread_deg", c.limits.max_dip_spread_deg, 90.0);
+    optional_limit("max_hard_iron_uT", c.limits.max_hard_iron_uT, 10000.0);
     if (s.has("guard_band_sigmas")) {
       if (c.guard_band.kind != GuardBandConfig::Kind::predicted)
         s.fail("guard_band_sigmas", "applies only with guard_band = \"predicted\"");
@@ -511,6 +519,14 @@ std::string to_toml(const StationConfig& c) {
   if (c.guard_band.kind == GuardBandConfig::Kind::fixed) out << "guard_band_deg = " << num(c.guard_band.fixed_deg) << "\n";
   if (c.guard_band.kind == GuardBandConfig::Kind::predicted)
     out << "guard_band = \"predicted\"\nguard_band_sigmas = " << num(c.guard_band.sigmas) << "\n";
+  const auto limit = [&](const char* key, const std::optional<double>& v) {
+    if (v) out << key << " = " << num(*v) << "\n";
+  };
+  limit("max_rms_error_deg", c.limits.max_rms_error_deg);
+  limit("max_sample_error_deg", c.limits.max_sample_error_deg);
+  limit("max_field_residual_uT", c.limits.max_field_residual_uT);
+  limit("max_dip_spread_deg", c.limits.max_dip_spread_deg);
+  limit("max_hard_iron_uT", c.limits.max_hard_iron_uT);
   out << "\n[site]\nnorth_offset_deg = " << num(c.north_offset_deg) << "\n";
   if (c.field_magnitude_uT) out << "field_magnitude_uT = " << num(*c.field_magnitude_uT) << "\n";
   out << "\n[calibration]\nmethod = " << config::toml_quote(c.method) << "\n";

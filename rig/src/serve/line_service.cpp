@@ -105,6 +105,8 @@ struct Station {
   std::optional<double> eta_s;
   std::optional<db::Verdict> verdict;
   bool marginal = false;  ///< verdict pass within the guard band: "marginal"
+  std::string reason;     ///< why a finished run failed or is marginal (empty otherwise)
+  std::vector<db::LimitOutcome> limits;  ///< its limits beyond the peak, as certified
   std::optional<double> peak_error_deg;
   std::string message;
   std::optional<std::string> prompt;
@@ -133,6 +135,8 @@ struct Station {
            {"verdict", verdict ? Json(marginal ? "marginal" : db::to_string(*verdict)) : Json(nullptr)},
            {"peak_error_deg", or_null(peak_error_deg)},
            {"limit_deg", config.max_heading_error_deg},
+           {"reason", reason.empty() ? Json(nullptr) : Json(reason)},
+           {"limits", limits_json(limits)},
            {"message", message},
            {"activity", activity},
            {"prompt", or_null(prompt)},
@@ -238,6 +242,8 @@ class StationObserver final : public RunObserver {
     forward();
     st_.verdict = s.verdict;
     st_.marginal = s.marginal;
+    st_.reason = s.verdict != db::Verdict::pass || s.marginal ? s.reason : std::string();
+    st_.limits = s.limits;
     if (s.certified) st_.peak_error_deg = s.peak_error_deg;
   }
   void run_begun(db::RunId run_id) override {
@@ -603,6 +609,8 @@ asio::awaitable<Response> LineService::Impl::start(Request& req, Station& st) {
   st.eta_s.reset();
   st.verdict.reset();
   st.marginal = false;
+  st.reason.clear();
+  st.limits.clear();
   st.peak_error_deg.reset();
   st.message.clear();
   st.prompt.reset();

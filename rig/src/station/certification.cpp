@@ -64,6 +64,51 @@ CertificationResult certify_positions(const calib::Calibration& calibration, con
   return r;
 }
 
+namespace {
+
+std::optional<double> quality_figure(const db::Calibration& calibration, const char* key) {
+  const nlohmann::json q = nlohmann::json::parse(calibration.quality_json, nullptr, false);
+  if (q.is_object() && q.contains(key) && q[key].is_number() && std::isfinite(q[key].get<double>()))
+    return q[key].get<double>();
+  return std::nullopt;
+}
+
+std::optional<double> if_finite(double v) { return std::isfinite(v) ? std::optional<double>(v) : std::nullopt; }
+
+}  // namespace
+
+void apply_extra_limits(CertificationResult& r, const ExtraLimitsConfig& limits, const db::Calibration& calibration) {
+  std::string over;
+  const auto check = [&](const char* key, const char* name, const char* unit, const std::optional<double>& limit,
+                         std::optional<double> value) {
+    if (!limit) return;
+    LimitCheck c{key, name, unit, *limit, value, value && *value <= *limit};
+    if (!c.pass) {
+      over += over.empty() ? "" : "; ";
+      over += value ? fmt::format("{} {:.4g} {} over the limit {:.4g} {}", name, *value, unit, *limit, unit)
+                    : fmt::format("{} not reported by the fit (limit {:.4g} {})", name, *limit, unit);
+    }
+    r.limits.push_back(std::move(c));
+  };
+  const calib::HeadingErrorStats& e = r.certificate.errors;
+  const bool measured = !e.per_position.empty();  // no statistics without a verification position
+  const auto& b = calibration.mag_offset_uT;
+  check("max_rms_error_deg", "RMS heading error (per-position means)", "deg", limits.max_rms_error_deg,
+        measured ? if_finite(e.rms_deg) : std::nullopt);
+  check("max_sample_error_deg", "largest single-sample heading error", "deg", limits.max_sample_error_deg,
+        measured ? if_finite(e.sample_peak_abs_deg) : std::nullopt);
+  check("max_field_residual_uT", "calibrated field magnitude spread (sd)", "uT", limits.max_field_residual_uT,
+        quality_figure(calibration, "field_magnitude_std_uT"));
+  check("max_dip_spread_deg", "dip angle spread (sd)", "deg", limits.max_dip_spread_deg,
+        quality_figure(calibration, "dip_std_deg"));
+  check("max_hard_iron_uT", "hard-iron offset magnitude", "uT", limits.max_hard_iron_uT,
+        if_finite(std::sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])));
+  if (over.empty()) return;
+  r.reason = r.pass ? over : r.reason + "; " + over;
+  r.pass = false;
+  r.marginal = false;
+}
+
 std::optional<double> guard_band_deg(const GuardBandConfig& config, const db::Calibration& calibration, double limit_deg) {
   switch (config.kind) {
     case GuardBandConfig::Kind::none:
@@ -100,6 +145,19 @@ nlohmann::json CertificationResult::detail() const {
   if (guard_band_deg) {
     j["guard_band_deg"] = *guard_band_deg;
     j["grade"] = grade();
+  }
+  // Only when some are configured, so that the detail (and the signed payload) of a certificate
+  // without them is what it always was.
+  if (!limits.empty()) {
+    nlohmann::json list = nlohmann::json::array();
+    for (const LimitCheck& c : limits)
+      list.push_back({{"key", c.key},
+                      {"name", c.name},
+                      {"unit", c.unit},
+                      {"limit", c.limit},
+                      {"value", c.value ? nlohmann::json(*c.value) : nlohmann::json(nullptr)},
+                      {"pass", c.pass}});
+    j["limits"] = list;
   }
   return j;
 }

@@ -7,24 +7,40 @@
 
 namespace compass::rig {
 
-std::string summary_text(const RunSummary& s) {
+namespace {
+
+/// `word` ("PASS", "MARGINAL", "FAIL") in its colour, or as it is.
+std::string verdict_word(std::string_view word, bool colour) {
+  if (!colour) return std::string(word);
+  const char* code = word == "PASS" ? "\033[1;32m" : word == "MARGINAL" ? "\033[1;33m" : "\033[1;31m";
+  return fmt::format("{}{}\033[0m", code, word);
+}
+
+}  // namespace
+
+std::string summary_text(const RunSummary& s, bool colour) {
   const bool passed = s.verdict == db::Verdict::pass;
   if (!s.certified) {
-    return fmt::format("\n  unit {}  FAIL   (run {})\n  reason          {}\n  data            {}\n", s.unit, s.run_id, s.reason,
-                       s.db);
+    return fmt::format("\n  unit {}  {}   (run {})\n  reason          {}\n  data            {}\n", s.unit,
+                       verdict_word("FAIL", colour), s.run_id, s.reason, s.db);
   }
   const db::Calibration& c = s.calibration;
   const auto& m = c.mag_matrix;
   const auto& a = c.accel_matrix;
   std::string text;
   text += fmt::format("\n  unit {}  {}   (model {}, firmware {}; station {}, run {})\n", s.unit,
-                      s.marginal ? "MARGINAL" : passed ? "PASS" : "FAIL", s.model, s.firmware, s.station, s.run_id);
+                      verdict_word(s.marginal ? "MARGINAL" : passed ? "PASS" : "FAIL", colour), s.model, s.firmware,
+                      s.station, s.run_id);
   text += fmt::format("  heading error   peak {:.3f} deg   rms {:.3f} deg   mean {:+.3f} deg   limit {:.3f} deg{}\n",
                       s.peak_error_deg, s.rms_error_deg, s.mean_error_deg, s.limit_deg,
                       s.guard_band_deg ? fmt::format("   guard band {:.3f} deg", *s.guard_band_deg) : std::string());
   if (s.marginal) text += fmt::format("  marginal        {} (it passes and is shipped)\n", s.reason);
   text += fmt::format("                  {} verification positions, {} samples; unit's own heading peak {:.3f} deg\n",
                       s.verification_positions, s.verification_samples, s.unit_heading_peak_error_deg);
+  for (const db::LimitOutcome& l : s.limits)
+    text += fmt::format("  limit           {} {} {} (limit {:.4g} {})  {}\n", l.name,
+                        l.value ? fmt::format("{:.4g}", *l.value) : std::string("not reported"), l.unit, l.limit, l.unit,
+                        verdict_word(l.pass ? "PASS" : "FAIL", colour));
   if (!passed) text += fmt::format("  reason          {}\n", s.reason);
   text += fmt::format("  calibration     method {}, {} calibration positions\n", c.method, s.calibration_positions);
   text += fmt::format("  mag  Q          [{:9.5f} {:9.5f} {:9.5f}; {:9.5f} {:9.5f} {:9.5f}; {:9.5f} {:9.5f} {:9.5f}]\n", m[0],
@@ -40,6 +56,18 @@ std::string summary_text(const RunSummary& s) {
                             : std::string("  signature       UNSIGNED (no [station] signing_key)\n");
   text += fmt::format("  time            {:.1f} s\n", s.elapsed_s);
   return text;
+}
+
+nlohmann::json limits_json(const std::vector<db::LimitOutcome>& limits) {
+  nlohmann::json list = nlohmann::json::array();
+  for (const db::LimitOutcome& l : limits)
+    list.push_back({{"key", l.key},
+                    {"name", l.name},
+                    {"unit", l.unit},
+                    {"limit", l.limit},
+                    {"value", l.value ? nlohmann::json(*l.value) : nlohmann::json(nullptr)},
+                    {"pass", l.pass}});
+  return list;
 }
 
 nlohmann::json summary_json(const RunSummary& s) {
@@ -69,6 +97,7 @@ nlohmann::json summary_json(const RunSummary& s) {
     j["guard_band_deg"] = *s.guard_band_deg;
     j["grade"] = s.marginal ? "marginal" : db::to_string(s.verdict);
   }
+  if (!s.limits.empty()) j["limits"] = limits_json(s.limits);  // likewise only when configured
   j.update(coefficients_json(s.calibration));
   if (s.verdict != db::Verdict::pass) j["reason"] = s.reason;
   return j;

@@ -247,6 +247,21 @@ struct Certificate {
 /// "pass", "marginal" or "fail": the verdict with the guard band applied (a marginal unit passes).
 const char* grade(const Certificate& certificate) noexcept;
 
+/// One limit beyond the peak a certificate was judged on ([limits] max_rms_error_deg, ...:
+/// configuration.md), as its detail document records it (the "limits" array of detail_json).
+struct LimitOutcome {
+  std::string key;   ///< the [limits] key, e.g. "max_rms_error_deg"
+  std::string name;  ///< what a person reads, e.g. "RMS heading error"
+  std::string unit;  ///< "deg" or "uT"
+  double limit = 0.0;
+  std::optional<double> value;  ///< none: the fit did not report the figure (the limit fails)
+  bool pass = false;
+};
+
+/// The limits beyond the peak of `certificate`, in the order they were checked; empty when none
+/// was configured (every certificate before them). Entries that do not read as one are skipped.
+std::vector<LimitOutcome> limit_outcomes(const Certificate& certificate);
+
 struct Event {
   EventId id = 0;                ///< filled in by the store
   std::optional<RunId> run_id;   ///< none: a station-level event

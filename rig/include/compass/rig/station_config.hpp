@@ -123,6 +123,19 @@ struct GuardBandConfig {
   double sigmas = 2.0;     ///< Kind::predicted: guard_band_sigmas times the fit's predicted 1-sigma
 };
 
+/// Optional limits beyond the peak heading error ([limits], configuration.md); an unset one is
+/// not checked, a unit over any set one fails. The guard band applies to the peak only.
+struct ExtraLimitsConfig {
+  std::optional<double> max_rms_error_deg;      ///< RMS of the per-position mean heading errors
+  std::optional<double> max_sample_error_deg;   ///< largest single-sample heading error
+  std::optional<double> max_field_residual_uT;  ///< spread (sd) of the calibrated field magnitude
+  std::optional<double> max_dip_spread_deg;     ///< spread (sd) of the calibrated dip angle
+  std::optional<double> max_hard_iron_uT;       ///< magnitude of the fitted hard-iron offset
+  bool any() const {
+    return max_rms_error_deg || max_sample_error_deg || max_field_residual_uT || max_dip_spread_deg || max_hard_iron_uT;
+  }
+};
+
 struct StationConfig {
   std::string station_id = "line1-st1";
   std::string station_description;
@@ -139,6 +152,7 @@ struct StationConfig {
 
   double max_heading_error_deg = 0.5;
   GuardBandConfig guard_band;
+  ExtraLimitsConfig limits;
   double north_offset_deg = 0.0;
   std::optional<double> field_magnitude_uT;  ///< surveyed site field, if known
 

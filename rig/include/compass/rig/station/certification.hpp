@@ -12,6 +12,11 @@
 // The guard band (configuration.md, [limits]): a unit that passes with its peak error (the
 // calibration's or its own heading's, whichever is larger) above limit - guard band is
 // MARGINAL. It still passes and is shipped; the certificate records the band and the mark.
+//
+// The limits beyond the peak (apply_extra_limits: RMS and single-sample heading error, field
+// residual, dip spread, hard-iron magnitude), each only when configured: a unit over any fails,
+// whatever the guard band said; the band is not applied to them (it is a heading uncertainty of
+// the peak, and they are hard limits). Each check is recorded in the certificate's detail.
 #pragma once
 
 #include <cstddef>
@@ -38,6 +43,16 @@ struct UnitHeadingStats {
 
 UnitHeadingStats unit_heading_stats(const std::vector<db::Position>& positions, double north_offset_deg);
 
+/// One limit beyond the peak a unit was judged on (db::LimitOutcome once stored).
+struct LimitCheck {
+  std::string key;   ///< the [limits] key, e.g. "max_rms_error_deg"
+  std::string name;  ///< what a person reads, e.g. "RMS heading error"
+  std::string unit;  ///< "deg" or "uT"
+  double limit = 0.0;
+  std::optional<double> value;  ///< none: the fit did not report the figure (fails)
+  bool pass = false;
+};
+
 struct CertificationResult {
   bool pass = false;
   std::string reason;          ///< one line
@@ -46,6 +61,7 @@ struct CertificationResult {
   double north_offset_deg = 0.0;
   std::optional<double> guard_band_deg;  ///< none: no guard band configured
   bool marginal = false;                 ///< passed, with its peak within the guard band
+  std::vector<LimitCheck> limits;        ///< the limits beyond the peak that were configured
 
   db::Verdict verdict() const { return pass ? db::Verdict::pass : db::Verdict::fail; }
   /// "pass", "marginal" or "fail".
@@ -58,6 +74,13 @@ struct CertificationResult {
 CertificationResult certify_positions(const calib::Calibration& calibration, const std::vector<db::Position>& verification,
                                       double north_offset_deg, double limit_deg,
                                       std::optional<double> guard_band_deg = std::nullopt);
+
+/// Judges `result` on the configured limits beyond the peak: the heading figures from its own
+/// statistics (RMS of the per-position means, largest single sample), the fit figures from the
+/// calibration's quality document (field_magnitude_std_uT, dip_std_deg) and the hard iron from
+/// its offset. Records every check; a unit over any fails (no longer marginal), the reason naming
+/// each limit it is over.
+void apply_extra_limits(CertificationResult& result, const ExtraLimitsConfig& limits, const db::Calibration& calibration);
 
 /// The guard band for a calibration (deg, at most the limit; none: Kind::none). `predicted`
 /// takes the fit's predicted 1-sigma level heading error from its quality document

@@ -7,6 +7,7 @@
 #include <cstddef>
 #include <optional>
 #include <string>
+#include <vector>
 
 #include <nlohmann/json.hpp>
 
@@ -29,6 +30,7 @@ struct RunSummary {
   double limit_deg = 0.0;
   std::optional<double> guard_band_deg;  ///< none: no guard band configured
   bool marginal = false;                 ///< passed within the guard band
+  std::vector<db::LimitOutcome> limits;  ///< the limits beyond the peak configured (certificate's)
   double unit_heading_peak_error_deg = 0.0;
   std::size_t verification_positions = 0;
   std::size_t verification_samples = 0;
@@ -42,9 +44,12 @@ struct RunSummary {
   double elapsed_s = 0.0;
 };
 
-/// The summary block (starts with an empty line, ends with a newline).
-std::string summary_text(const RunSummary& summary);
+/// The summary block (starts with an empty line, ends with a newline). With `colour`, the
+/// verdict and each limit's outcome carry ANSI colours (PASS green, MARGINAL yellow, FAIL red).
+std::string summary_text(const RunSummary& summary, bool colour = false);
 /// {"type": "summary", "unit", "run_id", "verdict", ...}.
 nlohmann::json summary_json(const RunSummary& summary);
+/// The limits beyond the peak as JSON: [{"key", "name", "unit", "limit", "value", "pass"}].
+nlohmann::json limits_json(const std::vector<db::LimitOutcome>& limits);
 
 }  // namespace compass::rig
