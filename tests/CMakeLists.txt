@@ -101,8 +101,9 @@ compass_add_test(test_rig
     rig/encoder_track_test.cpp
     rig/sweep_run_test.cpp
     rig/latency_estimate_test.cpp
+    rig/terminal_output_test.cpp
   LIBS compass::rig compass::drivers compass::db fmt::fmt nlohmann_json::nlohmann_json SQLite::SQLite3
-       PkgConfig::libmodbus)
+       PkgConfig::libmodbus util)
 target_include_directories(test_rig PRIVATE ${PROJECT_SOURCE_DIR}/rig/src ${PROJECT_SOURCE_DIR}/tests/rig
                            ${PROJECT_SOURCE_DIR}/tests)
 add_dependencies(test_rig compass-rig)

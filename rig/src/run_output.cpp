@@ -1,8 +1,11 @@
 #include "compass/rig/run_output.hpp"
 
+#include <sys/ioctl.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <cstdio>
+#include <cstdlib>
 #include <ctime>
 #include <iostream>
 
@@ -31,12 +34,25 @@ std::string format_eta(double seconds) {
   return fmt::format("{:02d}:{:02d}", s / 60, s % 60);
 }
 
+/// Columns of the terminal on stdout (80 when it does not say).
+std::size_t terminal_columns() {
+  winsize w{};
+  if (::ioctl(STDOUT_FILENO, TIOCGWINSZ, &w) == 0 && w.ws_col > 0) return w.ws_col;
+  return 80;
+}
+
+bool no_color_set() {
+  const char* v = std::getenv("NO_COLOR");
+  return v != nullptr && v[0] != '\0';
+}
+
 }  // namespace
 
 RunOutput::RunOutput(OutputMode mode, std::ostream& out) : mode_(mode), out_(out), started_(std::chrono::steady_clock::now()) {
   if (mode_ == OutputMode::automatic) {
     mode_ = (&out == &std::cout && ::isatty(STDOUT_FILENO)) ? OutputMode::progress : OutputMode::plain;
   }
+  colour_ = mode_ != OutputMode::json && &out == &std::cout && ::isatty(STDOUT_FILENO) && !no_color_set();
   last_position_time_ = started_;
 }
 
@@ -118,14 +134,26 @@ void RunOutput::progress(const ProgressState& state) {
   const auto now = std::chrono::steady_clock::now();
   if (line_drawn_ && now - last_draw_ < std::chrono::milliseconds(100)) return;
   last_draw_ = now;
-  std::string line = fmt::format("[{}] {}", format_eta(std::chrono::duration<double>(now - started_).count()), state.phase);
+  // The bar: the share of the run's positions (both phases) done; full while fitting and certifying.
+  constexpr int kBarWidth = 20;
+  const int total = std::max(state.total, 0);
+  const int done = total > 0 ? std::clamp(total - state.remaining_total, 0, total) : 0;
+  const double fraction = total > 0 ? static_cast<double>(done) / total : 0.0;
+  const int filled = static_cast<int>(fraction * kBarWidth + 1e-9);
+  std::string line = fmt::format("[{}{}] {:3d}% ", std::string(static_cast<std::size_t>(filled), '#'),
+                                 std::string(static_cast<std::size_t>(kBarWidth - filled), '-'),
+                                 static_cast<int>(fraction * 100.0 + 1e-9));
+  line += state.phase;
   if (state.positions > 0) line += fmt::format(" {}/{}", state.position, state.positions);
   if (!state.activity.empty()) line += " " + state.activity;
-  if (state.remaining_total > 0 && positions_done_ > 0) {
-    line += " ETA " + format_eta(state.remaining_total * seconds_per_position_);
-  }
+  line += " ETA " + (state.remaining_total == 0 && total > 0 ? std::string("00:00")
+                     : positions_done_ > 0 ? format_eta(state.remaining_total * seconds_per_position_)
+                                           : std::string("--:--"));
+  line += " elapsed " + format_eta(std::chrono::duration<double>(now - started_).count());
   if (state.last_heading_error_deg) line += fmt::format(" last error {:+.3f} deg", *state.last_heading_error_deg);
-  if (line.size() > 100) line.resize(100);
+  // Never wider than the terminal: a wrapped line cannot be redrawn with \r.
+  const std::size_t width = std::clamp<std::size_t>(terminal_columns(), 20, 400) - 1;
+  if (line.size() > width) line.resize(width);
   out_ << "\r\033[K" << line << std::flush;
   line_drawn_ = true;
   check_stream();
@@ -137,7 +165,7 @@ void RunOutput::summary(const RunSummary& s) {
   if (mode_ == OutputMode::json) {
     out_ << summary_json(s).dump(-1, ' ', false, nlohmann::json::error_handler_t::replace) << '\n' << std::flush;
   } else {
-    out_ << summary_text(s) << std::flush;
+    out_ << summary_text(s, colour_) << std::flush;
   }
   check_stream();
 }

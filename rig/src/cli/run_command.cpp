@@ -1,6 +1,13 @@
 // `compass-rig run`: one unit through calibration and certification on the configured station.
+// A run that stays resumable (a stop, a signal, a fault: exit 4, 130, 143) ends with the command
+// that continues it (station.md, "Resuming"): this binary with the arguments it was given plus
+// --resume, shell-quoted, on stdout after the one-line reason on stderr.
+#include <filesystem>
 #include <iostream>
 #include <memory>
+#include <string>
+#include <system_error>
+#include <vector>
 
 #include <fmt/format.h>
 
@@ -18,6 +25,37 @@ struct RunArgs {
   bool resume = false;
   OutputFlags output;
 };
+
+/// `word` as one shell word: as it is when it holds only safe characters, else in single quotes.
+std::string shell_quote(const std::string& word) {
+  const bool safe = !word.empty() && word.find_first_not_of("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz"
+                                                           "0123456789_./=:,+@%-") == std::string::npos;
+  if (safe) return word;
+  std::string out = "'";
+  for (char c : word) out += c == '\'' ? std::string("'\\''") : std::string(1, c);
+  return out + "'";
+}
+
+/// This very binary (the running executable), so that the command runs what just ran.
+std::string this_binary() {
+  std::error_code ec;
+  const std::filesystem::path self = std::filesystem::read_symlink("/proc/self/exe", ec);
+  if (ec || !std::filesystem::exists(self, ec)) return "compass-rig";
+  return self.string();
+}
+
+/// The command that continues the run: the same arguments, --resume added.
+std::string resume_command(const RunArgs& a) {
+  std::vector<std::string> words{this_binary(), "run", "--config", a.config_path, "--unit", a.unit};
+  if (!a.db.empty()) words.insert(words.end(), {"--db", a.db});
+  if (a.output.json) words.emplace_back("--json");
+  if (a.output.quiet) words.emplace_back("--quiet");
+  if (a.output.plain) words.emplace_back("--plain");
+  words.emplace_back("--resume");
+  std::string line;
+  for (const std::string& w : words) line += (line.empty() ? "" : " ") + shell_quote(w);
+  return line;
+}
 
 }  // namespace
 
@@ -41,6 +79,11 @@ void add_run_command(CLI::App& app, int& exit_code) {
     options.output = output_mode(args->output);
     const RunResult result = run_station(config, options);
     if (!result.message.empty()) std::cerr << "compass-rig: " << terminal_safe(result.message, false) << '\n';
+    // Not in --json: its standard output is JSON lines only.
+    if (result.resumable && !args->output.json) {
+      std::cerr << std::flush;
+      std::cout << "to continue the run: " << terminal_safe(resume_command(*args), false) << '\n' << std::flush;
+    }
     exit_code = result.exit_code;
   });
 }

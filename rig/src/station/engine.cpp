@@ -84,6 +84,7 @@ asio::awaitable<RunResult> StationEngine::run_unit(const UnitRequest& request) {
   run.result.db_path = store_.path();
   const std::size_t calibration_count =
       config_.schedule.sweep() ? config_.schedule.sweep_pitches_deg.size() : config_.schedule.positions.size();
+  run.log.set_total(static_cast<int>(calibration_count + config_.verify.positions.size()));
   run.log.set_remaining(static_cast<int>(calibration_count + config_.verify.positions.size()));
   std::exception_ptr failure;
   try {
@@ -226,6 +227,7 @@ asio::awaitable<void> StationEngine::certify_and_finish(UnitRun& run) {
     out.positions = positions.size();
     out.result = certify_positions(from_db(calibration), positions, north_offset_deg, limit_deg,
                                    guard_band_deg(config_.guard_band, calibration, limit_deg));
+    apply_extra_limits(out.result, config_.limits, calibration);
     if (auto existing = store.run_certificate(run_id)) {  // resumed after it was stored
       out.stored = *existing;
     } else {
@@ -261,6 +263,7 @@ asio::awaitable<void> StationEngine::certify_and_finish(UnitRun& run) {
   s.verdict = d.verdict;
   s.guard_band_deg = d.guard_band_deg;
   s.marginal = marginal;
+  s.limits = db::limit_outcomes(d);
   s.reason = c.result.reason;
   s.peak_error_deg = d.peak_error_deg;
   s.rms_error_deg = d.rms_error_deg;
@@ -323,6 +326,7 @@ asio::awaitable<void> StationEngine::end_run(UnitRun& run, std::exception_ptr fa
     }
     result.message = message;
     if (run.ledger.run_id() != 0 && end.resumable && !run.ledger.completed()) {
+      result.resumable = run.request.can_resume;
       result.message += run.request.can_resume
                             ? fmt::format("; run {} can be continued with --resume", run.ledger.run_id())
                             : fmt::format("; run {} stays interrupted in {} (the next run of the unit starts anew)",

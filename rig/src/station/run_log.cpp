@@ -61,6 +61,7 @@ void RunLog::progress(std::string activity) {
   s.position = done_;
   s.positions = count_;
   s.remaining_total = remaining_;
+  s.total = total_;
   s.last_heading_error_deg = last_error_deg_;
   s.activity = std::move(activity);
   observer_.progress(s);

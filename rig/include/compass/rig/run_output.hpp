@@ -1,13 +1,18 @@
 // What a run tells the operator while it goes: log lines, a live progress line, a summary.
 //
 // Modes: `progress` (a terminal: one status line redrawn with \r, log lines printed above
-// it), `plain` (not a terminal: one timestamped line per event and per committed position),
+// it: a bar with the percentage of the run's positions done, the phase, the activity and the
+// ETA), `plain` (not a terminal: one timestamped line per event and per committed position),
 // `quiet` (warnings, errors and the summary only) and `json` (one JSON object per line:
 // {"type": "event" | "position" | "phase" | "summary", ...}). Everything goes to one stream
 // (stdout by default); the one-line error reason of a failed command goes to stderr (run_cli),
 // so an event that is that reason (EventRole::ending_reason) is not printed again, except as
 // a json record. An output that cannot be written any more (a closed pipe, a full disk) ends
 // the output, not the run: RunOutput stops writing and the run goes on.
+//
+// Colour: when the stream is std::cout on a terminal and NO_COLOR is unset or empty
+// (https://no-color.org), the summary's PASS, MARGINAL and FAIL are coloured (in every mode but
+// json); otherwise no escape code is ever written, so logs and pipes read as plain text.
 //
 // RunOutput is the RunObserver of `run` and `demo`.
 //
@@ -35,6 +40,8 @@ class RunOutput final : public RunObserver {
   ~RunOutput() override;
 
   OutputMode mode() const noexcept { return mode_; }
+  /// True when the summary is written in colour (see above).
+  bool colour() const noexcept { return colour_; }
   /// True once a write failed (the reader went away); nothing more is written.
   bool closed() const noexcept { return closed_; }
   std::ostream& stream() noexcept { return out_; }
@@ -58,6 +65,7 @@ class RunOutput final : public RunObserver {
 
   OutputMode mode_;
   std::ostream& out_;
+  bool colour_ = false;
   bool line_drawn_ = false;
   bool closed_ = false;
   std::chrono::steady_clock::time_point started_;

@@ -48,6 +48,7 @@ struct RunResult {
   double peak_error_deg = 0.0;
   double rms_error_deg = 0.0;
   std::string message;  ///< one line: why the run did not end with a verdict (empty otherwise)
+  bool resumable = false;  ///< the run stays interrupted and --resume continues it (run_id)
   std::filesystem::path db_path;
 };
 

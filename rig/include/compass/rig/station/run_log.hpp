@@ -51,6 +51,7 @@ class RunLog {
   /// A position of the current phase was committed.
   void position_done(std::optional<double> heading_error_deg);
   void set_remaining(int positions) { remaining_ = positions; }
+  void set_total(int positions) { total_ = positions; }
   /// Redraws the progress with `activity`.
   void progress(std::string activity);
 
@@ -79,6 +80,7 @@ class RunLog {
   int done_ = 0;
   int count_ = 0;
   int remaining_ = 0;
+  int total_ = 0;
   std::optional<double> last_error_deg_;
   int warnings_ = 0;
   int errors_ = 0;

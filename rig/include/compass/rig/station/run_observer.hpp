@@ -22,6 +22,7 @@ struct ProgressState {
   int position = 0;   ///< positions done in this phase
   int positions = 0;  ///< positions in this phase
   int remaining_total = 0;  ///< positions left over both phases (for the ETA)
+  int total = 0;            ///< positions over both phases (remaining_total of it left)
   std::optional<double> last_heading_error_deg;  ///< verification: of the last position
   std::string activity;  ///< "moving", "settling", "sampling", "waiting: e-stop pressed", ...
 };
