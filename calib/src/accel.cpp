@@ -78,16 +78,32 @@ Ellipse2 fit_ellipse_2d(const PlaneView& points) {
   // Scatter of the centred points and their spread in one pass; then scaled to unit RMS
   // distance (the design's columns scale by s^-2 / s^-1 / 1).
   using Vector6d = Eigen::Matrix<double, 6, 1>;
-  detail::OuterSum<6> design_scatter;
-  double spread = 0.0;
+  // The design rows [x^2 y^2 2xy 2x 2y 1] are c q, 2 y and 1 with q = (x^2, y^2, xy), c = weight = (1, 1, 2):
+  // the scatter's entries are multiples of the sums of q q^T, q y^T, q and y (monomials of
+  // degree <= 4), a fraction of the arithmetic of the 6x6 rank-1 update.
+  Eigen::Matrix3d qq = Eigen::Matrix3d::Zero();
+  Eigen::Matrix<double, 3, 2> qy = Eigen::Matrix<double, 3, 2>::Zero();
+  Eigen::Vector3d q1 = Eigen::Vector3d::Zero();
+  Eigen::Vector2d y1 = Eigen::Vector2d::Zero();
   for (std::size_t i = 0; i < points.size(); ++i) {
     const Eigen::Vector2d y = points[i] - mean;
-    spread += y.squaredNorm();
-    Vector6d row;
-    row << y.x() * y.x(), y.y() * y.y(), 2.0 * y.x() * y.y(), 2.0 * y.x(), 2.0 * y.y(), 1.0;
-    design_scatter.add(row);
+    const Eigen::Vector3d q(y.x() * y.x(), y.y() * y.y(), y.x() * y.y());
+    qq.noalias() += q * q.transpose();
+    qy.noalias() += q * y.transpose();
+    q1 += q;
+    y1 += y;
   }
-  Eigen::Matrix<double, 6, 6> scatter = design_scatter.sum();
+  const double spread = q1(0) + q1(1);
+  const Eigen::Vector3d weight(1.0, 1.0, 2.0);
+  Eigen::Matrix<double, 6, 6> scatter;
+  scatter.topLeftCorner<3, 3>() = weight.asDiagonal() * qq * weight.asDiagonal();
+  scatter.block<3, 2>(0, 3) = 2.0 * (weight.asDiagonal() * qy);
+  scatter.block<3, 1>(0, 5) = weight.asDiagonal() * q1;
+  scatter.block<2, 2>(3, 3) << 4.0 * q1(0), 4.0 * q1(2), 4.0 * q1(2), 4.0 * q1(1);
+  scatter.block<2, 1>(3, 5) = 2.0 * y1;
+  scatter(5, 5) = static_cast<double>(points.size());
+  scatter.bottomLeftCorner<3, 3>() = scatter.topRightCorner<3, 3>().transpose();
+  scatter.block<1, 2>(5, 3) = scatter.block<2, 1>(3, 5).transpose();
   const double s = std::sqrt(spread / static_cast<double>(points.size()));
   if (!(s > 0.0)) return out;
   Vector6d scaling;

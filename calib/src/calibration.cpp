@@ -434,10 +434,13 @@ Scores outlier_scores(const Channels& channels, std::span<const Sample> samples,
   for (int c = 0; c < nc; ++c) values[static_cast<std::size_t>(c)].reserve(kept_count / stride + 1);
   std::array<double, kMaxChannels> r{};
   const auto dip_deg = [](double sine) { return std::asin(sine) * kDegPerRad; };
+  // Without subsampling every kept sample is evaluated twice: the first evaluation is kept.
+  std::vector<std::array<double, kMaxChannels>> evaluated(stride == 1 ? n : 0);
   std::size_t k = 0;
   for (std::size_t i = 0; i < n; ++i) {
     if (!kept[i] || k++ % stride != 0) continue;
     channels.evaluate(samples[i], i, r);
+    if (stride == 1) evaluated[i] = r;
     r[kDipSine] = dip_deg(r[kDipSine]);
     for (int c = 0; c < nc; ++c) values[static_cast<std::size_t>(c)].push_back(r[static_cast<std::size_t>(c)]);
   }
@@ -459,7 +462,11 @@ Scores outlier_scores(const Channels& channels, std::span<const Sample> samples,
   Scores scores;
   if (want_all) scores.all.resize(n);
   for (std::size_t i = 0; i < n; ++i) {
-    channels.evaluate(samples[i], i, r);
+    if (stride == 1 && kept[i]) {
+      r = evaluated[i];
+    } else {
+      channels.evaluate(samples[i], i, r);
+    }
     double score = 0.0;
     for (int c = 0; c < nc; ++c) {
       const auto cc = static_cast<std::size_t>(c);

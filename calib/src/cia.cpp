@@ -20,13 +20,18 @@ namespace compass::calib {
 namespace detail {
 
 void CiaMoments::finish() {
-  const Eigen::Matrix<double, 10, 10> phi = phi_.sum();
-  S = phi.topLeftCorner<9, 9>();
-  s = phi.col(9).head<9>();
-  n = phi(9, 9);
-  const Eigen::Matrix<double, 6, 6> directions = directions_.sum();
-  g_scatter = directions.topLeftCorner<3, 3>();
-  h_scatter = directions.bottomRightCorner<3, 3>();
+  constexpr int kPair[3][3] = {{0, 1, 2}, {1, 3, 4}, {2, 4, 5}};
+  for (int j = 0; j < 3; ++j) {
+    for (int k = 0; k < 3; ++k) {
+      for (int l = 0; l < 3; ++l) {
+        for (int m = 0; m < 3; ++m) S(3 * j + k, 3 * l + m) = gghh_(kPair[j][l], kPair[k][m]);
+      }
+      s(3 * j + k) = gh_(j, k);
+      g_scatter(j, k) = gg_(kPair[j][k]);
+      h_scatter(j, k) = hd_(kPair[j][k]);
+    }
+  }
+  n = count_;
 }
 
 }  // namespace detail

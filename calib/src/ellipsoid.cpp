@@ -19,13 +19,47 @@ using Matrix6d = Eigen::Matrix<double, 6, 6>;
 
 bool finite(const Eigen::Vector3d& v) { return v.allFinite(); }
 
-// Row of the design matrix D for one point (a b c f g h p q r d ordering).
-Vector10d design_row(const Eigen::Vector3d& y) {
-  Vector10d row;
-  row << y.x() * y.x(), y.y() * y.y(), y.z() * y.z(), 2.0 * y.y() * y.z(), 2.0 * y.x() * y.z(),
-      2.0 * y.x() * y.y(), 2.0 * y.x(), 2.0 * y.y(), 2.0 * y.z(), 1.0;
-  return row;
-}
+// The 10x10 scatter D^T D of the design rows [x^2 y^2 z^2 2yz 2xz 2xy 2x 2y 2z 1]: its 55
+// entries are multiples of 35 sums of monomials of degree <= 4, gathered per point as the outer
+// products of q = (x^2, y^2, z^2, yz, xz, xy) with itself and with (x, y, z) (a third of the
+// arithmetic of the 10x10 rank-1 update; at 1e5 points the scatter was the fit's largest cost).
+class DesignScatter {
+ public:
+  void add(const Eigen::Vector3d& y) {
+    Vector6 q;
+    q << y.x() * y.x(), y.y() * y.y(), y.z() * y.z(), y.y() * y.z(), y.x() * y.z(), y.x() * y.y();
+    qq_.noalias() += q * q.transpose();
+    qy_.noalias() += q * y.transpose();
+    q1_ += q;
+    y1_ += y;
+    count_ += 1.0;
+  }
+  Matrix10d sum() const {
+    const Vector6 c = (Vector6() << 1.0, 1.0, 1.0, 2.0, 2.0, 2.0).finished();  // design column = c q
+    Matrix10d s;
+    s.topLeftCorner<6, 6>() = c.asDiagonal() * qq_ * c.asDiagonal();
+    s.block<6, 3>(0, 6) = 2.0 * (c.asDiagonal() * qy_);
+    s.block<6, 1>(0, 9) = c.asDiagonal() * q1_;
+    // sum (2 y_k)(2 y_l) = 4 sum y_k y_l, entries of q1.
+    constexpr int kPair[3][3] = {{0, 5, 4}, {5, 1, 3}, {4, 3, 2}};
+    for (int k = 0; k < 3; ++k) {
+      for (int l = 0; l < 3; ++l) s(6 + k, 6 + l) = 4.0 * q1_(kPair[k][l]);
+    }
+    s.block<3, 1>(6, 9) = 2.0 * y1_;
+    s(9, 9) = count_;
+    s.bottomLeftCorner<4, 6>() = s.topRightCorner<6, 4>().transpose();
+    s.block<1, 3>(9, 6) = s.block<3, 1>(6, 9).transpose();
+    return s;
+  }
+
+ private:
+  using Vector6 = Eigen::Matrix<double, 6, 1>;
+  Eigen::Matrix<double, 6, 6> qq_ = Eigen::Matrix<double, 6, 6>::Zero();
+  Eigen::Matrix<double, 6, 3> qy_ = Eigen::Matrix<double, 6, 3>::Zero();
+  Vector6 q1_ = Vector6::Zero();
+  Eigen::Vector3d y1_ = Eigen::Vector3d::Zero();
+  double count_ = 0.0;
+};
 
 Eigen::Matrix3d quadric_matrix(const Vector10d& v) {
   Eigen::Matrix3d a;
@@ -106,11 +140,8 @@ EllipsoidFit fit_ellipsoid(const Vec3View& points, const EllipsoidFitOptions& op
   const double n = static_cast<double>(points.size());
   mean /= n;
   // Pass 2: the scatter matrix of the centred points (10x10), which holds their covariance.
-  detail::OuterSum<10> design_scatter;
-  for (std::size_t i = 0; i < points.size(); ++i) {
-    const Eigen::Vector3d y = points[i] - mean;
-    design_scatter.add(design_row(y));
-  }
+  DesignScatter design_scatter;
+  for (std::size_t i = 0; i < points.size(); ++i) design_scatter.add(points[i] - mean);
   Matrix10d scatter = design_scatter.sum();
   // The covariance of the centred points is in the scatter: D's columns 6..8 are 2y, its last 1.
   const Eigen::Matrix3d covariance = (0.25 / n) * scatter.block<3, 3>(6, 6);

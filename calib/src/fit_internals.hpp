@@ -143,20 +143,33 @@ struct CiaMoments {
   Eigen::Matrix3d h_scatter = Eigen::Matrix3d::Zero();  ///< sum (h/|h|) (h/|h|)^T
 
   void add(const Eigen::Vector3d& h_used, const Eigen::Vector3d& g_unit, const Eigen::Vector3d& h_direction) {
-    Eigen::Matrix<double, 10, 1> phi_1;
-    for (int j = 0; j < 3; ++j) phi_1.segment<3>(3 * j) = g_unit(j) * h_used;
-    phi_1(9) = 1.0;
-    phi_.add(phi_1);
-    Eigen::Matrix<double, 6, 1> directions;
-    directions << g_unit, h_direction;
-    directions_.add(directions);
+    const Vector6d gg = pair_products(g_unit, g_unit);
+    const Vector6d hh = pair_products(h_used, h_used);
+    gghh_.noalias() += gg * hh.transpose();
+    gh_.noalias() += g_unit * h_used.transpose();
+    gg_ += gg;
+    hd_ += pair_products(h_direction, h_direction);
+    count_ += 1.0;
   }
   /// Fills S, s, n and the scatters from what was added.
   void finish();
 
  private:
-  OuterSum<10> phi_;        ///< of [phi; 1]: sum phi phi^T, sum phi and N in one sum
-  OuterSum<6> directions_;  ///< of [g; h/|h|]
+  using Vector6d = Eigen::Matrix<double, 6, 1>;
+  /// The products v_j w_k of the index pairs (j, k) <= (k, j): 00 01 02 11 12 22.
+  static Vector6d pair_products(const Eigen::Vector3d& v, const Eigen::Vector3d& w) {
+    Vector6d p;
+    p << v(0) * w(0), v(0) * w(1), v(0) * w(2), v(1) * w(1), v(1) * w(2), v(2) * w(2);
+    return p;
+  }
+  // phi phi^T = (g g^T) kron (h h^T): of its 45 distinct entries only the 36 products of a
+  // pair of g's entries and a pair of h's are different sums, and one 6x6 outer product per
+  // sample gathers them (a third of the arithmetic of the 10x10 scatter of [phi; 1]).
+  Eigen::Matrix<double, 6, 6> gghh_ = Eigen::Matrix<double, 6, 6>::Zero();  ///< sum (g_j g_l)(h_k h_m)
+  Eigen::Matrix3d gh_ = Eigen::Matrix3d::Zero();                              ///< sum g h^T
+  Vector6d gg_ = Vector6d::Zero();                                            ///< sum g_j g_l
+  Vector6d hd_ = Vector6d::Zero();                                            ///< of the h directions
+  double count_ = 0.0;
 };
 
 /// Exact (mean, RMS about it) of g_i^T R h_i over the samples, when the caller can compute

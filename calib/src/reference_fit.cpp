@@ -150,44 +150,68 @@ LinearFit fit_at_dip(const DipMoments& mo, double dip_rad, bool check_conditioni
   return fit;
 }
 
-// The variable-projection cost alone, for the search: sum w |m|^2 - |L^-1 rhs|^2 with the
-// Cholesky factor L of the 4x4 normal matrix (unscaled: the search only compares costs).
-double cost_at_dip(const DipMoments& mo, double dip_rad) {
+// The search's form of the moments: the offset b eliminated in closed form (the moments
+// centred on their weighted means), so that each cost is a 3x3 solve instead of a 4x4 one.
+// With P(dip) = cs^2 Paa + cs sn Pac + sn^2 Pcc and Y(dip) = cs Yam + sn Ycm, the cost is
+// sum w |m|^2 - |m1|^2 / w1 - trace(Y^T P^-1 Y).
+struct CentredDipMoments {
+  Eigen::Matrix3d paa, pac, pcc, yam, ycm;
+  double base = 0.0;
+};
+
+CentredDipMoments centred(const DipMoments& mo) {
+  CentredDipMoments c;
+  const double inv_w = mo.w1 > 0.0 ? 1.0 / mo.w1 : 0.0;
+  c.paa = mo.aa - inv_w * mo.a1 * mo.a1.transpose();
+  c.pac = (mo.ac + mo.ac.transpose()) - inv_w * (mo.a1 * mo.c1.transpose() + mo.c1 * mo.a1.transpose());
+  c.pcc = mo.cc - inv_w * mo.c1 * mo.c1.transpose();
+  c.yam = mo.am - inv_w * mo.a1 * mo.m1.transpose();
+  c.ycm = mo.cm - inv_w * mo.c1 * mo.m1.transpose();
+  c.base = mo.m_sq - inv_w * mo.m1.squaredNorm();
+  return c;
+}
+
+// The variable-projection cost alone, for the search (only costs are compared): Cholesky
+// factor L of P (upper triangle read), then |L^-1 Y|^2.
+double cost_at_dip(const CentredDipMoments& mo, double dip_rad) {
   const double cs = std::cos(dip_rad);
   const double sn = std::sin(dip_rad);
-  Eigen::Matrix4d n;
-  n.topLeftCorner<3, 3>() = cs * cs * mo.aa + cs * sn * (mo.ac + mo.ac.transpose()) + sn * sn * mo.cc;
-  n.topRightCorner<3, 1>() = cs * mo.a1 + sn * mo.c1;
-  n(3, 3) = mo.w1;
-  Eigen::Matrix<double, 4, 3> y;
-  y.topRows<3>() = cs * mo.am + sn * mo.cm;
-  y.row(3) = mo.m1.transpose();
-  // In place: lower triangle of n becomes L (n(r, c) for r >= c; the upper triangle holds the
-  // matrix), y becomes L^-1 rhs.
-  for (int c = 0; c < 4; ++c) {
-    double d = n(c, c);
-    for (int k = 0; k < c; ++k) d -= n(c, k) * n(c, k);
+  const double cc2 = cs * cs;
+  const double cs_sn = cs * sn;
+  const double sn2 = sn * sn;
+  double p[3][3];
+  double y[3][3];
+  for (int r = 0; r < 3; ++r) {
+    for (int c = r; c < 3; ++c) p[r][c] = cc2 * mo.paa(r, c) + cs_sn * mo.pac(r, c) + sn2 * mo.pcc(r, c);
+    for (int c = 0; c < 3; ++c) y[r][c] = cs * mo.yam(r, c) + sn * mo.ycm(r, c);
+  }
+  // L in the lower triangle, y becomes L^-1 Y row by row.
+  double projected = 0.0;
+  for (int c = 0; c < 3; ++c) {
+    double d = p[c][c];
+    for (int k = 0; k < c; ++k) d -= p[c][k] * p[c][k];
     if (!(d > 0.0)) return std::numeric_limits<double>::max();
-    const double l = std::sqrt(d);
-    n(c, c) = l;
-    for (int r = c + 1; r < 4; ++r) {
-      double v = n(c, r);
-      for (int k = 0; k < c; ++k) v -= n(r, k) * n(c, k);
-      n(r, c) = v / l;
+    const double inv_l = 1.0 / std::sqrt(d);
+    for (int r = c + 1; r < 3; ++r) {
+      double v = p[c][r];
+      for (int k = 0; k < c; ++k) v -= p[r][k] * p[c][k];
+      p[r][c] = v * inv_l;
     }
     for (int j = 0; j < 3; ++j) {
-      double v = y(c, j);
-      for (int k = 0; k < c; ++k) v -= n(c, k) * y(k, j);
-      y(c, j) = v / l;
+      double v = y[c][j];
+      for (int k = 0; k < c; ++k) v -= p[c][k] * y[k][j];
+      y[c][j] = v * inv_l;
+      projected += y[c][j] * y[c][j];
     }
   }
-  const double cost = mo.m_sq - y.squaredNorm();
+  const double cost = mo.base - projected;
   return std::isfinite(cost) ? std::max(0.0, cost) : std::numeric_limits<double>::max();
 }
 
 // Variable projection over the dip: coarse grid, then golden section around the best node.
 double search_dip(const DipMoments& mo, double lo_deg, double hi_deg) {
-  auto cost = [&](double dip_deg) { return cost_at_dip(mo, dip_deg * kRadPerDeg); };
+  const CentredDipMoments centred_moments = centred(mo);
+  auto cost = [&](double dip_deg) { return cost_at_dip(centred_moments, dip_deg * kRadPerDeg); };
   constexpr double kGridStepDeg = 3.0;
   const int nodes = std::max(2, static_cast<int>(std::ceil((hi_deg - lo_deg) / kGridStepDeg)) + 1);
   // 30 golden steps shrink the bracket below 1e-5 deg; Gauss-Newton refines the dip anyway.
@@ -294,11 +318,13 @@ void apply_step(Params& x, const Step& step, bool with_north) {
 }
 
 // Huber IRLS weights on the per-sample residual norm; scale from the median norm.
-bool update_weights(const Problem& p, const Params& x, double k, double typical, std::vector<double>& w) {
+// `norms` and `sorted` are scratch (reused across the iterations: no allocation per call).
+bool update_weights(const Problem& p, const Params& x, double k, double typical, std::vector<double>& w,
+                    std::vector<double>& norms, std::vector<double>& sorted) {
   const Eigen::Vector3d n = rz_passive(x.north_rad) * field_ned(p.field, x.dip_rad);
-  std::vector<double> norms(p.m.size());
+  norms.resize(p.m.size());
   for (std::size_t i = 0; i < p.m.size(); ++i) norms[i] = (p.m[i] - x.M * (p.body_R_ned(i) * n) - x.b).norm();
-  std::vector<double> sorted = norms;
+  sorted.assign(norms.begin(), norms.end());
   std::nth_element(sorted.begin(), sorted.begin() + static_cast<std::ptrdiff_t>(sorted.size() / 2), sorted.end());
   const double scale = sorted[sorted.size() / 2] / kChi3Median;
   bool changed = false;
@@ -377,6 +403,8 @@ ReferenceFitResult fit_core(const detail::Vec3View& m, std::span<const Attitude>
   const int params = kParamsFixedOffset + (with_north ? 1 : 0);
 
   std::vector<double> w(m.size(), 1.0);
+  std::vector<double> norms;
+  std::vector<double> sorted;
   // Mean reading magnitude: the scale below which the residuals are rounding (Huber weights).
   double typical = 0.0;
   double signal = 0.0;
@@ -402,7 +430,7 @@ ReferenceFitResult fit_core(const detail::Vec3View& m, std::span<const Attitude>
     x.M = lin.M;
     x.b = lin.b;
     if (opt.robust == RobustLoss::huber) {
-      update_weights(p, x, opt.huber_k, typical, w);
+      update_weights(p, x, opt.huber_k, typical, w, norms, sorted);
       if (std::all_of(w.begin(), w.end(), [](double v) { return v == 1.0; })) break;  // nothing to redo
     }
   }
@@ -413,7 +441,7 @@ ReferenceFitResult fit_core(const detail::Vec3View& m, std::span<const Attitude>
   bool converged = false;
   int it = 0;
   for (it = 1; it <= opt.max_iterations; ++it) {
-    if (opt.robust == RobustLoss::huber) update_weights(p, x, opt.huber_k, typical, w);
+    if (opt.robust == RobustLoss::huber) update_weights(p, x, opt.huber_k, typical, w, norms, sorted);
     const GaussNewton gn = gauss_newton(p, w, x, with_north);
     const VecP col_norm = gn.normal.diagonal().cwiseSqrt();
     if (!(col_norm.minCoeff() > 0.0)) {
@@ -453,7 +481,7 @@ ReferenceFitResult fit_core(const detail::Vec3View& m, std::span<const Attitude>
     }
   }
   result.iterations = std::min(it, opt.max_iterations);
-  if (opt.robust == RobustLoss::huber) update_weights(p, x, opt.huber_k, typical, w);
+  if (opt.robust == RobustLoss::huber) update_weights(p, x, opt.huber_k, typical, w, norms, sorted);
 
   // 3. Covariance from the weighted Jacobian and the residual variance.
   const GaussNewton gn = gauss_newton(p, w, x, with_north);
