@@ -163,7 +163,7 @@ TEST(TerminalOutput, NoColorRemovesTheColourButNotTheBarAndAnEmptyNoColorDoesNot
     ASSERT_TRUE(c.started());
     ASSERT_EQ(c.wait(), kExitPass) << c.output();
     const std::string out = c.output();
-    EXPECT_NE(out.find("] 100% "), std::string::npos);
+    EXPECT_NE(out.find("[--------------------]   0% connect"), std::string::npos) << out.substr(0, 2000);
     EXPECT_EQ(out.find("\033[1;3"), std::string::npos) << out;
     EXPECT_EQ(out.find("\033[0m"), std::string::npos);
     EXPECT_NE(out.find("unit SIM-0001  PASS"), std::string::npos);
@@ -206,7 +206,7 @@ TEST(TerminalOutput, ToAPipeThereIsNoBarNoColourAndNoEscapeCodeAtAll) {
   ASSERT_EQ(WEXITSTATUS(status), kExitPass) << out << slurp(err_path);
   EXPECT_EQ(out.find('\033'), std::string::npos) << out;
   EXPECT_EQ(out.find('\r'), std::string::npos);
-  EXPECT_EQ(out.find("] 100% "), std::string::npos);
+  EXPECT_EQ(out.find("% connect"), std::string::npos);
   EXPECT_NE(out.find(" info    position: calibration 1/"), std::string::npos) << out.substr(0, 2000);
   EXPECT_NE(out.find("unit SIM-0001  PASS"), std::string::npos);
 }
