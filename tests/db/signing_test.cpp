@@ -246,16 +246,16 @@ TEST(CertificatePayload, LimitsBeyondThePeakAppearOnlyInACertificateJudgedOnThem
   // The detail document of an earlier certificate: everything but limits. Its payload is the
   // documented one, byte for byte, so its stored signature still verifies.
   e.certificate.detail_json =
-      R"({"reason":"peak heading error 0.188 deg within limit 0.500 deg","positions":18,"samples":54,)"
-      R"("excluded_samples":0,"sample_peak_abs_deg":0.4,"sample_rms_deg":0.1,"north_offset_deg":12.5,)"
-      R"("unit_heading":{"positions":18,"samples":54,"missing":0,"peak_abs_deg":0.2,"rms_deg":0.1}})";
+      R"j({"reason":"peak heading error 0.188 deg within limit 0.500 deg","positions":18,"samples":54,)j"
+      R"j("excluded_samples":0,"sample_peak_abs_deg":0.4,"sample_rms_deg":0.1,"north_offset_deg":12.5,)j"
+      R"j("unit_heading":{"positions":18,"samples":54,"missing":0,"peak_abs_deg":0.2,"rms_deg":0.1}})j";
   EXPECT_EQ(certificate_payload(e.records), documented);
   EXPECT_TRUE(limit_outcomes(e.certificate).empty());
 
   e.certificate.detail_json =
-      R"({"reason":"x","limits":[{"key":"max_rms_error_deg","name":"RMS heading error (per-position means)",)"
-      R"("unit":"deg","limit":0.25,"value":0.09375,"pass":true},{"key":"max_dip_spread_deg","name":"dip angle spread (sd)",)"
-      R"("unit":"deg","limit":1.0,"value":null,"pass":false}]})";
+      R"j({"reason":"x","limits":[{"key":"max_rms_error_deg","name":"RMS heading error (per-position means)",)j"
+      R"j("unit":"deg","limit":0.25,"value":0.09375,"pass":true},{"key":"max_dip_spread_deg","name":"dip angle spread (sd)",)j"
+      R"j("unit":"deg","limit":1.0,"value":null,"pass":false}]})j";
   const auto outcomes = limit_outcomes(e.certificate);
   ASSERT_EQ(outcomes.size(), 2u);
   EXPECT_EQ(outcomes[0].key, "max_rms_error_deg");
