@@ -169,8 +169,10 @@ FitAttempt joint_from(const SampleSet& samples, const FitAttempt& cia, const Cal
   start.accel_matrix = cal.accel.matrix;
   start.accel_offset_mps2 = cal.accel.offset_mps2;
   start.accel_columns_observed = cal.accel.columns_observed;
+  CiaJointOptions joint_options = options.cia_joint;
+  joint_options.roll_known = joint_options.roll_known || options.two_axis_table;
   const CiaJointResult j =
-      detail::fit_cia_joint(samples.mag(), samples.accel(), start, cia.scale, options.gravity_mps2, options.cia_joint);
+      detail::fit_cia_joint(samples.mag(), samples.accel(), start, cia.scale, options.gravity_mps2, joint_options);
   if (j.status != FitStatus::ok) {
     return failure(j.status, std::string("joint fit (cia-joint) failed: ") + to_string(j.status));
   }
@@ -187,6 +189,11 @@ FitAttempt joint_from(const SampleSet& samples, const FitAttempt& cia, const Cal
   q.extra.emplace_back("cia_joint_start_cost", j.start_cost);
   q.extra.emplace_back("cia_joint_mag_sigma_rel", j.mag_sigma_rel);
   q.extra.emplace_back("cia_joint_accel_sigma_rel", j.accel_sigma_rel);
+  if (joint_options.roll_known) {
+    q.extra.emplace_back("cia_joint_roll_known", j.roll_known ? 1.0 : 0.0);
+    if (j.roll_known) q.extra.emplace_back("cia_joint_silent_residual_rms", j.silent_residual_rms);
+    if (j.roll_known_rejected) q.extra.emplace_back("cia_joint_roll_known_rejected", 1.0);
+  }
   FitAttempt attempt = finish_attempt(samples, std::move(cal), Method::cia_joint);
   attempt.G = cia.G;
   attempt.scale = cia.scale;

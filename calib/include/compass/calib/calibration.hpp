@@ -189,6 +189,11 @@ struct CalibrationOptions {
   /// Accelerometer ellipsoid route when the raw gravity directions reach both thresholds.
   double accel_min_isotropy = 0.3;
   double accel_min_bins = 0.6;
+  /// The samples come from a table without a roll axis (every roll is 0 by construction: the
+  /// rig's make, not an encoder reading). cia-joint then uses roll = 0 (cia_joint.hpp, roll
+  /// known) when the data agree with it; the other methods ignore it. Never inferred from the
+  /// samples' angles (docs/calibration.md, "Roll known").
+  bool two_axis_table = false;
   OutlierOptions outliers;
   PlausibilityOptions plausibility;
   CiaLinearOptions cia_linear;

@@ -18,6 +18,16 @@
 // maximum-likelihood estimate of the model with the attitudes as nuisance parameters.
 // F and g are fixed (the scale of Q and U is set by them; heading does not depend on it).
 //
+// Roll known (CiaJointOptions::roll_known: the samples come from a table without a roll axis,
+// which only the caller can know): every attitude is Ry(pitch) Rz(heading), so the calibrated
+// specific force has no component along the silent accelerometer axis (body y). That gives a
+// fourth residual per sample, a_cal_u / g (u the unexcited axis), which also frees that axis's
+// row of U (its entries right of the diagonal) and its bias; the angle residual is decorrelated
+// from it (its accelerometer noise along u is taken out, per sample). Applied only when exactly
+// one accelerometer column is unexcited (gravity over the sphere cannot come from such a table)
+// and kept only when the new residual's RMS is within max_silent_ratio of the accelerometer
+// noise; otherwise the roll-unknown fit is returned (roll_known false in the result).
+//
 // Pure function, thread-safe, never throws on bad data and never returns NaN: a fit that cannot
 // succeed says why in `status` and returns the start unchanged.
 #pragma once
@@ -37,6 +47,11 @@ struct CiaJointOptions {
   double cost_tolerance = 1e-10;
   /// Floor of the relative noise estimates (noise-free data would give zero weights' inverse).
   double min_sigma_rel = 1e-7;
+  /// Every sample's roll is 0 (a table without a roll axis; see top). Never inferred from data.
+  bool roll_known = false;
+  /// Roll known: largest RMS of a_cal_u / g over the accelerometer's relative noise for which
+  /// the data are taken to agree with roll 0.
+  double max_silent_ratio = 3.0;
 };
 
 struct CiaJointStart {
@@ -65,6 +80,13 @@ struct CiaJointResult {
   double cost = 0.0;
   int parameters = 0;
   int iterations = 0;
+  /// The roll-known fit was used (requested, one silent axis, residual within bounds).
+  bool roll_known = false;
+  /// Roll known was requested but the data contradict it (no silent axis, or the silent
+  /// axis's residual beyond max_silent_ratio of the noise): the roll-unknown fit is the result.
+  bool roll_known_rejected = false;
+  /// RMS of a_cal_u / g over the samples (roll-known fit; 0 otherwise).
+  double silent_residual_rms = 0.0;
 };
 
 /// The joint fit (see top). Needs >= 12 samples of finite, equal-length input
