@@ -52,6 +52,8 @@ struct Variant {
   std::string name;
   Method method;
   std::function<void(CalibrationOptions&)> configure;
+  /// Told that the table has no roll axis (CalibrationOptions::two_axis_table).
+  bool two_axis_table = false;
 };
 
 struct Scenario {
@@ -239,6 +241,12 @@ int main(int argc, char** argv) {
       {"cia-joint", Method::cia_joint, [](CalibrationOptions&) {}},
       {"reference", Method::reference, [](CalibrationOptions&) {}},
   };
+  // The accuracy tables add cia-joint told that the table has no roll axis (on the three-axis
+  // table the data contradict it, and the fit must be the roll-unknown one).
+  std::vector<Variant> accuracy_variants = variants;
+  accuracy_variants.insert(accuracy_variants.end() - 1,
+                           Variant{"cia-joint, two-axis table (roll known)", Method::cia_joint,
+                                   [](CalibrationOptions& o) { o.two_axis_table = true; }, true});
   const std::vector<Scenario> scenarios{
       {"two-axis paper46, sigma 0.002", paper46_schedule(), 0.002},
       {"two-axis paper46, sigma 0.003", paper46_schedule(), 0.003},
@@ -309,13 +317,15 @@ int main(int argc, char** argv) {
     std::printf("### %s\n\n", sc.name.c_str());
     std::printf("| method | level median | level p90 | tilted +-30 median | tilted p90 | failed | level RMS | "
                 "efficiency (median) | efficiency (RMS) | reference-free efficiency (median) | "
-                "reference-free efficiency (RMS) |\n");
-    std::printf("|---|---|---|---|---|---|---|---|---|---|---|\n");
-    for (const Variant& v : variants) {
+                "reference-free efficiency (RMS) | own-model efficiency (median) | own-model efficiency (RMS) | "
+                "roll-known fits |\n");
+    std::printf("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    for (const Variant& v : accuracy_variants) {
       std::vector<double> level_peak;
       std::vector<double> tilted_peak;
       double level_ms = 0.0;
       int failed = 0;
+      int roll_known_fits = 0;
       for (int s = 0; s < seeds; ++s) {
         const std::uint64_t seed = kSeedBase + static_cast<std::uint64_t>(s);
         const Unit unit = random_unit(seed, sc.sigma);
@@ -327,6 +337,9 @@ int main(int argc, char** argv) {
         if (out.status != FitStatus::ok) {
           ++failed;
           continue;
+        }
+        for (const auto& [name, value] : out.calibration.quality.extra) {
+          if (name == "cia_joint_roll_known" && value == 1.0) ++roll_known_fits;
         }
         const auto verify_level = sample_schedule(unit, level, nullptr);
         const auto verify_tilted = sample_schedule(unit, tilted, nullptr);
@@ -345,18 +358,24 @@ int main(int argc, char** argv) {
         std::snprintf(free_median_eff, sizeof free_median_eff, "%.2f", ref_free_median / median);
         std::snprintf(free_rms_eff, sizeof free_rms_eff, "%.2f", ref_free_rms / rms);
       }
-      std::printf("| %s | %.3f | %.3f | %.3f | %.3f | %d | %.3f | %.2f | %.2f | %s | %s |\n", v.name.c_str(), median,
-                  percentile(level_peak, 0.9), percentile(tilted_peak, 0.5), percentile(tilted_peak, 0.9), failed, rms,
-                  median > 0.0 ? bound_median / median : 0.0, rms > 0.0 ? bound_rms / rms : 0.0, free_median_eff,
-                  free_rms_eff);
+      // Against the bound of the model the method itself assumes: attitudes known (reference),
+      // roll known (told of a two-axis table, and the fit used it), attitudes unknown (the rest).
+      const bool uses_roll = v.two_axis_table && two_axis && roll_known_fits > 0;
+      const double own_median = v.method == Method::reference ? bound_median : uses_roll ? roll_median : free_median;
+      const double own_rms = v.method == Method::reference ? bound_rms : uses_roll ? roll_rms : free_rms;
+      std::printf("| %s | %.3f | %.3f | %.3f | %.3f | %d | %.3f | %.2f | %.2f | %s | %s | %.2f | %.2f | %d |\n",
+                  v.name.c_str(), median, percentile(level_peak, 0.9), percentile(tilted_peak, 0.5),
+                  percentile(tilted_peak, 0.9), failed, rms, median > 0.0 ? bound_median / median : 0.0,
+                  rms > 0.0 ? bound_rms / rms : 0.0, free_median_eff, free_rms_eff,
+                  median > 0.0 ? own_median / median : 0.0, rms > 0.0 ? own_rms / rms : 0.0, roll_known_fits);
     }
-    std::printf("| Cramer-Rao bound, attitudes known | %.3f | %.3f | | | | %.3f | 1 | 1 | | |\n", bound_median,
+    std::printf("| Cramer-Rao bound, attitudes known | %.3f | %.3f | | | | %.3f | 1 | 1 | | | | | |\n", bound_median,
                 percentile(bound_peaks, 0.9), bound_rms);
-    std::printf("| Cramer-Rao bound, attitudes unknown%s | %.3f | %.3f | | | | %.3f | | | %s | %s |\n",
+    std::printf("| Cramer-Rao bound, attitudes unknown%s | %.3f | %.3f | | | | %.3f | | | %s | %s | | | |\n",
                 two_axis ? " (roll too)" : "", free_median, percentile(free_peaks, 0.9), free_rms, two_axis ? "" : "1",
                 two_axis ? "" : "1");
     if (two_axis) {
-      std::printf("| Cramer-Rao bound, attitudes unknown, roll known | %.3f | %.3f | | | | %.3f | | | 1 | 1 |\n",
+      std::printf("| Cramer-Rao bound, attitudes unknown, roll known | %.3f | %.3f | | | | %.3f | | | 1 | 1 | | | |\n",
                   roll_median, percentile(roll_peaks, 0.9), roll_rms);
     }
     std::printf("\n");
