@@ -31,6 +31,7 @@ struct CalibrateOptions {
   double field_uT = 0.0;  ///< 0: not given
   double north_offset_deg = 0.0;
   bool keep_outliers = false;
+  bool two_axis_table = false;
   std::string generate;
   std::uint64_t seed = 1;
   double sigma = 0.002;
@@ -102,6 +103,7 @@ void run_calibrate(const CalibrateOptions& o) {
   if (o.field_uT > 0.0) options.field_magnitude_uT = o.field_uT;
   options.north_offset_deg = o.north_offset_deg;
   options.outliers.enabled = !o.keep_outliers;
+  options.two_axis_table = o.two_axis_table;
   const calib::CalibrationOutcome outcome = calib::calibrate(table.samples, *method, options);
   if (outcome.status != calib::FitStatus::ok) {
     throw InputError(fmt::format("{}: calibration failed ({}): {}", o.input, calib::to_string(outcome.status),
@@ -143,6 +145,9 @@ void add_calibrate_command(CLI::App& app, int& exit_code) {
   sub->add_option("--north-offset-deg", options->north_offset_deg,
                   "Magnetic heading of the encoder's zero (reference method; default 0)");
   sub->add_flag("--keep-outliers", options->keep_outliers, "Do not reject outlier samples");
+  sub->add_flag("--two-axis-table", options->two_axis_table,
+                "The samples come from a table without a roll axis (every roll 0): cia-joint uses it when the "
+                "data agree (never inferred from the angle columns)");
   auto* gen = sub->add_option("--generate-example", options->generate,
                               "Instead: write a simulated samples CSV (random error model) to FILE.csv and print "
                               "the true coefficients on stderr");

@@ -58,6 +58,7 @@ struct ReplayOptions {
 struct RunSettings {
   std::string method = "automatic";
   std::optional<double> field_magnitude_uT;
+  bool two_axis_table = true;  ///< [turntable] roll travel 0..0 (the default): no roll axis
 };
 
 RunSettings settings_of(const db::Run& run) {
@@ -67,6 +68,9 @@ RunSettings settings_of(const db::Run& run) {
     const toml::table t = toml::parse(run.config_text);
     if (auto m = t["calibration"]["method"].value<std::string>()) s.method = *m;
     if (auto f = t["site"]["field_magnitude_uT"].value<double>()) s.field_magnitude_uT = *f;
+    const double roll_min = t["turntable"]["roll_min_deg"].value_or(0.0);
+    const double roll_max = t["turntable"]["roll_max_deg"].value_or(0.0);
+    s.two_axis_table = roll_min == 0.0 && roll_max == 0.0;
   } catch (const toml::parse_error&) {
     // A run without parseable configuration text replays with the defaults.
   }
@@ -112,6 +116,7 @@ void compute(Job& job, const ReplayOptions& o) {
   }
   calib::CalibrationOptions options;
   options.field_magnitude_uT = settings.field_magnitude_uT;
+  options.two_axis_table = settings.two_axis_table;  // as the station fitted it
   const auto cal_samples = to_calib_samples(job.positions, run.north_offset_deg, db::Phase::calibration);
   job.outcome = calib::calibrate(cal_samples, *method, options);
   if (job.outcome.status != calib::FitStatus::ok) {

@@ -141,6 +141,8 @@ asio::awaitable<void> StationEngine::calibrate_and_write(UnitRun& run) {
     const auto positions = store.positions(run_id, db::Phase::calibration);
     calib::CalibrationOptions options;
     options.field_magnitude_uT = config.field_magnitude_uT;
+    // A table whose roll travel is 0..0 has no roll axis: every roll is 0 (cia-joint uses it).
+    options.two_axis_table = config.turntable.travel.roll_min_deg == 0.0 && config.turntable.travel.roll_max_deg == 0.0;
     // A sweep: the truths at the latency the rings themselves give, from the prior on.
     std::optional<LatencyEstimate> latency;
     std::vector<calib::Sample> samples;
