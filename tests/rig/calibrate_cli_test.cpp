@@ -278,6 +278,43 @@ TEST(CalibrateCommand, DefaultMethodIsTheBestForTheData) {
   EXPECT_FALSE(fs::exists(dir / "c.json"));
 }
 
+// --two-axis-table: cia-joint uses roll 0 on two-axis data (quality cia_joint_roll_known 1),
+// never on three-axis data (0, rejected), and without the flag it is never used, not even
+// from a file whose roll column is missing or all 0.
+TEST(CalibrateCommand, TwoAxisTableFlagIsTheOnlyRollKnownSignal) {
+  TempDir dir;
+  // Both sensors noisy (sigma 0.002 of the field and of g), one sample per position.
+  const auto noisy = [](const std::vector<calib::Attitude>& schedule) {
+    std::mt19937_64 rng(8);
+    calib::ErrorModelBounds bounds;
+    bounds.mag_noise_sigma_rel = 0.002;
+    bounds.accel_noise_sigma_mps2 = 0.002 * calib::kStandardGravity_mps2;
+    const calib::SensorErrorModel model = calib::random_error_model(rng, bounds);
+    std::vector<calib::Sample> out;
+    for (std::size_t p = 0; p < schedule.size(); ++p) {
+      const auto r = calib::simulate_reading(model, calib::SiteField{}, schedule[p], &rng);
+      out.push_back({r.mag_uT, r.accel_mps2, schedule[p], static_cast<int>(p)});
+    }
+    return out;
+  };
+  write_text(dir / "two.csv", format_samples_csv(noisy(calib::paper46_schedule())));
+  write_text(dir / "three.csv", format_samples_csv(noisy(calib::three_axis_schedule())));
+  const auto quality = [&](const std::string& input, bool flag) {
+    std::vector<std::string> args{"calibrate", "-i", (dir / input).string(), "-m", "cia-joint", "-o",
+                                  (dir / "q.json").string()};
+    if (flag) args.push_back("--two-axis-table");
+    const CliResult r = run(args);
+    EXPECT_EQ(r.exit_code, 0) << r.err;
+    return nlohmann::json::parse(read_text(dir / "q.json"))["quality"];
+  };
+  EXPECT_EQ(quality("two.csv", true)["cia_joint_roll_known"], 1.0);
+  const nlohmann::json three = quality("three.csv", true);
+  EXPECT_EQ(three["cia_joint_roll_known"], 0.0);
+  EXPECT_EQ(three["cia_joint_roll_known_rejected"], 1.0);
+  EXPECT_FALSE(quality("two.csv", false).contains("cia_joint_roll_known"));
+  EXPECT_FALSE(quality("three.csv", false).contains("cia_joint_roll_known"));
+}
+
 TEST(CalibrateCommand, BadInputIsOneLineAndLeavesNoOutput) {
   TempDir dir;
   std::string csv = format_samples_csv(dataset(7));
