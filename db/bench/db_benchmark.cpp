@@ -269,7 +269,7 @@ int main(int argc, char** argv) {
       if (!(o.reuse && fs::exists(file))) db::bench::generate_store(file, o.units, o.samples_per_position);
       bench_hashing(file);
     }
-    if (!o.keep) fs::remove_all(o.dir);
+    if (!o.keep && !o.reuse) fs::remove_all(o.dir);
   } catch (const std::exception& e) {
     std::fprintf(stderr, "db_benchmark: %s\n", e.what());
     return 1;

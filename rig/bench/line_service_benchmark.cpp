@@ -181,7 +181,7 @@ int main(int argc, char** argv) {
   app.add_option("--time-scale", time_scale, "table seconds per wall second")->capture_default_str()->check(CLI::Range(0.01, 1000.0));
   app.add_option("--lone-runs", lone_runs, "lone runs to average")->capture_default_str()->check(CLI::Range(1, 1000000000));
   app.add_flag("--shared-store", shared_store, "all stations in one store");
-  app.add_option("--dir", dir, "working directory (kept); default a fresh one under the temp dir, removed");
+  app.add_option("--dir", dir, "working directory, emptied first and kept; default a fresh one under the temp dir, removed");
   CLI11_PARSE(app, argc, argv);
   const bool own_dir = dir.empty();
   if (own_dir) dir = fs::temp_directory_path() / fmt::format("compass-line-bench-{}", ::getpid());

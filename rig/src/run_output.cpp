@@ -52,7 +52,9 @@ RunOutput::RunOutput(OutputMode mode, std::ostream& out) : mode_(mode), out_(out
   if (mode_ == OutputMode::automatic) {
     mode_ = (&out == &std::cout && ::isatty(STDOUT_FILENO)) ? OutputMode::progress : OutputMode::plain;
   }
-  colour_ = mode_ != OutputMode::json && &out == &std::cout && ::isatty(STDOUT_FILENO) && !no_color_set();
+  // --plain promises no escape code at all, --json is data.
+  colour_ = mode_ != OutputMode::json && mode_ != OutputMode::plain && &out == &std::cout && ::isatty(STDOUT_FILENO) &&
+            !no_color_set();
   last_position_time_ = started_;
 }
 

@@ -36,7 +36,9 @@
 #include "compass/calib/certify.hpp"
 #include "compass/db/run_store.hpp"
 #include "compass/db/signing.hpp"
+#include "compass/drivers/turntable.hpp"
 #include "compass/rig/station/certificate_signing.hpp"
+#include "compass/rig/station/certification.hpp"
 #include "records.hpp"
 
 namespace compass::rig::cli {
@@ -58,22 +60,47 @@ struct ReplayOptions {
 struct RunSettings {
   std::string method = "automatic";
   std::optional<double> field_magnitude_uT;
-  bool two_axis_table = true;  ///< [turntable] roll travel 0..0 (the default): no roll axis
+  bool two_axis_table = false;  ///< the fit was told the table has no roll axis
+  ExtraLimitsConfig limits;     ///< the run's [limits] beyond the peak (its stored text was validated)
 };
 
-RunSettings settings_of(const db::Run& run) {
+/// Whether the run's own calibration was fitted with the roll known to be 0. A cia-joint fit
+/// records `cia_joint_roll_known` exactly when it was told of a two-axis table, so its quality
+/// decides, and runs fitted before that existed replay as they were fitted. Without a cia-joint
+/// fit to go by (e.g. the run used `reference`), the stored travel decides: roll 0..0 is a table
+/// without a roll axis.
+bool fitted_with_two_axis_table(const std::optional<toml::table>& config, const std::string& quality_json) {
+  const nlohmann::json q = nlohmann::json::parse(quality_json, nullptr, false);
+  if (q.is_object()) {
+    if (q.contains("cia_joint_roll_known")) return true;
+    if (q.contains("cia_joint_iterations")) return false;
+  }
+  if (!config) return false;  // nothing recorded says so
+  drivers::Travel travel;
+  travel.roll_min_deg = (*config)["turntable"]["roll_min_deg"].value_or(travel.roll_min_deg);
+  travel.roll_max_deg = (*config)["turntable"]["roll_max_deg"].value_or(travel.roll_max_deg);
+  return travel.no_roll_axis();
+}
+
+RunSettings settings_of(const db::Run& run, const std::string& original_quality_json) {
   RunSettings s;
   if (!run.method.empty()) s.method = run.method;
+  std::optional<toml::table> config;
   try {
-    const toml::table t = toml::parse(run.config_text);
-    if (auto m = t["calibration"]["method"].value<std::string>()) s.method = *m;
-    if (auto f = t["site"]["field_magnitude_uT"].value<double>()) s.field_magnitude_uT = *f;
-    const double roll_min = t["turntable"]["roll_min_deg"].value_or(0.0);
-    const double roll_max = t["turntable"]["roll_max_deg"].value_or(0.0);
-    s.two_axis_table = roll_min == 0.0 && roll_max == 0.0;
+    config = toml::parse(run.config_text);
+    if (auto m = (*config)["calibration"]["method"].value<std::string>()) s.method = *m;
+    if (auto f = (*config)["site"]["field_magnitude_uT"].value<double>()) s.field_magnitude_uT = *f;
+    const auto& l = (*config)["limits"];
+    s.limits.max_rms_error_deg = l["max_rms_error_deg"].value<double>();
+    s.limits.max_sample_error_deg = l["max_sample_error_deg"].value<double>();
+    s.limits.max_field_residual_uT = l["max_field_residual_uT"].value<double>();
+    s.limits.max_dip_spread_deg = l["max_dip_spread_deg"].value<double>();
+    s.limits.max_hard_iron_uT = l["max_hard_iron_uT"].value<double>();
   } catch (const toml::parse_error&) {
     // A run without parseable configuration text replays with the defaults.
+    config.reset();
   }
+  s.two_axis_table = fitted_with_two_axis_table(config, original_quality_json);
   if (s.method == "auto") s.method = "automatic";
   return s;
 }
@@ -97,7 +124,9 @@ struct Tally {
 struct Job {
   db::Run run;
   std::vector<db::Position> positions;
+  std::string original_quality_json = "{}";  ///< the run's own calibration's quality, if any
   std::string method_name;
+  ExtraLimitsConfig limits;  ///< the run's limits beyond the peak, judged again on the replay
   calib::CalibrationOutcome outcome;
   calib::Certificate cert;
   db::SamplesDigests samples;
@@ -107,8 +136,9 @@ struct Job {
 /// The pure part (calib and SHA-256 only), safe to run on worker threads.
 void compute(Job& job, const ReplayOptions& o) {
   const db::Run& run = job.run;
-  const RunSettings settings = settings_of(run);
+  const RunSettings settings = settings_of(run, job.original_quality_json);
   job.method_name = o.method.empty() ? settings.method : o.method;
+  job.limits = settings.limits;
   const auto method = calib::parse_method(job.method_name);
   if (!method) {
     job.error = fmt::format("unknown calibration method '{}' recorded with the run", job.method_name);
@@ -187,6 +217,7 @@ class BatchReader {
         for (std::size_t k = 0; k < jobs.size(); ++k) {
           jobs[k].run = runs_[start + k];
           jobs[k].positions = reader_.positions(jobs[k].run.id);
+          if (auto c = reader_.run_calibration(jobs[k].run.id)) jobs[k].original_quality_json = c->quality_json;
         }
         std::unique_lock lock(mutex_);
         changed_.wait(lock, [&] { return ready_.size() < 2 || stop_; });
@@ -240,21 +271,28 @@ void store_and_compare(db::RunStore& store, const Job& job, const ReplayOptions&
   db::Certificate c;
   c.run_id = run.id;
   c.calibration_id = d.id;
-  c.verdict = cert.pass ? db::Verdict::pass : db::Verdict::fail;
+  // The run's limits beyond the peak judge the replay as they judged the run.
+  CertificationResult judged;
+  judged.pass = cert.pass;
+  judged.reason = cert.reason;
+  judged.certificate = cert;
+  apply_extra_limits(judged, job.limits, d);
+  c.verdict = judged.verdict();
   c.limit_deg = run.max_heading_error_deg;
   c.peak_error_deg = cert.errors.peak_abs_deg;
   c.rms_error_deg = cert.errors.rms_deg;
   c.mean_error_deg = cert.errors.mean_deg;
-  c.detail_json = nlohmann::json{{"reason", cert.reason},
-                                 {"method_requested", method_name},
-                                 {"positions", cert.errors.per_position.size()},
-                                 {"samples", cert.errors.count},
-                                 {"excluded_samples", cert.errors.excluded},
-                                 {"sample_peak_abs_deg", cert.errors.sample_peak_abs_deg},
-                                 {"sample_rms_deg", cert.errors.sample_rms_deg},
-                                 {"north_offset_deg", run.north_offset_deg},
-                                 {"replay_of_certificate", original ? nlohmann::json(original->id) : nlohmann::json(nullptr)}}
-                      .dump(-1, ' ', false, nlohmann::json::error_handler_t::replace);
+  nlohmann::json detail{{"reason", judged.reason},
+                        {"method_requested", method_name},
+                        {"positions", cert.errors.per_position.size()},
+                        {"samples", cert.errors.count},
+                        {"excluded_samples", cert.errors.excluded},
+                        {"sample_peak_abs_deg", cert.errors.sample_peak_abs_deg},
+                        {"sample_rms_deg", cert.errors.sample_rms_deg},
+                        {"north_offset_deg", run.north_offset_deg},
+                        {"replay_of_certificate", original ? nlohmann::json(original->id) : nlohmann::json(nullptr)}};
+  if (!judged.limits.empty()) detail["limits"] = judged.detail()["limits"];
+  c.detail_json = detail.dump(-1, ' ', false, nlohmann::json::error_handler_t::replace);
   c.source = db::Source::replay;
   const db::Unit unit = store.unit(run.unit_serial).value_or(db::Unit{run.unit_serial, "", "", 0, 0});
   sign_certificate(c, run, d, unit.model, unit.firmware, job.samples, key);

@@ -2,6 +2,7 @@
 // A run that stays resumable (a stop, a signal, a fault: exit 4, 130, 143) ends with the command
 // that continues it (station.md, "Resuming"): this binary with the arguments it was given plus
 // --resume, shell-quoted, on stdout after the one-line reason on stderr.
+#include <algorithm>
 #include <filesystem>
 #include <iostream>
 #include <memory>
@@ -44,16 +45,28 @@ std::string this_binary() {
   return self.string();
 }
 
-/// The command that continues the run: the same arguments, --resume added.
+/// `path` made absolute, so that the printed command runs from any directory.
+std::string absolute_path(const std::string& path) {
+  std::error_code ec;
+  const std::filesystem::path p = std::filesystem::absolute(path, ec);
+  return ec ? path : p.lexically_normal().string();
+}
+
+/// The command that continues the run: the same arguments (paths made absolute), --resume
+/// added; empty when a word holds a control character, which no quoting shows faithfully.
 std::string resume_command(const RunArgs& a) {
-  std::vector<std::string> words{this_binary(), "run", "--config", a.config_path, "--unit", a.unit};
-  if (!a.db.empty()) words.insert(words.end(), {"--db", a.db});
+  std::vector<std::string> words{this_binary(), "run", "--config", absolute_path(a.config_path), "--unit", a.unit};
+  if (!a.db.empty()) words.insert(words.end(), {"--db", absolute_path(a.db)});
   if (a.output.json) words.emplace_back("--json");
   if (a.output.quiet) words.emplace_back("--quiet");
   if (a.output.plain) words.emplace_back("--plain");
   words.emplace_back("--resume");
   std::string line;
-  for (const std::string& w : words) line += (line.empty() ? "" : " ") + shell_quote(w);
+  for (const std::string& w : words) {
+    if (std::any_of(w.begin(), w.end(), [](char c) { return static_cast<unsigned char>(c) < 0x20 || c == 0x7f; }))
+      return {};
+    line += (line.empty() ? "" : " ") + shell_quote(w);
+  }
   return line;
 }
 
@@ -82,7 +95,11 @@ void add_run_command(CLI::App& app, int& exit_code) {
     // Not in --json: its standard output is JSON lines only.
     if (result.resumable && !args->output.json) {
       std::cerr << std::flush;
-      std::cout << "to continue the run: " << terminal_safe(resume_command(*args), false) << '\n' << std::flush;
+      const std::string command = resume_command(*args);
+      std::cout << "to continue the run: "
+                << (command.empty() ? "the same command with --resume (an argument holds a control character)" : command)
+                << '\n'
+                << std::flush;
     }
     exit_code = result.exit_code;
   });

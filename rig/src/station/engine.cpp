@@ -143,7 +143,7 @@ asio::awaitable<void> StationEngine::calibrate_and_write(UnitRun& run) {
     calib::CalibrationOptions options;
     options.field_magnitude_uT = config.field_magnitude_uT;
     // A table whose roll travel is 0..0 has no roll axis: every roll is 0 (cia-joint uses it).
-    options.two_axis_table = config.turntable.travel.roll_min_deg == 0.0 && config.turntable.travel.roll_max_deg == 0.0;
+    options.two_axis_table = config.turntable.travel.no_roll_axis();
     // A sweep: the truths at the latency the rings themselves give, from the prior on.
     std::optional<LatencyEstimate> latency;
     std::vector<calib::Sample> samples;
@@ -244,10 +244,12 @@ asio::awaitable<void> StationEngine::certify_and_finish(UnitRun& run) {
   const bool passed = d.verdict == db::Verdict::pass;
   const bool marginal = passed && d.guard_band_deg && d.marginal;
   run.log.event(passed && !marginal ? db::EventLevel::info : db::EventLevel::warning, "certificate",
-                fmt::format("{}: peak {:.3f} deg, rms {:.3f} deg, limit {:.3f} deg{}",
+                fmt::format("{}: peak {:.3f} deg, rms {:.3f} deg, limit {:.3f} deg{}{}",
                             marginal ? "MARGINAL" : passed ? "PASS" : "FAIL", d.peak_error_deg, d.rms_error_deg,
                             d.limit_deg,
-                            d.guard_band_deg ? fmt::format(", guard band {:.3f} deg", *d.guard_band_deg) : std::string()));
+                            d.guard_band_deg ? fmt::format(", guard band {:.3f} deg", *d.guard_band_deg) : std::string(),
+                            // why, when it is not a plain pass (a limit beyond the peak may be the cause)
+                            passed && !marginal ? std::string() : "; " + c.result.reason));
   co_await run.ledger.finish(db::RunState::completed, passed ? "pass" : "fail");
 
   run.result.verdict = d.verdict;

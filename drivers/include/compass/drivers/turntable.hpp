@@ -35,6 +35,8 @@ struct Travel {
            setpoint.roll_deg >= roll_min_deg && setpoint.roll_deg <= roll_max_deg &&
            setpoint.heading_deg == setpoint.heading_deg;  // rejects NaN
   }
+  /// Roll travel 0..0: a two-axis table, whose roll is known to be 0 at every position.
+  bool no_roll_axis() const noexcept { return roll_min_deg == 0.0 && roll_max_deg == 0.0; }
 };
 
 /// Fault codes as the table reports them (input register 1).
