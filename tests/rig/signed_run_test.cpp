@@ -226,6 +226,36 @@ TEST(SignedRun, AUnitOverEachLimitBeyondThePeakFailsWithItsReasonAndEverySignedC
   EXPECT_NE(page.substr(at, 300).find("<td class=\"num\">0.0000</td><td>uT</td><td class=\"fail\">FAIL</td>"),
             std::string::npos)
       << page.substr(at, 300);
+
+  // The stored certificate event says why the unit failed.
+  {
+    const auto store = db::RunStore::open_read_only(t.config.db_path);
+    bool said = false;
+    for (const db::Event& e : store.events(failed_runs.back()))
+      said = said || (e.kind == "certificate" && e.detail.find("FAIL: ") == 0 &&
+                      e.detail.find("hard-iron offset magnitude") != std::string::npos);
+    EXPECT_TRUE(said);
+  }
+
+  // replay judges each run again on the limits its stored configuration had: the same verdicts,
+  // each replayed certificate with its limit and outcome.
+  for (std::size_t i = 0; i < failed_runs.size(); ++i) {
+    SCOPED_TRACE(cases[i].key);
+    const Result rp = cli({"replay", "--db", t.config.db_path.string(), "--unit", "SIM-0001", "--run",
+                           std::to_string(failed_runs[i])});
+    EXPECT_EQ(rp.exit_code, 0) << rp.out << rp.err;
+    EXPECT_NE(rp.out.find("0 verdict change(s)"), std::string::npos) << rp.out;
+    const auto store = db::RunStore::open_read_only(t.config.db_path);
+    const auto certificates = store.certificates(failed_runs[i]);
+    const auto replayed = std::find_if(certificates.begin(), certificates.end(),
+                                       [](const db::Certificate& c) { return c.source == db::Source::replay; });
+    ASSERT_NE(replayed, certificates.end());
+    EXPECT_EQ(replayed->verdict, db::Verdict::fail);
+    const auto outcomes = db::limit_outcomes(*replayed);
+    ASSERT_EQ(outcomes.size(), 1u);
+    EXPECT_EQ(outcomes[0].key, cases[i].key);
+    EXPECT_FALSE(outcomes[0].pass);
+  }
 }
 
 TEST(SignedRun, AnUnsignedRunSaysSoOnceAndInItsSummary) {
