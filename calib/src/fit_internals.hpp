@@ -27,35 +27,6 @@
 
 namespace compass::calib::detail {
 
-/// Sum of v v^T over a stream of N-vectors (the scatter matrix of a design, the CIA moments).
-/// The vectors are gathered kBlock at a time and added by Eigen's symmetric rank-k update, whose
-/// vectorised kernel costs a fraction of one scalar rank-1 update per vector: at 1e5 samples
-/// the scatters were the largest arithmetic in a fit.
-template <int N>
-class OuterSum {
- public:
-  static constexpr int kBlock = 64;
-  void add(const Eigen::Matrix<double, N, 1>& v) {
-    block_.col(used_++) = v;
-    if (used_ == kBlock) flush();
-  }
-  /// The symmetric sum of everything added so far.
-  Eigen::Matrix<double, N, N> sum() {
-    flush();
-    return Eigen::Matrix<double, N, N>(lower_.template selfadjointView<Eigen::Lower>());
-  }
-
- private:
-  void flush() {
-    if (used_ == 0) return;
-    lower_.template selfadjointView<Eigen::Lower>().rankUpdate(block_.leftCols(used_));
-    used_ = 0;
-  }
-  Eigen::Matrix<double, N, N> lower_ = Eigen::Matrix<double, N, N>::Zero();
-  Eigen::Matrix<double, N, kBlock> block_;
-  int used_ = 0;
-};
-
 /// Read-only view of 3-vectors: a plain array, or one member of every sample, or of the samples
 /// an index list selects.
 class Vec3View {
