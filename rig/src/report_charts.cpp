@@ -9,10 +9,9 @@
 
 namespace compass::rig {
 
-namespace {
-
-std::string esc(std::string_view text) {
+std::string html_escape(std::string_view text) {
   std::string out;
+  out.reserve(text.size());
   for (const char c : text) {
     switch (c) {
       case '&': out += "&amp;"; break;
@@ -25,6 +24,8 @@ std::string esc(std::string_view text) {
   }
   return out;
 }
+
+namespace {
 
 constexpr const char* kFont = "font-family=\"sans-serif\"";
 
@@ -49,10 +50,10 @@ class Plot {
         "<svg xmlns=\"http://www.w3.org/2000/svg\" class=\"chart {0}\" width=\"{1}\" height=\"{2}\" viewBox=\"0 0 {1} {2}\" "
         "role=\"img\" aria-label=\"{3}\">\n<rect x=\"{4}\" y=\"{5}\" width=\"{6:.1f}\" height=\"{7:.1f}\" fill=\"#fafafa\" "
         "stroke=\"#999\"/>\n",
-        css_class, w_, h_, esc(label), kLeft, kTop, pw(), ph());
+        css_class, w_, h_, html_escape(label), kLeft, kTop, pw(), ph());
     if (!title.empty())
       s += fmt::format("<text class=\"chart-title\" x=\"{}\" y=\"14\" font-size=\"13\" font-weight=\"bold\" {}>{}</text>\n",
-                       kLeft, kFont, esc(title));
+                       kLeft, kFont, html_escape(title));
     return s;
   }
   /// Ticks, grid lines and the axis titles.
@@ -70,10 +71,10 @@ class Plot {
                        y(t) + 4, kFont, tick_label(t, y_step));
     }
     s += fmt::format("<text class=\"axis-title\" x=\"{:.1f}\" y=\"{:.1f}\" font-size=\"12\" text-anchor=\"middle\" {}>{}</text>\n",
-                     kLeft + pw() / 2, h_ - 8, kFont, esc(x_title));
+                     kLeft + pw() / 2, h_ - 8, kFont, html_escape(x_title));
     s += fmt::format("<text class=\"axis-title\" x=\"14\" y=\"{0:.1f}\" font-size=\"12\" text-anchor=\"middle\" "
                      "transform=\"rotate(-90 14 {0:.1f})\" {1}>{2}</text>\n",
-                     kTop + ph() / 2, kFont, esc(y_title));
+                     kTop + ph() / 2, kFont, html_escape(y_title));
     return s;
   }
   /// The legend, on one line between the title and the plot area, from the left.
@@ -98,7 +99,7 @@ class Plot {
                            at + 14, cy, cy, i.colour, i.mark == LegendItem::Mark::dashed ? " stroke-dasharray=\"4 3\"" : "");
           break;
       }
-      s += fmt::format("<text x=\"{:.1f}\" y=\"{}\" font-size=\"11\" {}>{}</text>", at + 18, cy + 4, kFont, esc(i.label));
+      s += fmt::format("<text x=\"{:.1f}\" y=\"{}\" font-size=\"11\" {}>{}</text>", at + 18, cy + 4, kFont, html_escape(i.label));
       at += 30 + 6.0 * static_cast<double>(i.label.size());
     }
     return s + "</g>\n";
@@ -219,7 +220,7 @@ std::string plane_svg(const std::vector<PlaneSeries>& series, const std::string&
     for (const auto& [a, b] : se.points) d += fmt::format("M{:.1f} {:.1f}h0", plot.x(a), plot.y(b));
     s += fmt::format("<path class=\"series\" d=\"{}\" stroke=\"{}\" stroke-width=\"3\" stroke-linecap=\"round\" "
                      "stroke-opacity=\"0.6\" fill=\"none\"><title>{} ({} samples)</title></path>\n",
-                     d, se.colour, esc(se.label), se.points.size());
+                     d, se.colour, html_escape(se.label), se.points.size());
     legend.push_back({se.colour, se.label, LegendItem::Mark::dot});
   }
   if (circle_radius) legend.push_back({"#555", "|B|", LegendItem::Mark::dashed});
@@ -229,20 +230,36 @@ std::string plane_svg(const std::vector<PlaneSeries>& series, const std::string&
 
 std::vector<double> histogram_edges(const std::vector<double>& values, std::optional<double> limit) {
   constexpr int kTargetBins = 20;
+  constexpr int kMaxBins = 200;  // a page of a few hundred rectangles at most
+  if (limit && !(std::isfinite(*limit) && *limit > 0.0)) limit.reset();
   double top = limit ? 1.5 * *limit : 0.0;
-  for (double v : values) top = std::max(top, v);
-  if (!(top > 0.0)) top = 1.0;
-  double width = 0.0;
-  width = nice_ticks(0.0, top, kTargetBins).step;
-  if (limit && *limit > 0.0) {
-    // The round width nearest to it that divides the limit: the limit is a bin edge.
-    const long per_limit = std::max(1L, std::lround(*limit / width));
-    width = *limit / static_cast<double>(per_limit);
+  for (double v : values)
+    if (std::isfinite(v)) top = std::max(top, v);  // an infinite value falls in the last bin
+  if (!(top > 0.0 && std::isfinite(top))) top = 1.0;
+  double width = nice_ticks(0.0, top, kTargetBins).step;
+  if (!limit) {
+    const int bins = std::max(1, static_cast<int>(std::ceil(top / width - 1e-9)));
+    std::vector<double> edges;
+    for (int k = 0; k <= bins; ++k) edges.push_back(k * width);
+    return edges;
   }
+  // The round width nearest to it that divides the limit: the limit is a bin edge.
+  const long per_limit = std::max(1L, std::lround(*limit / width));
+  width = *limit / static_cast<double>(per_limit);
   std::vector<double> edges;
-  const int bins = std::max(1, static_cast<int>(std::ceil(top / width - 1e-9)));
-  // A value exactly at the top still falls in the last bin (edges are [lo, hi), the last closed).
-  for (int k = 0; k <= bins; ++k) edges.push_back(k * width);
+  if (top / width <= kMaxBins) {
+    const int bins = std::max(1, static_cast<int>(std::ceil(top / width - 1e-9)));
+    for (int k = 0; k <= bins; ++k) edges.push_back(k * width);
+    return edges;
+  }
+  // A peak far beyond a small limit: one bin up to the limit, then bins a whole number of limits
+  // wide (the limit stays an edge, the bins beyond it are wider than the first).
+  const double multiple = std::ceil((top - *limit) / (*limit * (kMaxBins - 1)));
+  const double wide = multiple * *limit;
+  if (!std::isfinite(wide)) return histogram_edges(values, std::nullopt);  // no alignment at all
+  const int beyond = std::max(1, static_cast<int>(std::ceil((top - *limit) / wide - 1e-9)));
+  edges = {0.0};
+  for (int k = 0; k <= beyond; ++k) edges.push_back(*limit + k * wide);
   return edges;
 }
 
@@ -250,13 +267,17 @@ std::string histogram_svg(const std::vector<double>& values, std::optional<doubl
                           const std::string& count_noun, const std::string& id, double width, double height,
                           const std::string& aria_label) {
   if (values.empty()) return "<p class=\"meta\">no values</p>\n";
+  if (limit_deg && !std::isfinite(*limit_deg)) limit_deg.reset();
   const std::vector<double> edges = histogram_edges(values, limit_deg);
   const std::size_t bins = edges.size() - 1;
   const double bin_width = edges[1] - edges[0];
   std::vector<int> counts(bins, 0);
   for (double v : values) {
-    auto k = static_cast<std::size_t>(std::max(0.0, std::floor(v / bin_width + 1e-9)));
-    ++counts[std::min(k, bins - 1)];
+    if (std::isnan(v)) continue;  // no bin holds it
+    // Bins are [lo, hi), the last closed (and open above: an infinite value lies in it); the
+    // tolerance keeps a value a rounding below an edge in the bin above it.
+    const auto above = std::upper_bound(edges.begin() + 1, edges.end() - 1, v + 1e-9 * bin_width);
+    ++counts[static_cast<std::size_t>(above - edges.begin()) - 1];
   }
   const int most = *std::max_element(counts.begin(), counts.end());
   Ticks yt = nice_ticks(0, most, 4);
@@ -268,7 +289,7 @@ std::string histogram_svg(const std::vector<double>& values, std::optional<doubl
   const Ticks xt = nice_ticks(0, edges.back(), 6);
   const Plot plot(width, height, 0.0, std::max(edges.back(), xt.values.back()), 0.0, yt.values.back());
   std::string s = plot.open("histogram", aria_label.empty() ? "histogram of " + x_title : aria_label, "");
-  s.insert(s.find(" class=\"chart"), fmt::format(" id=\"{}\"", esc(id)));
+  s.insert(s.find(" class=\"chart"), fmt::format(" id=\"{}\"", html_escape(id)));
   s += plot.axes(xt.values, xt.step, yt.values, yt.step, x_title, count_noun);
   for (std::size_t k = 0; k < bins; ++k) {
     const bool over = limit_deg && edges[k] >= *limit_deg - 1e-12;
@@ -277,7 +298,7 @@ std::string histogram_svg(const std::vector<double>& values, std::optional<doubl
     s += fmt::format("<rect class=\"bin{}\" x=\"{:.1f}\" y=\"{:.1f}\" width=\"{:.1f}\" height=\"{:.1f}\" fill=\"{}\"><title>{:.4g} .. "
                      "{:.4g}: {} {}</title></rect>\n",
                      over ? " over" : "", x0 + 0.5, top, std::max(0.0, x1 - x0 - 1.0), plot.y(0) - top,
-                     limit_deg ? (over ? kRed : kGreen) : kBlue, edges[k], edges[k + 1], counts[k], esc(count_noun));
+                     limit_deg ? (over ? kRed : kGreen) : kBlue, edges[k], edges[k + 1], counts[k], html_escape(count_noun));
   }
   std::vector<LegendItem> legend;
   if (limit_deg) {
@@ -325,7 +346,7 @@ std::string run_chart_svg(const std::vector<RunChartPoint>& points, std::optiona
     const auto& p = points[i];
     s += fmt::format("<circle cx=\"{:.1f}\" cy=\"{:.1f}\" r=\"2.5\" fill=\"{}\"{}><title>{}</title></circle>\n",
                      plot.x(static_cast<double>(i + 1)), plot.y(p.value), p.out ? kRed : kBlue, p.out ? " class=\"out\"" : "",
-                     esc(p.tooltip));
+                     html_escape(p.tooltip));
   }
   s += plot.legend(legend);
   return s + "</svg>\n";

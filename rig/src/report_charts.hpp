@@ -7,9 +7,14 @@
 
 #include <optional>
 #include <string>
+#include <string_view>
 #include <vector>
 
 namespace compass::rig {
+
+/// Text made safe inside HTML and SVG, in element content and in quoted attributes (& < > " ').
+/// The one escaper of the report's pages.
+std::string html_escape(std::string_view text);
 
 /// Round tick values covering [lo, hi]: about `target` steps of 1, 2 or 5 times a power of ten,
 /// the first at or below lo and the last at or above hi.
@@ -57,12 +62,16 @@ std::string plane_svg(const std::vector<PlaneSeries>& series, const std::string&
 
 /// A histogram of non-negative values. With a limit, the bins are limit/k wide (a bin edge lies
 /// exactly at the limit), those above it red, the limit dashed; without one, the bin width is a
-/// round step. `count_noun` names what is counted ("units", "runs").
+/// round step. At most about 200 bins: when a peak lies so far beyond a small limit that limit/k
+/// wide bins would need more, the first bin reaches the limit and those beyond it are a whole
+/// number of limits wide (so they are wider than the first). An infinite value counts in the
+/// last bin, a NaN in none. `count_noun` names what is counted ("units", "runs").
 std::string histogram_svg(const std::vector<double>& values, std::optional<double> limit_deg, const std::string& x_title,
                           const std::string& count_noun, const std::string& id, double width = 720, double height = 220,
                           const std::string& aria_label = "");
 
-/// Edges of the histogram's bins (exposed for tests): multiples of the bin width from 0.
+/// Edges of the histogram's bins (exposed for tests): from 0 to at least the largest finite value,
+/// one at the limit (when it is finite and positive), at most 201 of them.
 std::vector<double> histogram_edges(const std::vector<double>& values, std::optional<double> limit);
 
 /// A run chart: values in time order with a centre line, control limits (dashed), out-of-limit

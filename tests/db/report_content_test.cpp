@@ -5,10 +5,14 @@
 // equipment are those the store recorded, the signature's fingerprint and the store's absolute
 // path are shown, the page prints with repeated headers, page numbers and a sign-off block, and
 // two renders of the same store are byte-identical. Also the chart toolkit's ticks and bins.
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <filesystem>
+#include <limits>
+#include <optional>
 #include <random>
+#include <regex>
 #include <set>
 #include <string>
 #include <thread>
@@ -318,6 +322,57 @@ TEST(ReportCharts, HistogramBinsHaveAnEdgeAtTheLimit) {
     EXPECT_TRUE(std::any_of(edges.begin(), edges.end(), [&](double e) { return std::abs(e - limit) < 1e-9 * limit; })) << limit;
     EXPECT_GE(edges.back(), *std::max_element(values.begin(), values.end()));
     EXPECT_LE(edges.size(), 61u);
+  }
+}
+
+std::size_t occurrences(const std::string& text, const std::string& what) {
+  std::size_t n = 0;
+  for (std::size_t at = text.find(what); at != std::string::npos; at = text.find(what, at + 1)) ++n;
+  return n;
+}
+
+// A tiny limit under a huge peak once asked for limit/k wide bins up to the peak (17,900 of them
+// for a limit of 0.01 and a peak of 179); the bins stay bounded and the limit stays an edge.
+TEST(ReportCharts, HistogramBinsStayFewUnderATinyLimitAndAHugePeak) {
+  std::mt19937_64 rng(17);
+  std::uniform_real_distribution<double> log_limit(-6, 0), log_peak(0, 12);
+  for (int i = 0; i < 300; ++i) {
+    const double limit = std::pow(10.0, log_limit(rng));
+    const double peak = std::pow(10.0, log_peak(rng));
+    const std::vector<double> values = {0.0, 0.5 * limit, limit, 2 * limit, peak};
+    const auto edges = rig::histogram_edges(values, limit);
+    ASSERT_GE(edges.size(), 2u);
+    EXPECT_LE(edges.size(), 201u) << limit << " " << peak;
+    EXPECT_TRUE(std::any_of(edges.begin(), edges.end(), [&](double e) { return std::abs(e - limit) < 1e-9 * limit; }))
+        << limit << " " << peak;
+    EXPECT_GE(edges.back(), peak);
+    EXPECT_TRUE(std::is_sorted(edges.begin(), edges.end()));
+    EXPECT_EQ(std::adjacent_find(edges.begin(), edges.end()), edges.end());
+  }
+  const std::string svg = rig::histogram_svg({0.005, 0.02, 179.0}, 0.01, "peak error (deg)", "units", "h");
+  EXPECT_LE(occurrences(svg, "<rect class=\"bin"), 200u);
+  EXPECT_EQ(occurrences(svg, "<title>0 .. 0.01: 1 units</title>"), 1u) << svg.substr(0, 4000);
+}
+
+TEST(ReportCharts, HistogramOfInfiniteAndNaNValuesIsFinite) {
+  const double inf = std::numeric_limits<double>::infinity(), nan = std::numeric_limits<double>::quiet_NaN();
+  for (const std::optional<double> limit : {std::optional<double>(0.5), std::optional<double>(), std::optional<double>(inf),
+                                            std::optional<double>(nan)}) {
+    for (const std::vector<double>& values : {std::vector<double>{inf}, std::vector<double>{nan}, std::vector<double>{0.1, inf, nan, 0.7},
+                                              std::vector<double>{-inf, 0.2}}) {
+      const auto edges = rig::histogram_edges(values, limit);
+      ASSERT_GE(edges.size(), 2u);
+      EXPECT_LE(edges.size(), 201u);
+      for (double e : edges) EXPECT_TRUE(std::isfinite(e));
+      const std::string svg = rig::histogram_svg(values, limit, "peak error (deg)", "units", "h");
+      EXPECT_FALSE(std::regex_search(svg, std::regex("[\"> ]-?(inf|nan)"))) << svg;
+      // Every finite or infinite value is counted once; a NaN in none.
+      std::size_t counted = 0;
+      const std::regex bin_title("<title>[^<]* \\.\\. [^<]*: ([0-9]+) units</title>");
+      for (auto m = std::sregex_iterator(svg.begin(), svg.end(), bin_title); m != std::sregex_iterator(); ++m)
+        counted += std::stoul((*m)[1].str());
+      EXPECT_EQ(counted, static_cast<std::size_t>(std::count_if(values.begin(), values.end(), [](double v) { return !std::isnan(v); })));
+    }
   }
 }
 
