@@ -27,22 +27,6 @@ namespace compass::rig {
 
 namespace {
 
-std::string escape(std::string_view text) {
-  std::string out;
-  out.reserve(text.size());
-  for (const char c : text) {
-    switch (c) {
-      case '&': out += "&amp;"; break;
-      case '<': out += "&lt;"; break;
-      case '>': out += "&gt;"; break;
-      case '"': out += "&quot;"; break;
-      case '\'': out += "&#39;"; break;
-      default: out += c;
-    }
-  }
-  return out;
-}
-
 std::string utc(std::optional<std::int64_t> ms) {
   if (!ms || *ms <= 0) return "-";
   const std::time_t t = static_cast<std::time_t>(*ms / 1000);
@@ -73,11 +57,11 @@ std::string page(const std::string& title, const std::string& body, const std::s
   return fmt::format(
       "<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n<title>{}</title>\n<style>{}{}{}</style>\n"
       "</head>\n<body>\n{}<p class=\"meta\">compass-rig report, from the records in the run store</p>\n</body>\n</html>\n",
-      escape(title), kStyle, kPrintStyle, page_rule(printed_header), body);
+      html_escape(title), kStyle, kPrintStyle, page_rule(printed_header), body);
 }
 
 std::string row(const std::string& key, const std::string& value_html) {
-  return fmt::format("<tr><th>{}</th><td>{}</td></tr>\n", escape(key), value_html);
+  return fmt::format("<tr><th>{}</th><td>{}</td></tr>\n", html_escape(key), value_html);
 }
 
 std::string matrix_html(const std::array<double, 9>& m) {
@@ -101,7 +85,7 @@ std::optional<db::Certificate> certificate_of(const db::RunStore& store, db::Run
 std::string signer_html(const db::Certificate& c, bool full) {
   if (!c.signature) return "<span class=\"bad\">unsigned</span>";
   const std::string fp = c.key_fingerprint.value_or("?");
-  return "<code>" + escape(full ? fp : fp.substr(0, 16) + "...") + "</code>";
+  return "<code>" + html_escape(full ? fp : fp.substr(0, 16) + "...") + "</code>";
 }
 
 std::string verdict_class(const std::optional<db::Certificate>& c) {
@@ -204,22 +188,22 @@ std::string quality_table(const nlohmann::json& quality) {
                   "<th>what it says</th></tr></thead>\n";
   for (const QualityFigure& f : kQualityFigures) {
     if (!quality.contains(f.key)) continue;
-    b += fmt::format("<tr><td>{}</td><td class=\"num\">{}</td><td>{}</td><td>{}</td></tr>\n", escape(f.name),
-                     escape(quality_value(quality[f.key])), escape(f.unit), escape(f.what));
+    b += fmt::format("<tr><td>{}</td><td class=\"num\">{}</td><td>{}</td><td>{}</td></tr>\n", html_escape(f.name),
+                     html_escape(quality_value(quality[f.key])), html_escape(f.unit), html_escape(f.what));
   }
   for (const auto& [key, value] : quality.items()) {
     const bool known = std::any_of(std::begin(kQualityFigures), std::end(kQualityFigures),
                                    [&](const QualityFigure& f) { return key == f.key; });
     if (!known)
-      b += fmt::format("<tr><td><code>{}</code></td><td class=\"num\">{}</td><td></td><td></td></tr>\n", escape(key),
-                       escape(quality_value(value)));
+      b += fmt::format("<tr><td><code>{}</code></td><td class=\"num\">{}</td><td></td><td></td></tr>\n", html_escape(key),
+                       html_escape(quality_value(value)));
   }
   return b + "</table>\n";
 }
 
 /// Every limit the certificate was judged on, with its value and outcome: the peak heading
 /// error (with the guard band, if any) and the limits beyond it recorded in the detail.
-std::string limits_table(const db::Certificate& c, const nlohmann::json& detail) {
+std::string limits_table(const db::Certificate& c) {
   const auto outcome = [](const std::string& css, const std::string& text) {
     return fmt::format("<td class=\"{}\">{}</td>", css, text);
   };
@@ -232,19 +216,11 @@ std::string limits_table(const db::Certificate& c, const nlohmann::json& detail)
                    c.peak_error_deg, c.limit_deg,
                    c.guard_band_deg ? fmt::format(" (guard band {:.4f})", *c.guard_band_deg) : std::string(),
                    peak_over ? outcome("fail", "FAIL") : g == "marginal" ? outcome("marginal", "MARGINAL") : outcome("pass", "PASS"));
-  if (detail.is_object() && detail.contains("limits") && detail["limits"].is_array()) {
-    for (const auto& l : detail["limits"]) {
-      if (!l.is_object()) continue;
-      const auto text = [&](const char* k) { return l.contains(k) && l[k].is_string() ? l[k].get<std::string>() : std::string(); };
-      const auto number = [&](const char* k) {
-        return l.contains(k) && l[k].is_number() ? fmt::format("{:.4f}", l[k].get<double>()) : std::string("-");
-      };
-      const bool pass = l.contains("pass") && l["pass"].is_boolean() && l["pass"].get<bool>();
-      b += fmt::format("<tr><td>{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td>{}</td>{}</tr>\n",
-                       escape(text("name")), number("value"), number("limit"), escape(text("unit")),
-                       pass ? outcome("pass", "PASS") : outcome("fail", "FAIL"));
-    }
-  }
+  const auto number = [](const std::optional<double>& v) { return v ? fmt::format("{:.4f}", *v) : std::string("-"); };
+  for (const db::LimitOutcome& l : db::limit_outcomes(c))
+    b += fmt::format("<tr><td>{}</td><td class=\"num\">{}</td><td class=\"num\">{:.4f}</td><td>{}</td>{}</tr>\n",
+                     html_escape(l.name), number(l.value), l.limit, html_escape(l.unit),
+                     l.pass ? outcome("pass", "PASS") : outcome("fail", "FAIL"));
   return b + "</table>\n";
 }
 
@@ -281,7 +257,7 @@ std::string unit_report_html(const db::RunStore& store, const std::string& seria
   const std::string samples_now = store.samples_sha256(run->id);
 
   std::string b;
-  b += fmt::format("<h1>Compass unit {}</h1>\n", escape(unit->serial));
+  b += fmt::format("<h1>Compass unit {}</h1>\n", html_escape(unit->serial));
   b += fmt::format("<p><span class=\"verdict {}\">{}</span>{}</p>\n", verdict_class(certificate), verdict_text(certificate),
                    certificate && !certificate->signature ? " <span class=\"bad\">UNSIGNED</span>" : "");
   std::string reason;
@@ -304,27 +280,27 @@ std::string unit_report_html(const db::RunStore& store, const std::string& seria
                                          "MARGINAL (it passes and is shipped); this one is {}",
                                          *certificate->guard_band_deg, certificate->limit_deg - *certificate->guard_band_deg,
                                          certificate->marginal ? "MARGINAL" : db::grade(*certificate) == std::string_view("pass") ? "not marginal" : "FAIL"));
-    if (!reason.empty()) b += row("reason", escape(reason));
-    b += row("issued", escape(utc(certificate->created_utc_ms)) + " (" + db::to_string(certificate->source) + ")");
+    if (!reason.empty()) b += row("reason", html_escape(reason));
+    b += row("issued", html_escape(utc(certificate->created_utc_ms)) + " (" + db::to_string(certificate->source) + ")");
   } else {
     b += row("certificate", fmt::format("none: the run is {}{}", db::to_string(run->state),
-                                        run->state_detail.empty() ? "" : " (" + escape(run->state_detail) + ")"));
+                                        run->state_detail.empty() ? "" : " (" + html_escape(run->state_detail) + ")"));
   }
   b += row("verification positions", fmt::format("{}", verification.size()));
   b += "</table>\n";
-  if (certificate) b += limits_table(*certificate, detail);
+  if (certificate) b += limits_table(*certificate);
 
   b += "<h2>Evidence</h2>\n<table>\n";
   if (certificate) {
     const bool ok = certificate->samples_sha256 == samples_now;
-    b += row("samples SHA-256 at certification", "<code>" + escape(certificate->samples_sha256) + "</code>");
-    b += row("samples SHA-256 now", "<code>" + escape(samples_now) + "</code>");
+    b += row("samples SHA-256 at certification", "<code>" + html_escape(certificate->samples_sha256) + "</code>");
+    b += row("samples SHA-256 now", "<code>" + html_escape(samples_now) + "</code>");
     b += row("check", ok ? "<span class=\"ok\">matches: the certificate rests on the recorded samples</span>"
                          : "<span class=\"bad\">DOES NOT MATCH: the samples changed after certification</span>");
     if (certificate->signature) {
       b += row("signature", "Ed25519 by the station key with fingerprint " + signer_html(*certificate, true));
-      b += row("signature (base64)", "<code>" + escape(db::base64_encode(*certificate->signature)) + "</code>");
-      b += row("signed payload", "<code>" + escape(certificate->payload.value_or("")) + "</code>");
+      b += row("signature (base64)", "<code>" + html_escape(db::base64_encode(*certificate->signature)) + "</code>");
+      b += row("signed payload", "<code>" + html_escape(certificate->payload.value_or("")) + "</code>");
       b += row("checking it", "<code>compass-rig verify --db FILE --trust STATION.pub</code> (this page does not check "
                               "signatures)");
     } else {
@@ -332,30 +308,30 @@ std::string unit_report_html(const db::RunStore& store, const std::string& seria
                             "proves where it came from");
     }
   } else {
-    b += row("samples SHA-256 now", "<code>" + escape(samples_now) + "</code>");
+    b += row("samples SHA-256 now", "<code>" + html_escape(samples_now) + "</code>");
   }
-  b += row("run store", escape(store_name));
+  b += row("run store", html_escape(store_name));
   b += "</table>\n";
 
   b += "<h2>Unit and run</h2>\n<table>\n";
-  b += row("serial", escape(unit->serial));
-  b += row("model", escape(unit->model));
-  b += row("firmware", escape(unit->firmware));
-  b += row("station", escape(run->station_id));
+  b += row("serial", html_escape(unit->serial));
+  b += row("model", html_escape(unit->model));
+  b += row("firmware", html_escape(unit->firmware));
+  b += row("station", html_escape(run->station_id));
   b += row("run", fmt::format("{} ({}{})", run->id, db::to_string(run->state),
-                              run->state_detail.empty() ? "" : ": " + escape(run->state_detail)));
-  b += row("started", escape(utc(run->started_utc_ms)));
-  b += row("ended", escape(utc(run->ended_utc_ms)));
-  b += row("operator", escape(run->operator_name.empty() ? "-" : run->operator_name));
-  b += row("software", escape(run->software_version) + " (git " + escape(run->git_revision) + ")");
-  b += row("configuration SHA-256", "<code>" + escape(run->config_sha256) + "</code>");
+                              run->state_detail.empty() ? "" : ": " + html_escape(run->state_detail)));
+  b += row("started", html_escape(utc(run->started_utc_ms)));
+  b += row("ended", html_escape(utc(run->ended_utc_ms)));
+  b += row("operator", html_escape(run->operator_name.empty() ? "-" : run->operator_name));
+  b += row("software", html_escape(run->software_version) + " (git " + html_escape(run->git_revision) + ")");
+  b += row("configuration SHA-256", "<code>" + html_escape(run->config_sha256) + "</code>");
   b += row("north offset", fmt::format("{:.3f} deg (encoder zero to magnetic north)", run->north_offset_deg));
   b += "</table>\n";
 
   b += "<h2>Calibration</h2>\n";
   if (calibration) {
     b += "<table>\n";
-    b += row("method", escape(calibration->method) + " (fit " + escape(calibration->fit_status) + ")");
+    b += row("method", html_escape(calibration->method) + " (fit " + html_escape(calibration->fit_status) + ")");
     b += row("calibration positions", fmt::format("{}", calibration_positions));
     if (calibration->lambda) b += row("Tikhonov lambda", fmt::format("{:.4g}", *calibration->lambda));
     b += row("magnetometer matrix", matrix_html(calibration->mag_matrix));
@@ -405,8 +381,8 @@ std::string unit_report_html(const db::RunStore& store, const std::string& seria
     for (const auto& c : replays)
       b += fmt::format("<tr><td>{}</td><td class=\"{}\">{}</td><td class=\"num\">{:.4f}</td><td class=\"num\">{:.4f}</td>"
                        "<td><code>{}</code></td><td>{}</td></tr>\n",
-                       escape(utc(c.created_utc_ms)), verdict_class(c), verdict_text(c), c.peak_error_deg,
-                       c.rms_error_deg, escape(c.samples_sha256.substr(0, 16)) + "...", signer_html(c, false));
+                       html_escape(utc(c.created_utc_ms)), verdict_class(c), verdict_text(c), c.peak_error_deg,
+                       c.rms_error_deg, html_escape(c.samples_sha256.substr(0, 16)) + "...", signer_html(c, false));
     b += "</table>\n";
   }
 
@@ -415,8 +391,8 @@ std::string unit_report_html(const db::RunStore& store, const std::string& seria
   if (!events.empty()) {
     b += "<table class=\"events\">\n<thead><tr><th>time</th><th>level</th><th>kind</th><th>detail</th></tr></thead>\n";
     for (const auto& e : events)
-      b += fmt::format("<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>\n", escape(utc(e.time_utc_ms)),
-                       db::to_string(e.level), escape(e.kind), escape(e.detail));
+      b += fmt::format("<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>\n", html_escape(utc(e.time_utc_ms)),
+                       db::to_string(e.level), html_escape(e.kind), html_escape(e.detail));
     b += "</table>\n";
   }
   b += traceability_section(store, *run, certificate, store_name);
@@ -452,8 +428,8 @@ std::string run_chart_svg(const RunChart& c) {
                                                       : std::nullopt,
                                        "station " + c.station_id);
   if (!c.points.empty())
-    svg += fmt::format("<p class=\"meta\">runs from {} to {}</p>\n", escape(utc(c.points.front().time_utc_ms)),
-                       escape(utc(c.points.back().time_utc_ms)));
+    svg += fmt::format("<p class=\"meta\">runs from {} to {}</p>\n", html_escape(utc(c.points.front().time_utc_ms)),
+                       html_escape(utc(c.points.back().time_utc_ms)));
   return svg;
 }
 
@@ -465,7 +441,7 @@ std::string yield_table(const std::vector<YieldFigures>& groups, const std::stri
                               "<th class=\"num\">pass</th><th class=\"num\">of those marginal</th><th class=\"num\">fail</th>"
                               "<th class=\"num\">yield</th>"
                               "<th class=\"num\">first-pass yield</th><th class=\"num\">retests</th>{}</tr>\n",
-                              escape(what), charts ? "<th class=\"num\">beyond control limits</th>" : "");
+                              html_escape(what), charts ? "<th class=\"num\">beyond control limits</th>" : "");
   for (const auto& g : groups) {
     std::string extra;
     if (charts) {
@@ -475,7 +451,7 @@ std::string yield_table(const std::vector<YieldFigures>& groups, const std::stri
     }
     b += fmt::format("<tr class=\"{}\" data-key=\"{}\"><td>{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td>"
                      "<td class=\"num\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td>{}</tr>\n",
-                     css, escape(g.key), escape(g.key), g.runs_ended, g.certified, g.passed, g.marginal, g.certified - g.passed,
+                     css, html_escape(g.key), html_escape(g.key), g.runs_ended, g.certified, g.passed, g.marginal, g.certified - g.passed,
                      percent(g.yield()), percent(g.first_pass_yield()), g.retests, extra);
   }
   return b + "</table>\n";
@@ -539,9 +515,9 @@ std::string line_view_html(const db::LineData& data) {
         "<tr class=\"unit\"><td><a href=\"{}\">{}</a></td><td>{}</td><td>{}</td><td>{}</td><td class=\"num\">{}</td><td>{}</td><td>{}</td><td>{}</td>"
         "<td class=\"{}\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td>{}</td>"
         "<td>{}</td></tr>\n",
-        escape(unit_link(u.serial)), escape(u.serial), escape(u.model), escape(u.firmware), run ? escape(run->station_id) : "-",
+        html_escape(unit_link(u.serial)), html_escape(u.serial), html_escape(u.model), html_escape(u.firmware), run ? html_escape(run->station_id) : "-",
         run ? std::to_string(run->line_run_id ? run->line_run_id : run->run_id) : "-", run ? db::to_string(run->state) : "no run",
-        run ? escape(utc(run->ended_utc_ms ? run->ended_utc_ms : run->started_utc_ms)) : "-", cal ? escape(cal->method) : "-",
+        run ? html_escape(utc(run->ended_utc_ms ? run->ended_utc_ms : run->started_utc_ms)) : "-", cal ? html_escape(cal->method) : "-",
         verdict_class(cert), verdict_text(cert), cert ? fmt::format("{:.4f}", cert->peak_error_deg) : "-",
         cert ? fmt::format("{:.4f}", cert->rms_error_deg) : "-", cert ? fmt::format("{:.3f}", cert->limit_deg) : "-", evidence,
         signer);
@@ -550,7 +526,7 @@ std::string line_view_html(const db::LineData& data) {
   const int certified = pass + fail;
   std::string b = "<h1>Line view</h1>\n";
   b += "<table>\n";
-  b += row("run store", escape(data.source));
+  b += row("run store", html_escape(data.source));
   b += row("stations", fmt::format("{}", f.stations.size()));
   b += row("units", fmt::format("{}", data.units.size()));
   b += row("pass", fmt::format("{}", pass));
@@ -582,7 +558,7 @@ std::string line_view_html(const db::LineData& data) {
                    "mean -+ 3 standard deviations of the baseline; red points lie beyond them.</p>\n",
                    kBaselineRuns);
   for (const auto& c : f.charts) {
-    b += fmt::format("<h3>{}</h3>\n", escape(c.station_id));
+    b += fmt::format("<h3>{}</h3>\n", html_escape(c.station_id));
     if (c.mean_deg)
       b += fmt::format("<p class=\"meta\">baseline {} runs: mean {:.4f} deg, sigma {:.4f} deg, limits {:.4f} .. {:.4f} deg; "
                        "{} of {} runs beyond the limits</p>\n",

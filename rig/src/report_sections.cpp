@@ -55,22 +55,6 @@ std::string row(const std::string& key, const std::string& value_html) {
 
 }  // namespace
 
-std::string html_escape(std::string_view text) {
-  std::string out;
-  out.reserve(text.size());
-  for (const char c : text) {
-    switch (c) {
-      case '&': out += "&amp;"; break;
-      case '<': out += "&lt;"; break;
-      case '>': out += "&gt;"; break;
-      case '"': out += "&quot;"; break;
-      case '\'': out += "&#39;"; break;
-      default: out += c;
-    }
-  }
-  return out;
-}
-
 std::vector<Sweep> sweeps_of(const std::vector<db::Position>& positions) {
   std::vector<Sweep> sweeps;
   for (const auto& p : positions) {

@@ -15,8 +15,6 @@
 
 namespace compass::rig {
 
-std::string html_escape(std::string_view text);
-
 /// A ring of the schedule: the positions that share a (rounded) pitch and roll.
 struct Sweep {
   long pitch_deg = 0;
