@@ -7,6 +7,7 @@
 #include <fmt/format.h>
 
 #include "compass/calib/heading.hpp"
+#include "compass/rig/station/run_summary.hpp"
 #include "records.hpp"
 
 namespace compass::rig {
@@ -82,7 +83,7 @@ void apply_extra_limits(CertificationResult& r, const ExtraLimitsConfig& limits,
   const auto check = [&](const char* key, const char* name, const char* unit, const std::optional<double>& limit,
                          std::optional<double> value) {
     if (!limit) return;
-    LimitCheck c{key, name, unit, *limit, value, value && *value <= *limit};
+    db::LimitOutcome c{key, name, unit, *limit, value, value && *value <= *limit};
     if (!c.pass) {
       over += over.empty() ? "" : "; ";
       over += value ? fmt::format("{} {:.4g} {} over the limit {:.4g} {}", name, *value, unit, *limit, unit)
@@ -148,17 +149,7 @@ nlohmann::json CertificationResult::detail() const {
   }
   // Only when some are configured, so that the detail (and the signed payload) of a certificate
   // without them is what it always was.
-  if (!limits.empty()) {
-    nlohmann::json list = nlohmann::json::array();
-    for (const LimitCheck& c : limits)
-      list.push_back({{"key", c.key},
-                      {"name", c.name},
-                      {"unit", c.unit},
-                      {"limit", c.limit},
-                      {"value", c.value ? nlohmann::json(*c.value) : nlohmann::json(nullptr)},
-                      {"pass", c.pass}});
-    j["limits"] = list;
-  }
+  if (!limits.empty()) j["limits"] = limits_json(limits);
   return j;
 }
 

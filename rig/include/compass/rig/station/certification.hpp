@@ -43,16 +43,6 @@ struct UnitHeadingStats {
 
 UnitHeadingStats unit_heading_stats(const std::vector<db::Position>& positions, double north_offset_deg);
 
-/// One limit beyond the peak a unit was judged on (db::LimitOutcome once stored).
-struct LimitCheck {
-  std::string key;   ///< the [limits] key, e.g. "max_rms_error_deg"
-  std::string name;  ///< what a person reads, e.g. "RMS heading error"
-  std::string unit;  ///< "deg" or "uT"
-  double limit = 0.0;
-  std::optional<double> value;  ///< none: the fit did not report the figure (fails)
-  bool pass = false;
-};
-
 struct CertificationResult {
   bool pass = false;
   std::string reason;          ///< one line
@@ -61,7 +51,7 @@ struct CertificationResult {
   double north_offset_deg = 0.0;
   std::optional<double> guard_band_deg;  ///< none: no guard band configured
   bool marginal = false;                 ///< passed, with its peak within the guard band
-  std::vector<LimitCheck> limits;        ///< the limits beyond the peak that were configured
+  std::vector<db::LimitOutcome> limits;  ///< the limits beyond the peak that were configured
 
   db::Verdict verdict() const { return pass ? db::Verdict::pass : db::Verdict::fail; }
   /// "pass", "marginal" or "fail".

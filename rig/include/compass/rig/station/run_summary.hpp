@@ -49,7 +49,9 @@ struct RunSummary {
 std::string summary_text(const RunSummary& summary, bool colour = false);
 /// {"type": "summary", "unit", "run_id", "verdict", ...}.
 nlohmann::json summary_json(const RunSummary& summary);
-/// The limits beyond the peak as JSON: [{"key", "name", "unit", "limit", "value", "pass"}].
+/// The limits beyond the peak as JSON: [{"key", "name", "unit", "limit", "value", "pass"}], the
+/// one writer of them (the certificate's detail, the summary, the line service); db::limit_outcomes
+/// reads them back.
 nlohmann::json limits_json(const std::vector<db::LimitOutcome>& limits);
 
 }  // namespace compass::rig
