@@ -27,16 +27,6 @@ namespace compass::rig {
 
 namespace {
 
-std::string utc(std::optional<std::int64_t> ms) {
-  if (!ms || *ms <= 0) return "-";
-  const std::time_t t = static_cast<std::time_t>(*ms / 1000);
-  std::tm tm{};
-  gmtime_r(&t, &tm);
-  char buf[32];
-  std::strftime(buf, sizeof buf, "%Y-%m-%d %H:%M:%S UTC", &tm);
-  return buf;
-}
-
 constexpr const char* kStyle = R"css(
 body { font-family: system-ui, sans-serif; margin: 2em; color: #222; max-width: 70em; }
 h1 { margin-bottom: 0.2em; } h2 { margin-top: 1.6em; border-bottom: 1px solid #ccc; }
@@ -281,7 +271,7 @@ std::string unit_report_html(const db::RunStore& store, const std::string& seria
                                          *certificate->guard_band_deg, certificate->limit_deg - *certificate->guard_band_deg,
                                          certificate->marginal ? "MARGINAL" : db::grade(*certificate) == std::string_view("pass") ? "not marginal" : "FAIL"));
     if (!reason.empty()) b += row("reason", html_escape(reason));
-    b += row("issued", html_escape(utc(certificate->created_utc_ms)) + " (" + db::to_string(certificate->source) + ")");
+    b += row("issued", html_escape(utc_text(certificate->created_utc_ms)) + " (" + db::to_string(certificate->source) + ")");
   } else {
     b += row("certificate", fmt::format("none: the run is {}{}", db::to_string(run->state),
                                         run->state_detail.empty() ? "" : " (" + html_escape(run->state_detail) + ")"));
@@ -320,8 +310,8 @@ std::string unit_report_html(const db::RunStore& store, const std::string& seria
   b += row("station", html_escape(run->station_id));
   b += row("run", fmt::format("{} ({}{})", run->id, db::to_string(run->state),
                               run->state_detail.empty() ? "" : ": " + html_escape(run->state_detail)));
-  b += row("started", html_escape(utc(run->started_utc_ms)));
-  b += row("ended", html_escape(utc(run->ended_utc_ms)));
+  b += row("started", html_escape(utc_text(run->started_utc_ms)));
+  b += row("ended", html_escape(utc_text(run->ended_utc_ms)));
   b += row("operator", html_escape(run->operator_name.empty() ? "-" : run->operator_name));
   b += row("software", html_escape(run->software_version) + " (git " + html_escape(run->git_revision) + ")");
   b += row("configuration SHA-256", "<code>" + html_escape(run->config_sha256) + "</code>");
@@ -381,7 +371,7 @@ std::string unit_report_html(const db::RunStore& store, const std::string& seria
     for (const auto& c : replays)
       b += fmt::format("<tr><td>{}</td><td class=\"{}\">{}</td><td class=\"num\">{:.4f}</td><td class=\"num\">{:.4f}</td>"
                        "<td><code>{}</code></td><td>{}</td></tr>\n",
-                       html_escape(utc(c.created_utc_ms)), verdict_class(c), verdict_text(c), c.peak_error_deg,
+                       html_escape(utc_text(c.created_utc_ms)), verdict_class(c), verdict_text(c), c.peak_error_deg,
                        c.rms_error_deg, html_escape(c.samples_sha256.substr(0, 16)) + "...", signer_html(c, false));
     b += "</table>\n";
   }
@@ -391,7 +381,7 @@ std::string unit_report_html(const db::RunStore& store, const std::string& seria
   if (!events.empty()) {
     b += "<table class=\"events\">\n<thead><tr><th>time</th><th>level</th><th>kind</th><th>detail</th></tr></thead>\n";
     for (const auto& e : events)
-      b += fmt::format("<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>\n", html_escape(utc(e.time_utc_ms)),
+      b += fmt::format("<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>\n", html_escape(utc_text(e.time_utc_ms)),
                        db::to_string(e.level), html_escape(e.kind), html_escape(e.detail));
     b += "</table>\n";
   }
@@ -421,15 +411,15 @@ std::string value_histogram(const std::vector<double>& values, const std::string
 std::string run_chart_svg(const RunChart& c) {
   std::vector<RunChartPoint> points;
   for (const auto& p : c.points)
-    points.push_back({p.peak_error_deg, p.out_of_limits, fmt::format("{} {}: {:.4f} deg", utc(p.time_utc_ms), p.unit_serial,
+    points.push_back({p.peak_error_deg, p.out_of_limits, fmt::format("{} {}: {:.4f} deg", utc_text(p.time_utc_ms), p.unit_serial,
                                                                      p.peak_error_deg)});
   std::string svg = rig::run_chart_svg(points, c.mean_deg, c.lower_limit_deg, c.upper_limit_deg,
                                        c.baseline > 0 ? std::optional<std::size_t>(static_cast<std::size_t>(c.baseline))
                                                       : std::nullopt,
                                        "station " + c.station_id);
   if (!c.points.empty())
-    svg += fmt::format("<p class=\"meta\">runs from {} to {}</p>\n", html_escape(utc(c.points.front().time_utc_ms)),
-                       html_escape(utc(c.points.back().time_utc_ms)));
+    svg += fmt::format("<p class=\"meta\">runs from {} to {}</p>\n", html_escape(utc_text(c.points.front().time_utc_ms)),
+                       html_escape(utc_text(c.points.back().time_utc_ms)));
   return svg;
 }
 
@@ -517,7 +507,7 @@ std::string line_view_html(const db::LineData& data) {
         "<td>{}</td></tr>\n",
         html_escape(unit_link(u.serial)), html_escape(u.serial), html_escape(u.model), html_escape(u.firmware), run ? html_escape(run->station_id) : "-",
         run ? std::to_string(run->line_run_id ? run->line_run_id : run->run_id) : "-", run ? db::to_string(run->state) : "no run",
-        run ? html_escape(utc(run->ended_utc_ms ? run->ended_utc_ms : run->started_utc_ms)) : "-", cal ? html_escape(cal->method) : "-",
+        run ? html_escape(utc_text(run->ended_utc_ms ? run->ended_utc_ms : run->started_utc_ms)) : "-", cal ? html_escape(cal->method) : "-",
         verdict_class(cert), verdict_text(cert), cert ? fmt::format("{:.4f}", cert->peak_error_deg) : "-",
         cert ? fmt::format("{:.4f}", cert->rms_error_deg) : "-", cert ? fmt::format("{:.3f}", cert->limit_deg) : "-", evidence,
         signer);

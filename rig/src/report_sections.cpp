@@ -19,8 +19,6 @@
 
 namespace compass::rig {
 
-namespace {
-
 std::string utc_text(std::optional<std::int64_t> ms) {
   if (!ms || *ms <= 0) return "-";
   const std::time_t t = static_cast<std::time_t>(*ms / 1000);
@@ -30,6 +28,8 @@ std::string utc_text(std::optional<std::int64_t> ms) {
   std::strftime(buf, sizeof buf, "%Y-%m-%d %H:%M:%S UTC", &tm);
   return buf;
 }
+
+namespace {
 
 std::string signed_deg(long v) { return fmt::format("{}{} deg", v > 0 ? "+" : "", v); }
 

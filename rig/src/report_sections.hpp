@@ -6,6 +6,7 @@
 // so two renders of the same store are the same bytes.
 #pragma once
 
+#include <cstdint>
 #include <optional>
 #include <string>
 #include <string_view>
@@ -14,6 +15,9 @@
 #include "compass/db/run_store.hpp"
 
 namespace compass::rig {
+
+/// A UTC time in ms as "YYYY-MM-DD HH:MM:SS UTC"; "-" for none or not after the epoch.
+std::string utc_text(std::optional<std::int64_t> ms);
 
 /// A ring of the schedule: the positions that share a (rounded) pitch and roll.
 struct Sweep {
